@@ -1,0 +1,558 @@
+"""Frozen dataclass configs for every component, and the YAML loader.
+
+Nothing else in the library reads YAML. Every dataclass validates itself on construction
+(``ValueError`` naming the field); :func:`load_config` turns a YAML file plus dotted
+overrides into a :class:`RunConfig` and raises a single :class:`ConfigError` naming the file
+and the full dotted key for any problem: unknown key (with the closest valid key), wrong
+type, out-of-range value, NaN/inf, empty file, YAML syntax error, missing file, duplicate key.
+
+Bounds live in field metadata (``gt``, ``ge``, ``lt``, ``le``) so that the rules are written
+once and used by both the constructor and the loader.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "ControlLimits",
+    "DoFBenchConfig",
+    "BenchDataConfig",
+    "GMRConfig",
+    "PlantConfig",
+    "RBFConfig",
+    "KalmanConfig",
+    "CostConfig",
+    "MPPIConfig",
+    "MPCConfig",
+    "EstimatorConfig",
+    "ControllerSpec",
+    "ExperimentConfig",
+    "RunConfig",
+    "load_config",
+    "config_to_dict",
+    "dump_config",
+    "from_dict",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message names the file (if any) and the dotted key."""
+
+    def __init__(self, message: str, *, key: str | None = None, path: str | None = None):
+        self.detail = message
+        self.key = key
+        self.path = path
+        where = ""
+        if path is not None:
+            where += f"{path}: "
+        if key is not None:
+            where += f"{key}: "
+        super().__init__(where + message)
+
+
+def _num(default: float | int, **bounds: float) -> Any:
+    """A numeric field with bounds (``gt``, ``ge``, ``lt``, ``le``) kept in its metadata."""
+    return field(default=default, metadata=bounds)
+
+
+class _Validated:
+    """Mixin: check Literal choices, numeric types, finiteness and bounds in ``__post_init__``."""
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            _check_value(f.name, value, hints[f.name], f.metadata)
+
+
+def _check_value(name: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> None:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"{name} must be one of {list(args)}, got {value!r}")
+        return
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return
+        inner = [a for a in args if a is not type(None)]
+        _check_value(name, value, inner[0], meta)
+        return
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be a bool, got {value!r}")
+        return
+    if tp in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        if tp is int and not isinstance(value, int):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+        for op, bound in meta.items():
+            ok = {
+                "gt": value > bound,
+                "ge": value >= bound,
+                "lt": value < bound,
+                "le": value <= bound,
+            }.get(op, True)
+            if not ok:
+                sym = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}[op]
+                raise ValueError(f"{name} must be {sym} {bound}, got {value!r}")
+        return
+    if tp is str and not isinstance(value, str):
+        raise ValueError(f"{name} must be a string, got {value!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Component configs
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControlLimits(_Validated):
+    """Actuator limits every controller keeps (SPEC §1): ``|u| <= max_increment`` and, when the
+    motor angle is given, ``motor_min <= theta + cumsum(u) <= motor_max``."""
+
+    max_increment: float = _num(0.2, gt=0.0)
+    motor_min: float = -3.5
+    motor_max: float = 3.5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.motor_min >= self.motor_max:
+            raise ValueError(
+                f"motor_min must be < motor_max, got {self.motor_min} >= {self.motor_max}"
+            )
+
+
+@dataclass(frozen=True)
+class DoFBenchConfig(_Validated):
+    """Hysteresis generator parameters for one DoF (SPEC §2): a play (backlash) operator, a
+    tanh saturation envelope, a second play stage and asymmetric branches."""
+
+    gain_deg_per_rad: float = _num(20.0, gt=0.0)
+    saturation_deg: float = _num(48.0, gt=0.0)
+    play_rad: float = _num(0.08, ge=0.0)
+    play2_rad: float = _num(0.3, ge=0.0)
+    stage2_weight: float = _num(0.25, ge=0.0, le=1.0)
+    asymmetry: float = _num(0.08, ge=0.0, lt=1.0)
+    offset_deg: float = 0.0
+    motor_offset_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class BenchDataConfig(_Validated):
+    """Synthetic free-motion bench data (SPEC §2)."""
+
+    seed: int = _num(0, ge=0)
+    rate_hz: float = _num(10.0, gt=0.0)
+    q_max_rad: float = _num(3.3, gt=0.0)
+    frequencies_hz: tuple[float, ...] = (0.02, 0.035, 0.05)
+    decay: float = _num(0.2, ge=0.0)
+    sweep_offset: float = 0.0
+    cycles: float = _num(3.0, gt=0.0)
+    camera_noise_std_deg: float = _num(0.5, ge=0.0)
+    motor_range_rad: float = _num(3.5, gt=0.0)
+    pitch: DoFBenchConfig = field(default_factory=DoFBenchConfig)
+    yaw: DoFBenchConfig = field(
+        default_factory=lambda: DoFBenchConfig(
+            gain_deg_per_rad=18.0, saturation_deg=45.0, play_rad=0.1, asymmetry=0.12,
+            offset_deg=1.5,
+        )
+    )
+
+
+@dataclass(frozen=True)
+class GMRConfig(_Validated):
+    """GMM–GMR plant model fit (SPEC §3)."""
+
+    num_components: int = _num(15, ge=1)
+    reg_covar: float = _num(1e-6, gt=0.0)
+    max_iter: int = _num(500, ge=1)
+    n_init: int = _num(3, ge=1)
+    seed: int = _num(0, ge=0)
+
+
+@dataclass(frozen=True)
+class PlantConfig(_Validated):
+    """Simulated plant around the GMR mean (SPEC §3)."""
+
+    disturbance: Literal["output", "increment"] = "output"
+    process_noise_coeff: float = _num(0.02, ge=0.0)  # Q_k = coeff * |x_model| [deg^2]
+    load_coeff: float = _num(0.03, ge=0.0)
+    load_frequency: float = _num(10.0, ge=0.0)
+    load_unit: Literal["rad", "deg"] = "rad"
+    measurement_noise_var: float = _num(0.01, ge=0.0)  # r_meas [deg^2]
+    motor_min: float = -3.5
+    motor_max: float = 3.5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.motor_min >= self.motor_max:
+            raise ValueError(
+                f"motor_min must be < motor_max, got {self.motor_min} >= {self.motor_max}"
+            )
+
+
+@dataclass(frozen=True)
+class RBFConfig(_Validated):
+    """RBF identifier structure and initialisation (SPEC §4)."""
+
+    num_basis: int = _num(10, ge=1)
+    init: Literal["random", "pretrained"] = "pretrained"
+    ridge: float = _num(1e-3, ge=0.0)
+    kmeans_seed: int = _num(0, ge=0)
+
+
+@dataclass(frozen=True)
+class KalmanConfig(_Validated):
+    """Kalman ("EKF") update of the RBF weights (SPEC §5).
+
+    ``preset`` fills whatever is left ``None``: ``paper`` is P0 = I, Q' = 0.07 I, R' = 0.1;
+    ``default`` takes R from the noise in the measurement and a small Q'.
+    """
+
+    preset: Literal["paper", "default"] = "default"
+    measurement: Literal["increment", "ratio"] = "increment"
+    p0: float | None = None
+    process_noise: float | None = None
+    measurement_noise: float | None = None
+    u_eps: float = _num(1e-6, ge=0.0)
+
+
+@dataclass(frozen=True)
+class CostConfig(_Validated):
+    """Quadratic tracking cost (SPEC §6): Q stage, R control, Q_H terminal."""
+
+    state_weight: float = _num(0.2, ge=0.0)
+    control_weight: float = _num(0.6, ge=0.0)
+    terminal_weight: float = _num(17.0, ge=0.0)
+
+
+@dataclass(frozen=True)
+class MPPIConfig(_Validated):
+    """MPPI policy (SPEC §6). Defaults are the paper preset."""
+
+    num_samples: int = _num(20, ge=1)
+    horizon: int = _num(20, ge=1)
+    temperature: float = _num(0.01, gt=0.0)
+    noise_std: float = _num(0.005, gt=0.0)
+    sampling: Literal["random_walk", "gaussian"] = "random_walk"
+    adaptive_temperature: bool = False
+    target_ess_fraction: float = _num(0.1, gt=0.0, le=1.0)
+    temperature_iterations: int = _num(12, ge=1)
+    compile: bool = True
+    limits: ControlLimits = field(default_factory=ControlLimits)
+
+
+@dataclass(frozen=True)
+class MPCConfig(_Validated):
+    """Gradient-based MPC baseline (SPEC §7)."""
+
+    horizon: int = _num(20, ge=1)
+    optimizer: Literal["lbfgs", "adam"] = "lbfgs"
+    max_iterations: int = _num(50, ge=1)
+    tolerance_grad: float = _num(1e-7, ge=0.0)
+    tolerance_change: float = _num(1e-9, ge=0.0)
+    learning_rate: float = _num(0.01, gt=0.0)
+    history_size: int = _num(10, ge=1)
+    limits: ControlLimits = field(default_factory=ControlLimits)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig(_Validated):
+    """Per-DoF scalar Kalman filter on the tip angle (SPEC §9)."""
+
+    p0: float = _num(1.0, gt=0.0)
+    process_noise_min: float = _num(1e-3, ge=0.0)
+    innovation_decay: float = _num(0.95, ge=0.0, lt=1.0)
+    noise_law_coeff: float = _num(0.02, ge=0.0)  # measurement variance = coeff*|x| + camera
+    camera_noise_var: float = _num(0.01, ge=0.0)
+
+
+@dataclass(frozen=True)
+class ControllerSpec(_Validated):
+    """One controller of an experiment: which kind, what it feeds back, which model.
+
+    ``overrides`` changes fields of the run's ``mppi`` or ``mpc`` section (by ``type``) for
+    this controller only, e.g. ``{"num_samples": 1024}``.
+    """
+
+    name: str = "mppi"
+    type: Literal["mppi", "mpc"] = "mppi"
+    feedback: Literal["measurement", "estimate"] = "measurement"
+    model: Literal["adaptive", "frozen"] = "adaptive"
+    target: Literal["hold", "preview"] = "hold"
+    identifier_input: Literal["measurement", "estimate"] = "measurement"
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+
+
+def _default_controllers() -> tuple[ControllerSpec, ...]:
+    return (
+        ControllerSpec(name="MPPI", type="mppi"),
+        ControllerSpec(name="MPC", type="mpc"),
+    )
+
+
+@dataclass(frozen=True)
+class ExperimentConfig(_Validated):
+    """The tracking experiment (SPEC §8)."""
+
+    references: tuple[str, ...] = (
+        "horizontal_oval",
+        "vertical_oval",
+        "horizontal_infinity",
+        "vertical_infinity",
+        "star",
+    )
+    num_points: int = _num(200, ge=2)
+    repeats: int = _num(5, ge=1)
+    seed: int = _num(0, ge=0)
+    start: Literal["reference", "zero"] = "reference"
+    dropout_rate: float = _num(0.0, ge=0.0, lt=1.0)
+    device: str = "cpu"
+    dtype: Literal["float32", "float64"] = "float32"
+    timing_episodes: int = _num(1, ge=0)
+    controllers: tuple[ControllerSpec, ...] = field(default_factory=_default_controllers)
+
+
+@dataclass(frozen=True)
+class RunConfig(_Validated):
+    """Everything one evaluation run needs."""
+
+    name: str = "run"
+    bench: BenchDataConfig = field(default_factory=BenchDataConfig)
+    gmr: GMRConfig = field(default_factory=GMRConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    rbf: RBFConfig = field(default_factory=RBFConfig)
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+
+
+# --------------------------------------------------------------------------------------------
+# Loader
+# --------------------------------------------------------------------------------------------
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate mapping keys instead of keeping the last one."""
+
+
+def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False):
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            line = key_node.start_mark.line + 1
+            raise ConfigError(f"duplicate key (line {line})", key=str(key))
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(
+    yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping
+)
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """Convert a YAML value to the annotated type, raising ConfigError naming ``key``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"expected a mapping, got {value!r}", key=key)
+        return _build(tp, value, key)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(key, value, inner[0])
+    if origin is Literal:
+        if value not in args:
+            close = difflib.get_close_matches(str(value), [str(a) for a in args], n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"must be one of {list(args)}, got {value!r}{hint}", key=key)
+        return value
+    if origin in (tuple, Sequence, list) or tp in (tuple, list):
+        if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+            raise ConfigError(f"expected a list, got {value!r}", key=key)
+        elem = args[0] if args else Any
+        return tuple(_coerce(f"{key}[{i}]", v, elem) for i, v in enumerate(value))
+    if origin in (Mapping, dict) or tp in (dict,):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"expected a mapping, got {value!r}", key=key)
+        return dict(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"expected true/false, got {value!r}", key=key)
+        return value
+    if tp is float:
+        # PyYAML reads "1e-9" (no dot) as a string: accept numeric strings for floats.
+        if isinstance(value, bool):
+            raise ConfigError(f"expected a number, got {value!r}", key=key)
+        if isinstance(value, str):
+            try:
+                value = float(value)
+            except ValueError:
+                raise ConfigError(f"expected a number, got {value!r}", key=key) from None
+        if not isinstance(value, (int, float)):
+            raise ConfigError(f"expected a number, got {value!r}", key=key)
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"must be finite, got {value!r}", key=key)
+        return value
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"expected an integer, got {value!r}", key=key)
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, int):
+            raise ConfigError(f"expected an integer, got {value!r}", key=key)
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"expected a string, got {value!r}", key=key)
+        return value
+    return value
+
+
+def _build(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from ``data``, reporting problems by full dotted key."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        dotted = f"{prefix}.{key}" if prefix else str(key)
+        if key not in names:
+            close = difflib.get_close_matches(str(key), names, n=1, cutoff=0.5)
+            full = (prefix + "." if prefix else "") + close[0] if close else ""
+            hint = f"; did you mean {full!r}?" if close else ""
+            raise ConfigError(f"unknown key{hint}", key=dotted)
+        kwargs[key] = _coerce(dotted, value, hints[key])
+    try:
+        obj = cls(**kwargs)
+    except ValueError as err:
+        if isinstance(err, ConfigError):
+            raise
+        msg = str(err)
+        field_name = msg.split(" ", 1)[0]
+        key = f"{prefix}.{field_name}" if prefix else field_name
+        raise ConfigError(msg.split(" ", 1)[1] if " " in msg else msg, key=key) from None
+    if cls is ControllerSpec:
+        _check_controller(obj, prefix)
+    return obj
+
+
+def _check_controller(spec: ControllerSpec, prefix: str) -> None:
+    target = MPPIConfig if spec.type == "mppi" else MPCConfig
+    _build(target, spec.overrides, f"{prefix}.overrides")
+
+
+def from_dict(data: Mapping[str, Any], cls: type = RunConfig) -> Any:
+    """Build a config dataclass from a plain mapping (as read from YAML)."""
+    return _build(cls, data)
+
+
+def _parse_override(item: str) -> tuple[list[str], Any]:
+    if "=" not in item:
+        raise ConfigError(f"override {item!r} must look like key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"override {item!r} has an empty key")
+    try:
+        value = yaml.load(raw, Loader=_UniqueKeyLoader) if raw.strip() else None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"cannot parse value {raw!r}: {err}", key=key) from None
+    return key.split("."), value
+
+
+def _set_dotted(data: dict[str, Any], parts: list[str], value: Any) -> None:
+    node = data
+    for p in parts[:-1]:
+        nxt = node.get(p)
+        if not isinstance(nxt, dict):
+            nxt = {}
+            node[p] = nxt
+        node = nxt
+    node[parts[-1]] = value
+
+
+def load_config(
+    path: str | Path | None = None, overrides: Sequence[str] = ()
+) -> RunConfig:
+    """Read a YAML run config and apply dotted ``key=value`` overrides.
+
+    Args:
+        path: YAML file; ``None`` starts from the defaults.
+        overrides: e.g. ``("mppi.num_samples=64", "experiment.repeats=2")``.
+
+    Raises:
+        ConfigError: one error naming the file and the full dotted key.
+    """
+    spath = None if path is None else str(path)
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError("file not found", path=spath)
+        try:
+            text = p.read_text()
+        except (OSError, UnicodeDecodeError) as err:
+            raise ConfigError(f"cannot read file: {err}", path=spath) from None
+        try:
+            loaded = yaml.load(text, Loader=_UniqueKeyLoader)
+        except ConfigError as err:
+            raise ConfigError(err.detail, key=err.key, path=spath) from None
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            where = f" at line {mark.line + 1}" if mark is not None else ""
+            problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+            raise ConfigError(f"YAML syntax error{where}: {problem}", path=spath) from None
+        if loaded is None:
+            raise ConfigError("file is empty", path=spath)
+        if not isinstance(loaded, dict):
+            raise ConfigError(
+                f"top level must be a mapping, got {type(loaded).__name__}", path=spath
+            )
+        data = loaded
+    for item in overrides:
+        parts, value = _parse_override(item)
+        _set_dotted(data, parts, value)
+    try:
+        return _build(RunConfig, data)
+    except ConfigError as err:
+        raise ConfigError(err.detail, key=err.key, path=spath) from None
+
+
+def config_to_dict(cfg: Any) -> Any:
+    """Plain-Python (YAML-serialisable) view of a config dataclass."""
+    if dataclasses.is_dataclass(cfg):
+        return {f.name: config_to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, (tuple, list)):
+        return [config_to_dict(v) for v in cfg]
+    if isinstance(cfg, Mapping):
+        return {str(k): config_to_dict(v) for k, v in cfg.items()}
+    return cfg
+
+
+def dump_config(cfg: Any) -> str:
+    """YAML text of a config that :func:`load_config` reads back to an equal config."""
+    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)

@@ -1,0 +1,75 @@
+"""Quadratic tracking cost of the paper (SPEC §6, paper Eq. for Phi and c).
+
+``J = sum_{k=0}^{H-1} [Q (x_{k+1} - x_d)^2 + R u_k^2] + Q_H (x_H - x_d)^2`` per DoF, with x in
+degrees and u in radians. DoFs are decoupled (SPEC §1), so the cost is returned per DoF
+``(..., D)``; a user's cost may instead return a joint ``(...,)`` cost and the controllers
+broadcast it over the DoFs.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from ..config import CostConfig
+
+__all__ = ["QuadraticCost"]
+
+
+class QuadraticCost(nn.Module):
+    """Per-DoF quadratic tracking cost.
+
+    Weights are scalars or ``(D,)`` tensors (one per DoF) and are kept as buffers.
+
+    Args:
+        state_weight: Q, stage weight on the tracking error [1/deg^2].
+        control_weight: R, weight on the motor increment [1/rad^2].
+        terminal_weight: Q_H, weight on the final tracking error [1/deg^2].
+    """
+
+    def __init__(
+        self,
+        state_weight: float | Tensor = 0.2,
+        control_weight: float | Tensor = 0.6,
+        terminal_weight: float | Tensor = 17.0,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("state_weight", state_weight),
+            ("control_weight", control_weight),
+            ("terminal_weight", terminal_weight),
+        ):
+            t = torch.as_tensor(value, dtype=torch.get_default_dtype())
+            if t.ndim > 1 or not torch.isfinite(t).all() or (t < 0).any():
+                raise ValueError(
+                    f"{name} must be a finite non-negative scalar or (D,) tensor, got {value!r}"
+                )
+            self.register_buffer(name, t.clone())
+
+    @classmethod
+    def from_config(cls, cfg: CostConfig) -> QuadraticCost:
+        return cls(cfg.state_weight, cfg.control_weight, cfg.terminal_weight)
+
+    def forward(self, states: Tensor, controls: Tensor, targets: Tensor) -> Tensor:
+        """Cost of trajectories.
+
+        Args:
+            states: ``(..., H, D)`` predicted states ``x_1 .. x_H`` [deg].
+            controls: ``(..., H, D)`` increments ``u_0 .. u_{H-1}`` [rad].
+            targets: ``(..., H, D)`` desired states for ``x_1 .. x_H`` (broadcastable) [deg].
+
+        Returns:
+            ``(..., D)`` cost per DoF.
+        """
+        err = states - targets  # (..., H, D)
+        q = self.state_weight.to(states.dtype)
+        r = self.control_weight.to(states.dtype)
+        qh = self.terminal_weight.to(states.dtype)
+        stage = q * err.square().sum(-2) + r * controls.square().sum(-2)  # (..., D)
+        return stage + qh * err[..., -1, :].square()
+
+    def extra_repr(self) -> str:
+        return (
+            f"Q={self.state_weight.tolist()}, R={self.control_weight.tolist()}, "
+            f"Q_H={self.terminal_weight.tolist()}"
+        )
