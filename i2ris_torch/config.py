@@ -140,39 +140,76 @@ class ControlLimits(_Validated):
 
 @dataclass(frozen=True)
 class DoFBenchConfig(_Validated):
-    """Hysteresis generator parameters for one DoF (SPEC §2): a play (backlash) operator, a
-    tanh saturation envelope, a second play stage and asymmetric branches."""
+    """Hysteresis generator parameters for one DoF (SPEC §2).
 
-    gain_deg_per_rad: float = _num(20.0, gt=0.0)
-    saturation_deg: float = _num(48.0, gt=0.0)
-    play_rad: float = _num(0.08, ge=0.0)
-    play2_rad: float = _num(0.3, ge=0.0)
-    stage2_weight: float = _num(0.25, ge=0.0, le=1.0)
-    asymmetry: float = _num(0.08, ge=0.0, lt=1.0)
+    Two generalised play (backlash) operators act on the motor angle ``phi = theta -
+    motor_offset_rad``; their outputs are mixed ``p = (1 - w) p1 + w p2`` and pass through the
+    saturation envelope ``x = S tanh(g p / S) + offset_deg``. The play half-widths vary along
+    the motor range, ``r(phi) = r (1 + asymmetry tanh(phi / asymmetry_scale_rad))``, so the
+    rising branch is flatter than the falling one (asymmetric branches); the play itself is
+    the dead zone at reversal (cable slack) and the second, wider stage makes the loop shape
+    change with amplitude. Loop width near the centre ~ 2 g ((1 - w) r1 + w r2) deg.
+    """
+
+    gain_deg_per_rad: float = _num(20.0, gt=0.0)  # g: slope near the centre [deg/rad]
+    saturation_deg: float = _num(58.0, gt=0.0)  # S: ~±45 deg near ±3 rad
+    play_rad: float = _num(0.05, ge=0.0)  # r1: first play stage half-width [rad]
+    play2_rad: float = _num(0.15, ge=0.0)  # r2: second play stage half-width [rad]
+    stage2_weight: float = _num(0.3, ge=0.0, le=1.0)  # w
+    asymmetry: float = _num(0.3, ge=0.0, lt=1.0)
+    asymmetry_scale_rad: float = _num(1.5, gt=0.0)
     offset_deg: float = 0.0
     motor_offset_rad: float = 0.0
+    first_direction: Literal["up", "down"] = "up"  # sign of the motor sweeps for this DoF
+
+
+def _default_yaw_bench() -> DoFBenchConfig:
+    return DoFBenchConfig(
+        gain_deg_per_rad=18.5, saturation_deg=55.0, play_rad=0.06, play2_rad=0.18,
+        stage2_weight=0.25, asymmetry=0.2, offset_deg=1.5, first_direction="down",
+    )
 
 
 @dataclass(frozen=True)
 class BenchDataConfig(_Validated):
-    """Synthetic free-motion bench data (SPEC §2)."""
+    """Synthetic free-motion bench data (SPEC §2).
+
+    One sweep per (amplitude, waveform, frequency), in that nesting order:
+    ``q = q_max exp(-decay f t) (w(2 pi f t) + bias) + offset_rad`` with ``w`` = sin or a
+    continuous (triangular) sawtooth of rise fraction ``sawtooth_width``, sampled at
+    ``rate_hz`` for ``cycles`` periods. Sweeps are joined by ramps at ``bridge_speed_rad_s``
+    wherever one would not start where the previous ended (PITFALLS: no jumps).
+    """
 
     seed: int = _num(0, ge=0)
     rate_hz: float = _num(10.0, gt=0.0)
-    q_max_rad: float = _num(3.3, gt=0.0)
-    frequencies_hz: tuple[float, ...] = (0.02, 0.035, 0.05)
-    decay: float = _num(0.2, ge=0.0)
-    sweep_offset: float = 0.0
+    amplitudes_rad: tuple[float, ...] = (3.3, 1.2)
+    waveforms: tuple[str, ...] = ("sine", "sawtooth")
+    frequencies_hz: tuple[float, ...] = (0.05, 0.1)
     cycles: float = _num(3.0, gt=0.0)
+    decay: float = _num(0.2, ge=0.0)
+    bias: float = 0.0  # the "a" of the sweep formula
+    offset_rad: float = 0.0  # q_offset
+    sawtooth_width: float = _num(0.5, gt=0.0, lt=1.0)
+    bridge_speed_rad_s: float = _num(0.5, gt=0.0)
     camera_noise_std_deg: float = _num(0.5, ge=0.0)
     motor_range_rad: float = _num(3.5, gt=0.0)
     pitch: DoFBenchConfig = field(default_factory=DoFBenchConfig)
-    yaw: DoFBenchConfig = field(
-        default_factory=lambda: DoFBenchConfig(
-            gain_deg_per_rad=18.0, saturation_deg=45.0, play_rad=0.1, asymmetry=0.12,
-            offset_deg=1.5,
-        )
-    )
+    yaw: DoFBenchConfig = field(default_factory=_default_yaw_bench)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("amplitudes_rad", "frequencies_hz"):
+            values = getattr(self, name)
+            if len(values) == 0 or any(
+                isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
+                or not math.isfinite(v) for v in values
+            ):
+                raise ValueError(f"{name} must be a non-empty list of positive numbers, "
+                                 f"got {values!r}")
+        if len(self.waveforms) == 0 or any(w not in ("sine", "sawtooth") for w in self.waveforms):
+            raise ValueError(f"waveforms must be a non-empty list of 'sine'/'sawtooth', "
+                             f"got {self.waveforms!r}")
 
 
 @dataclass(frozen=True)
@@ -209,28 +246,43 @@ class PlantConfig(_Validated):
 
 @dataclass(frozen=True)
 class RBFConfig(_Validated):
-    """RBF identifier structure and initialisation (SPEC §4)."""
+    """RBF identifier structure and initialisation (SPEC §4).
+
+    ``init``: ``pretrained`` starts every episode from the least-squares weights fitted on the
+    bench data; ``random`` draws the paper's ``w0 ~ N(0, I)`` per episode at ``reset``.
+    ``ridge`` is relative: the penalty is ``ridge * trace(A^T A) / N`` for the design ``A``.
+    """
 
     num_basis: int = _num(10, ge=1)
     init: Literal["random", "pretrained"] = "pretrained"
     ridge: float = _num(1e-3, ge=0.0)
     kmeans_seed: int = _num(0, ge=0)
+    kmeans_n_init: int = _num(10, ge=1)
 
 
 @dataclass(frozen=True)
 class KalmanConfig(_Validated):
     """Kalman ("EKF") update of the RBF weights (SPEC §5).
 
-    ``preset`` fills whatever is left ``None``: ``paper`` is P0 = I, Q' = 0.07 I, R' = 0.1;
-    ``default`` takes R from the noise in the measurement and a small Q'.
+    ``preset`` fills whatever is left ``None``: ``paper`` is P0 = I, Q' = 0.07 I, R' = 0.1
+    (R' in ratio units (deg/rad)^2, i.e. ``0.1 u^2`` deg^2 in the increment form);
+    ``default`` is P0 = I, Q' = 1e-4 I and R from the noise in the measurement,
+    ``R = model_error_var + noise_law_coeff (|x| + |x_next|) + 2 camera_noise_var`` [deg^2] for
+    the increment ``x_next - x`` (divided by ``u^2`` in the ratio form); ``model_error_var``
+    ``None`` takes the value stored with the identifier at pretraining.
+    An explicit ``p0``/``process_noise``/``measurement_noise`` (constant R, in the units of
+    the chosen measurement form) overrides the preset.
     """
 
     preset: Literal["paper", "default"] = "default"
     measurement: Literal["increment", "ratio"] = "increment"
-    p0: float | None = None
-    process_noise: float | None = None
-    measurement_noise: float | None = None
+    p0: float | None = _num(None, gt=0.0)
+    process_noise: float | None = _num(None, ge=0.0)
+    measurement_noise: float | None = _num(None, gt=0.0)
     u_eps: float = _num(1e-6, ge=0.0)
+    noise_law_coeff: float = _num(0.02, ge=0.0)  # plant process-noise variance coeff*|x| [deg^2]
+    camera_noise_var: float = _num(0.01, ge=0.0)  # r_meas [deg^2], PlantConfig default
+    model_error_var: float | None = _num(None, ge=0.0)  # [deg^2]; None: from the asset
 
 
 @dataclass(frozen=True)
@@ -244,7 +296,12 @@ class CostConfig(_Validated):
 
 @dataclass(frozen=True)
 class MPPIConfig(_Validated):
-    """MPPI policy (SPEC §6). Defaults are the paper preset."""
+    """MPPI policy (SPEC §6). Defaults are the paper preset.
+
+    ``include_nominal`` makes sample 0 the warm-started nominal itself (zero noise), in both
+    sampling modes; off in the paper preset (Algorithm 1 samples only the random walk).
+    ``compile_mode`` is passed to ``torch.compile`` (``reduce-overhead`` = CUDA graphs).
+    """
 
     num_samples: int = _num(20, ge=1)
     horizon: int = _num(20, ge=1)
@@ -254,7 +311,9 @@ class MPPIConfig(_Validated):
     adaptive_temperature: bool = False
     target_ess_fraction: float = _num(0.1, gt=0.0, le=1.0)
     temperature_iterations: int = _num(12, ge=1)
+    include_nominal: bool = False
     compile: bool = True
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune-no-cudagraphs"] = "default"
     limits: ControlLimits = field(default_factory=ControlLimits)
 
 
@@ -325,8 +384,14 @@ class ExperimentConfig(_Validated):
     dropout_rate: float = _num(0.0, ge=0.0, lt=1.0)
     device: str = "cpu"
     dtype: Literal["float32", "float64"] = "float32"
-    timing_episodes: int = _num(1, ge=0)
+    custom_references: Mapping[str, Any] = field(default_factory=dict)
+    # Episodes per (reference, controller) rerun alone (B = 1, one thread) to time a control
+    # step as the paper does (SPEC §8); 0 skips the timing runs.
+    timing_episodes: int = _num(5, ge=0)
+    timing_threads: int = _num(1, ge=1)
     controllers: tuple[ControllerSpec, ...] = field(default_factory=_default_controllers)
+    tensorboard: bool = True
+    figures: bool = True
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,156 @@
+"""Batched linear Kalman step with a scalar measurement (SPEC §5).
+
+One call runs, for every batch element independently,
+
+* predict (random walk, SPEC §5 / paper eq. ``P_{k+1|k} = P_k + Q'``): ``P <- P + Q``;
+* measurement ``z = H^T w + v``, ``v ~ N(0, R)`` with a scalar ``z``:
+  ``S = H^T P H + R``, ``K = P H / S``, ``w <- w + K (z - H^T w)``;
+* Joseph-form covariance ``P <- (I - K H^T) P (I - K H^T)^T + R K K^T``, then symmetrised.
+
+Batch elements whose measurement is unusable (``mask`` False, a non-finite ``z``/``H``/``R``, or
+a non-positive innovation variance) keep the predict and skip the measurement update. This is
+done without Python branching (the gain is zeroed there), so the step never produces NaN from
+bad data and stays ``torch.compile``-friendly.
+
+The function is generic (it imports no model): the RBF identifier uses it with state dimension
+N = 10 (``w`` = RBF weights, ``H = u·phi``), the tip-angle estimator (SPEC §9) with N = 1.
+
+Key symbols: ``...`` arbitrary batch dims (e.g. ``(B, D)``), ``N`` state dimension.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["KalmanDiagnostics", "kalman_update"]
+
+
+class KalmanDiagnostics(NamedTuple):
+    """Per-batch-element diagnostics of :func:`kalman_update`, all of shape ``(...)``.
+
+    Attributes:
+        innovation: ``z - H^T w`` with the predicted state (0 where skipped).
+        innovation_variance: ``H^T P H + R`` with the predicted covariance (finite everywhere;
+            computed from sanitised inputs where skipped).
+        gain_norm: Euclidean norm of the Kalman gain (0 where skipped).
+        skipped: bool, True where the measurement update was skipped (predict still ran).
+    """
+
+    innovation: Tensor
+    innovation_variance: Tensor
+    gain_norm: Tensor
+    skipped: Tensor
+
+
+def _process_noise(Q: Tensor | float | None, P: Tensor) -> Tensor | None:
+    """``Q`` as something that adds to ``P (..., N, N)``: a scalar means ``q·I``."""
+    if Q is None:
+        return None
+    n = P.shape[-1]
+    if not isinstance(Q, Tensor):
+        return float(Q) * torch.eye(n, dtype=P.dtype, device=P.device)
+    if Q.dim() == 0:
+        return Q.to(P) * torch.eye(n, dtype=P.dtype, device=P.device)
+    if Q.dim() < 2 or Q.shape[-2:] != (n, n):
+        raise ValueError(
+            f"Q must be a scalar (meaning q*I) or have trailing shape ({n}, {n}), "
+            f"got shape {tuple(Q.shape)}"
+        )
+    return Q.to(P)
+
+
+def kalman_update(
+    w: Tensor,
+    P: Tensor,
+    H: Tensor,
+    z: Tensor,
+    R: Tensor | float,
+    Q: Tensor | float | None = None,
+    mask: Tensor | None = None,
+) -> tuple[Tensor, Tensor, KalmanDiagnostics]:
+    """One batched predict + scalar-measurement update (see the module docstring).
+
+    All arithmetic runs in ``P.dtype`` (keep ``P`` in float64 for long runs in float32 models);
+    the returned state has ``w.dtype``, the returned covariance ``P.dtype``.
+
+    Args:
+        w: ``(..., N)`` state mean before the predict.
+        P: ``(..., N, N)`` state covariance before the predict (symmetric PSD).
+        H: ``(..., N)`` measurement vector (``z = H^T w + v``).
+        z: ``(...)`` scalar measurements.
+        R: ``(...)`` (or broadcastable, or a float) measurement-noise variance, > 0 to update.
+        Q: process noise added in the predict: ``None`` (no predict), a scalar ``q`` meaning
+            ``q·I``, or a tensor broadcastable to ``(..., N, N)``.
+        mask: ``(...)`` bool, True where the measurement may be used; ``None`` means all.
+
+    Returns:
+        ``(w, P, diagnostics)``: the updated ``(..., N)`` mean, ``(..., N, N)`` covariance and
+        :class:`KalmanDiagnostics`.
+
+    Raises:
+        ValueError: inconsistent shapes (the message names the argument and its shape).
+    """
+    if w.dim() < 1:
+        raise ValueError(f"w must have shape (..., N), got {tuple(w.shape)}")
+    batch, n = w.shape[:-1], w.shape[-1]
+    if P.shape != (*batch, n, n):
+        raise ValueError(
+            f"P must have shape {(*batch, n, n)} to match w {tuple(w.shape)}, "
+            f"got {tuple(P.shape)}"
+        )
+    if H.shape != w.shape:
+        raise ValueError(f"H must have shape {tuple(w.shape)} like w, got {tuple(H.shape)}")
+    if z.shape != batch:
+        raise ValueError(f"z must have shape {tuple(batch)}, got {tuple(z.shape)}")
+    if mask is not None and mask.shape != batch:
+        raise ValueError(f"mask must have shape {tuple(batch)}, got {tuple(mask.shape)}")
+    dt = P.dtype
+    R_t = torch.as_tensor(R, dtype=dt, device=P.device)
+    try:
+        R_t = R_t.expand(batch)
+    except RuntimeError:
+        raise ValueError(
+            f"R must be a float or broadcastable to {tuple(batch)}, got {tuple(R_t.shape)}"
+        ) from None
+
+    # Predict: random-walk state, P <- P + Q (paper eq. P_{k+1|k} = P_k + Q').
+    Qm = _process_noise(Q, P)
+    P_pred = P if Qm is None else P + Qm  # (..., N, N)
+
+    w_d = w.to(dt)
+    H_d = H.to(dt)
+    z_d = z.to(dt)
+    valid = torch.isfinite(z_d) & torch.isfinite(H_d).all(-1) & torch.isfinite(R_t) & (R_t >= 0)
+    if mask is not None:
+        valid = valid & mask
+    # Sanitise so that skipped elements compute finite numbers that are then discarded.
+    zero = torch.zeros((), dtype=dt, device=P.device)
+    H_s = torch.where(valid.unsqueeze(-1), H_d, zero)
+    z_s = torch.where(valid, z_d, zero)
+    R_s = torch.where(valid, R_t, torch.ones((), dtype=dt, device=P.device))
+
+    PH = (P_pred @ H_s.unsqueeze(-1)).squeeze(-1)  # (..., N)
+    S = (H_s * PH).sum(-1) + R_s  # (...)
+    valid = valid & (S > 0) & torch.isfinite(S)
+    S_safe = torch.where(valid, S, torch.ones((), dtype=dt, device=P.device))
+    K = torch.where(valid.unsqueeze(-1), PH / S_safe.unsqueeze(-1), zero)  # (..., N)
+    innovation = torch.where(valid, z_s - (H_s * w_d).sum(-1), zero)  # (...)
+    w_new = w_d + K * innovation.unsqueeze(-1)
+
+    # Joseph form: stays PSD even with a rounded gain; with K = 0 it returns P_pred exactly.
+    eye = torch.eye(n, dtype=dt, device=P.device)
+    A = eye - K.unsqueeze(-1) * H_s.unsqueeze(-2)  # (..., N, N)
+    KKt = K.unsqueeze(-1) * K.unsqueeze(-2)
+    P_new = A @ P_pred @ A.transpose(-1, -2) + R_s[..., None, None] * KKt
+    P_new = 0.5 * (P_new + P_new.transpose(-1, -2))
+
+    diag = KalmanDiagnostics(
+        innovation=innovation,
+        innovation_variance=torch.where(valid, S, S_safe),
+        gain_norm=torch.linalg.vector_norm(K, dim=-1),
+        skipped=~valid,
+    )
+    return w_new.to(w.dtype), P_new, diag

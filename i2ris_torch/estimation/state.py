@@ -1,0 +1,103 @@
+"""Tip-angle state estimate (SPEC §9): a per-DoF scalar Kalman filter on the persistent part
+of the tip angle, predicting with any dynamics module (typically the RBF identifier).
+
+Model, per episode and DoF::
+
+    x[k+1] = x[k] + f(x[k], u[k]) u[k] + model error      (process noise q_k)
+    z[k]   = x[k] + v[k],  v ~ N(0, r_k),  r_k = c |x| + r_cam   (the plant's noise law)
+
+The process noise is ``q_min`` plus the model-error variance estimated online: a running
+mean (decay ``a``) of the squared innovation minus its expected part ``r_k + P_pred``,
+floored at zero. Missing (NaN) measurements run the predict step only.
+
+Imports no model: any module satisfying the dynamics protocol works.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from ..config import EstimatorConfig
+from .kalman import kalman_update
+
+__all__ = ["TipAngleEstimator"]
+
+
+class TipAngleEstimator(nn.Module):
+    """Batched scalar Kalman filter per DoF on the tip angle.
+
+    Buffers: ``x`` (B, D) estimate [deg], ``P`` (B, D) its variance [deg^2],
+    ``innovation_ms`` (B, D) running mean of squared innovations [deg^2],
+    ``process_noise`` (B, D) the last process-noise variance used [deg^2].
+
+    Args:
+        dynamics: ``dynamics(x, u) -> x_next`` for ``(B, D)`` inputs.
+        cfg: :class:`~i2ris_torch.config.EstimatorConfig`.
+    """
+
+    def __init__(self, dynamics: nn.Module, cfg: EstimatorConfig | None = None) -> None:
+        super().__init__()
+        self.dynamics = dynamics
+        self.cfg = cfg or EstimatorConfig()
+        for name in ("x", "P", "innovation_ms", "process_noise"):
+            self.register_buffer(name, torch.zeros(1, 2))
+
+    def measurement_variance(self, x: Tensor) -> Tensor:
+        """Noise law at ``|x|`` plus the camera noise, ``(B, D)`` [deg^2]."""
+        return self.cfg.noise_law_coeff * x.abs() + self.cfg.camera_noise_var
+
+    @torch.no_grad()
+    def reset(self, z0: Tensor) -> Tensor:
+        """Start from a first measurement ``z0 (B, D)``; returns the estimate."""
+        if z0.ndim != 2:
+            raise ValueError(f"z0 must have shape (B, D), got {tuple(z0.shape)}")
+        if not torch.isfinite(z0).all():
+            raise ValueError("z0 must be finite to start the estimate")
+        self.x = z0.clone()
+        self.P = self.measurement_variance(z0).clamp_min(1e-12)
+        self.innovation_ms = torch.zeros_like(z0)
+        self.process_noise = torch.full_like(z0, self.cfg.process_noise_min)
+        return self.x
+
+    @torch.no_grad()
+    def step(self, u: Tensor, z: Tensor) -> Tensor:
+        """Predict with the dynamics under increment ``u (B, D)``, correct with ``z (B, D)``.
+
+        NaN entries of ``z`` (dropped measurements) skip the correction for that entry.
+
+        Returns:
+            ``(B, D)`` the new estimate (also stored in ``self.x``).
+        """
+        if u.shape != self.x.shape or z.shape != self.x.shape:
+            raise ValueError(
+                f"u and z must have shape {tuple(self.x.shape)}, got {tuple(u.shape)} and "
+                f"{tuple(z.shape)}"
+            )
+        cfg = self.cfg
+        x_pred = self.dynamics(self.x, u)  # (B, D)
+        ok = torch.isfinite(z) & torch.isfinite(x_pred)
+        x_pred = torch.where(torch.isfinite(x_pred), x_pred, self.x)
+        r = self.measurement_variance(x_pred)
+        p_base = self.P + cfg.process_noise_min
+        innov = torch.where(ok, z - x_pred, torch.zeros_like(z))
+        # Model-error variance: what the innovations carry beyond their expected part.
+        a = cfg.innovation_decay
+        ms = torch.where(ok, a * self.innovation_ms + (1.0 - a) * innov.square(), self.innovation_ms)
+        q_model = (ms - (r + p_base)).clamp_min(0.0)
+        q = cfg.process_noise_min + q_model
+        # The scalar case (N = 1, H = 1) of the batched linear Kalman step.
+        w, P, _ = kalman_update(
+            x_pred.unsqueeze(-1),
+            self.P.unsqueeze(-1).unsqueeze(-1),
+            torch.ones_like(x_pred).unsqueeze(-1),
+            torch.where(ok, z, x_pred),
+            r,
+            q.unsqueeze(-1).unsqueeze(-1),
+            ok,
+        )
+        self.x = w.squeeze(-1)
+        self.P = P.squeeze(-1).squeeze(-1).clamp_min(1e-12)
+        self.innovation_ms = ms
+        self.process_noise = q
+        return self.x

@@ -1,0 +1,123 @@
+"""Tracking metrics, the noise floor, timing statistics and significance tests (SPEC §3, §8)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "rmse",
+    "noise_floor",
+    "MeanStd",
+    "mean_std",
+    "paired_test",
+    "PairedTest",
+    "timing_summary",
+]
+
+
+def rmse(error: Tensor, dim: int = -2) -> Tensor:
+    """Root mean square over ``dim`` ignoring NaN entries.
+
+    Args:
+        error: e.g. ``(B, T, D)`` tracking errors [deg].
+        dim: the time dimension.
+
+    Returns:
+        ``error`` reduced over ``dim`` (e.g. ``(B, D)``); NaN only where every entry is NaN.
+    """
+    finite = torch.isfinite(error)
+    sq = torch.where(finite, error, torch.zeros_like(error)).square()
+    count = finite.sum(dim)
+    return torch.sqrt(sq.sum(dim) / count.clamp_min(1)).masked_fill(count == 0, float("nan"))
+
+
+def noise_floor(noise_variance: Tensor, dim: int = -2) -> Tensor:
+    """``sqrt(mean_k Q_k)`` per episode and DoF (SPEC §3): no controller beats it.
+
+    Args:
+        noise_variance: ``(B, T, D)`` injected process-noise variances [deg^2].
+    """
+    return noise_variance.mean(dim).sqrt()
+
+
+@dataclass(frozen=True)
+class MeanStd:
+    """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
+
+    mean: float
+    std: float
+    n: int
+
+    def format(self, digits: int = 3) -> str:
+        if not math.isfinite(self.mean):
+            return "n/a"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+
+
+def mean_std(values: Sequence[float] | np.ndarray) -> MeanStd:
+    """Mean ± std of finite values."""
+    arr = np.asarray(values, dtype=np.float64)
+    arr = arr[np.isfinite(arr)]
+    if arr.size == 0:
+        return MeanStd(float("nan"), float("nan"), 0)
+    std = float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+    return MeanStd(float(arr.mean()), std, int(arr.size))
+
+
+@dataclass(frozen=True)
+class PairedTest:
+    """Paired comparison of two controllers on the same episodes.
+
+    ``t_pvalue``: two-sided paired t-test; ``w_pvalue``: two-sided Wilcoxon signed-rank
+    (exact; with 5 pairs its smallest possible value is 0.0625). NaN when undefined.
+    """
+
+    n: int
+    mean_difference: float
+    t_pvalue: float
+    w_pvalue: float
+
+
+def paired_test(a: Sequence[float], b: Sequence[float]) -> PairedTest:
+    """Paired tests of ``a`` vs ``b`` (same episodes, same order)."""
+    from scipy import stats
+
+    x = np.asarray(a, dtype=np.float64)
+    y = np.asarray(b, dtype=np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples need equal shapes, got {x.shape} and {y.shape}")
+    keep = np.isfinite(x) & np.isfinite(y)
+    x, y = x[keep], y[keep]
+    n = int(x.size)
+    if n < 2:
+        return PairedTest(n, float("nan"), float("nan"), float("nan"))
+    d = x - y
+    if np.allclose(d, 0.0):
+        return PairedTest(n, 0.0, 1.0, 1.0)
+    t_p = float(stats.ttest_rel(x, y).pvalue)
+    try:
+        w_p = float(stats.wilcoxon(x, y).pvalue)
+    except ValueError:
+        w_p = float("nan")
+    return PairedTest(n, float(d.mean()), t_p, w_p)
+
+
+def timing_summary(seconds: Sequence[float] | np.ndarray) -> dict[str, float]:
+    """Median, mean, std and 95th percentile of per-step times, in milliseconds."""
+    arr = np.asarray(seconds, dtype=np.float64) * 1e3
+    arr = arr[np.isfinite(arr)]
+    if arr.size == 0:
+        nan = float("nan")
+        return {"median_ms": nan, "mean_ms": nan, "std_ms": nan, "p95_ms": nan}
+    return {
+        "median_ms": float(np.median(arr)),
+        "mean_ms": float(arr.mean()),
+        "std_ms": float(arr.std(ddof=1)) if arr.size > 1 else 0.0,
+        "p95_ms": float(np.percentile(arr, 95)),
+    }

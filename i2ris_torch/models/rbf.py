@@ -1,0 +1,574 @@
+"""RBF identifier of the increment dynamics with a batched Kalman weight update (SPEC §4–5).
+
+Per DoF d (the DoFs are decoupled, SPEC §1) the identifier learns ``f`` in
+``x[k+1] = x[k] + f(x[k], u[k]) · u[k]`` (paper eq. for the process model) with N Gaussian
+basis functions over the standardised pair ``s = [(x - mu_x)/sd_x, (u - mu_u)/sd_u]``::
+
+    phi_i = exp(-||s - c_i||^2 / (2 sigma_i^2)),   f_hat = phi^T w,   x_hat = x + f_hat · u.
+
+``phi`` is dimensionless, so the weights carry the unit of ``f`` (deg/rad). Every episode of a
+batch owns its weights ``w (B, D, N)`` and covariance ``P (B, D, N, N)`` (kept in float64), which
+:meth:`RBFIdentifier.update` adapts with the linear Kalman step of
+:func:`i2ris_torch.estimation.kalman.kalman_update` (``H = d f_hat / d w = phi``, SPEC §5).
+
+Key symbols: ``B`` episodes, ``M`` MPPI samples, ``D`` DoFs, ``N`` basis functions,
+``T`` bench transitions. Units: ``x`` deg, ``u`` rad (increment), ``f`` deg/rad.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ..config import KalmanConfig, RBFConfig
+from ..estimation.kalman import kalman_update
+from ..types import KalmanStep
+
+__all__ = ["RBFIdentifier", "PRESETS"]
+
+# SPEC §5 noise presets. ``paper``: the paper's P0 = I, Q' = 0.07 I, R' = 0.1 (R' in the ratio
+# measurement's units). ``default``: P0 = I, a small random-walk Q' and R from the noise law
+# (``measurement_noise`` None here means "from the noise law", see ``_measurement_variance``).
+PRESETS: dict[str, dict[str, float | None]] = {
+    "paper": {"p0": 1.0, "process_noise": 0.07, "measurement_noise": 0.1},
+    "default": {"p0": 1.0, "process_noise": 1e-4, "measurement_noise": None},
+}
+
+_ASSET = "identifier"
+
+
+def _as_tensor(a: Any, name: str) -> Tensor:
+    t = torch.as_tensor(np.asarray(a, dtype=np.float64) if not isinstance(a, Tensor) else a)
+    t = t.detach().to(torch.float64).cpu()
+    if t.dim() == 1:
+        t = t.unsqueeze(-1)
+    if t.dim() != 2:
+        raise ValueError(f"{name} must have shape (T, D), got {tuple(t.shape)}")
+    return t
+
+
+def _refresh_after_load(module: RBFIdentifier, _incompatible_keys: Any) -> None:
+    module._refresh()
+
+
+class RBFIdentifier(nn.Module):
+    """Per-DoF RBF model ``x_next = x + f_hat(x, u) · u`` with Kalman-adapted weights.
+
+    Build it with :meth:`from_data` (k-means centres + ridge pretraining on bench transitions)
+    or :meth:`pretrained` (the shipped asset); the bare constructor gives placeholder centres
+    and zero prior weights. Call :meth:`reset` before a batch of episodes; until then (or with
+    ``batch_size=1``) the single prior broadcasts over any batch.
+
+    Args:
+        num_dofs: D.
+        num_basis: N basis functions per DoF.
+        kalman: noise settings of the weight update (SPEC §5); default preset if ``None``.
+        init: ``pretrained`` (each episode starts from the prior weights) or ``random``
+            (each episode draws the paper's ``w0 ~ N(0, I)`` at :meth:`reset`).
+
+    Buffers:
+        input_mean, input_std: ``(D, 2)`` standardisation of ``[x, u]``.
+        centers: ``(D, N, 2)`` in standardised units. widths: ``(D, N)``.
+        prior_weights: ``(D, N)`` pretrained (or zero) weights [deg/rad].
+        model_error_var: ``(D,)`` variance of the increment model's error on the bench data
+            with the measurement noise removed [deg^2] (used by the ``default`` preset's R).
+        residual_var: ``(D,)`` total increment residual variance on the bench data [deg^2].
+        weights: ``(B, D, N)`` per-episode weights. covariance: ``(B, D, N, N)`` (float64).
+    """
+
+    def __init__(
+        self,
+        num_dofs: int = 2,
+        num_basis: int = 10,
+        kalman: KalmanConfig | None = None,
+        init: Literal["random", "pretrained"] = "pretrained",
+    ) -> None:
+        super().__init__()
+        if num_dofs < 1:
+            raise ValueError(f"num_dofs must be >= 1, got {num_dofs}")
+        if num_basis < 1:
+            raise ValueError(f"num_basis must be >= 1, got {num_basis}")
+        if init not in ("random", "pretrained"):
+            raise ValueError(f"init must be 'random' or 'pretrained', got {init!r}")
+        D, N = int(num_dofs), int(num_basis)
+        self.kalman = kalman if kalman is not None else KalmanConfig()
+        self.init = init
+        self.register_buffer("input_mean", torch.zeros(D, 2))
+        self.register_buffer("input_std", torch.ones(D, 2))
+        # Placeholder layout (a row of centres along x); from_data/pretrained replace it.
+        centers = torch.zeros(D, N, 2)
+        centers[..., 0] = torch.linspace(-2.0, 2.0, N) if N > 1 else 0.0
+        self.register_buffer("centers", centers)
+        self.register_buffer("widths", torch.ones(D, N))
+        self.register_buffer("prior_weights", torch.zeros(D, N))
+        self.register_buffer("model_error_var", torch.zeros(D))
+        self.register_buffer("residual_var", torch.zeros(D))
+        self.register_buffer("weights", torch.zeros(1, D, N))
+        self.register_buffer(
+            "covariance", self._p0() * torch.eye(N, dtype=torch.float64).expand(1, D, N, N).clone()
+        )
+        # Derived constants of the fused feature map (see _phi); not saved, rebuilt on load.
+        self.register_buffer("_x_scale", torch.ones(D, N), persistent=False)
+        self.register_buffer("_x_shift", torch.zeros(D, N), persistent=False)
+        self.register_buffer("_u_scale", torch.ones(D, N), persistent=False)
+        self.register_buffer("_u_shift", torch.zeros(D, N), persistent=False)
+        self._refresh()
+        self.register_load_state_dict_post_hook(_refresh_after_load)
+
+    # ------------------------------------------------------------------------------------
+    # Properties and settings
+    # ------------------------------------------------------------------------------------
+
+    @property
+    def num_dofs(self) -> int:
+        return self.centers.shape[0]
+
+    @property
+    def num_basis(self) -> int:
+        return self.centers.shape[1]
+
+    @property
+    def batch_size(self) -> int:
+        """B of the per-episode state (1 before :meth:`reset`)."""
+        return self.weights.shape[0]
+
+    def _setting(self, name: str) -> float | None:
+        value = getattr(self.kalman, name)
+        return PRESETS[self.kalman.preset][name] if value is None else value
+
+    def _p0(self) -> float:
+        return float(self._setting("p0"))
+
+    def extra_repr(self) -> str:
+        k = self.kalman
+        return (
+            f"num_dofs={self.num_dofs}, num_basis={self.num_basis}, init={self.init!r}, "
+            f"preset={k.preset!r}, measurement={k.measurement!r}"
+        )
+
+    @torch.no_grad()
+    def _refresh(self) -> None:
+        """Fold standardisation, centres and widths into ``dx = x·a - b`` (one fused op each).
+
+        ``(x - mu)/sd - c`` over ``sqrt(2)·sigma`` equals ``x·a - b`` with
+        ``a = 1/(sqrt(2)·sigma·sd)`` and ``b = (mu/sd + c)/(sqrt(2)·sigma)``, so
+        ``phi = exp(-(dx^2 + du^2))``.
+        """
+        denom = math.sqrt(2.0) * self.widths  # (D, N)
+        mean, std = self.input_mean, self.input_std  # (D, 2)
+        self._x_scale.copy_(1.0 / (denom * std[:, :1]))
+        self._x_shift.copy_((mean[:, :1] / std[:, :1] + self.centers[..., 0]) / denom)
+        self._u_scale.copy_(1.0 / (denom * std[:, 1:]))
+        self._u_shift.copy_((mean[:, 1:] / std[:, 1:] + self.centers[..., 1]) / denom)
+
+    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
+        # .to()/.float()/.cuda() move P but keep it in float64 (DESIGN: "the Kalman covariance
+        # may be kept in float64 internally"); the weights follow the module dtype.
+        cov = self.covariance
+        out = super()._apply(fn, recurse)
+        self.covariance = cov.to(device=self.weights.device, dtype=self._cov_dtype())
+        return out
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
+        # Per-episode state may have another batch size than this module: resize first.
+        for name in ("weights", "covariance"):
+            saved = state_dict.get(prefix + name)
+            current = getattr(self, name)
+            if saved is not None and saved.shape != current.shape:
+                setattr(self, name, current.new_empty(saved.shape))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    # ------------------------------------------------------------------------------------
+    # Fitting
+    # ------------------------------------------------------------------------------------
+
+    @classmethod
+    def from_data(
+        cls,
+        x: Tensor | np.ndarray,
+        u: Tensor | np.ndarray,
+        x_next: Tensor | np.ndarray,
+        cfg: RBFConfig | None = None,
+        kalman: KalmanConfig | None = None,
+    ) -> RBFIdentifier:
+        """Fit centres/widths and pretrained weights on bench transitions (SPEC §4).
+
+        Args:
+            x: ``(T, D)`` measured tip angles [deg] (consecutive transitions of one continuous
+                recording: the noise estimate uses the lag-1 correlation of the residuals).
+            u: ``(T, D)`` motor increments [rad].
+            x_next: ``(T, D)`` measured next tip angles [deg].
+            cfg: structure (N, ridge, k-means seed, init mode).
+            kalman: noise settings of the online update.
+        """
+        cfg = cfg if cfg is not None else RBFConfig()
+        xt = _as_tensor(x, "x")
+        model = cls(xt.shape[1], cfg.num_basis, kalman, cfg.init)
+        model.fit_centers(x, u, seed=cfg.kmeans_seed, n_init=cfg.kmeans_n_init)
+        model.pretrain(x, u, x_next, ridge=cfg.ridge)
+        return model
+
+    @torch.no_grad()
+    def fit_centers(
+        self, x: Tensor | np.ndarray, u: Tensor | np.ndarray, seed: int = 0, n_init: int = 10
+    ) -> RBFIdentifier:
+        """Standardise ``[x, u]``, place centres by k-means and set ``sigma = d_max/sqrt(2N)``.
+
+        Args:
+            x: ``(T, D)`` tip angles [deg]. u: ``(T, D)`` motor increments [rad].
+            seed: ``random_state`` of scikit-learn's ``KMeans``. n_init: its restarts.
+        """
+        from sklearn.cluster import KMeans
+
+        xt, ut = _as_tensor(x, "x"), _as_tensor(u, "u")
+        D, N = self.num_dofs, self.num_basis
+        if xt.shape != ut.shape or xt.shape[1] != D:
+            raise ValueError(
+                f"x and u must both have shape (T, {D}), got {tuple(xt.shape)} and "
+                f"{tuple(ut.shape)}"
+            )
+        mean = torch.zeros(D, 2, dtype=torch.float64)
+        std = torch.ones(D, 2, dtype=torch.float64)
+        centers = torch.zeros(D, N, 2, dtype=torch.float64)
+        widths = torch.zeros(D, N, dtype=torch.float64)
+        for d in range(D):
+            pair = torch.stack([xt[:, d], ut[:, d]], dim=-1)  # (T, 2)
+            pair = pair[torch.isfinite(pair).all(-1)]
+            if pair.shape[0] < N:
+                raise ValueError(f"need at least {N} finite pairs for DoF {d}, got {pair.shape[0]}")
+            mean[d] = pair.mean(0)
+            std[d] = pair.std(0).clamp_min(1e-12)
+            s = ((pair - mean[d]) / std[d]).numpy()
+            km = KMeans(n_clusters=N, random_state=seed, n_init=n_init).fit(s)
+            c = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
+            d_max = torch.cdist(c, c).max() if N > 1 else torch.tensor(1.0, dtype=torch.float64)
+            centers[d] = c
+            # Width rule of SPEC §4 (paper ref. [yang2018fast]): sigma = d_max / sqrt(2N).
+            widths[d] = float(d_max) / math.sqrt(2.0 * N)
+        self.input_mean.copy_(mean)
+        self.input_std.copy_(std)
+        self.centers.copy_(centers)
+        self.widths.copy_(widths)
+        self._refresh()
+        return self
+
+    @torch.no_grad()
+    def pretrain(
+        self,
+        x: Tensor | np.ndarray,
+        u: Tensor | np.ndarray,
+        x_next: Tensor | np.ndarray,
+        ridge: float = 1e-3,
+    ) -> dict[str, list[float]]:
+        """Ridge least squares of the increment model ``x_next - x ~ u · phi^T w`` (SPEC §4).
+
+        Sets ``prior_weights`` (and the current weights, broadcast), ``residual_var`` and
+        ``model_error_var``. The measured increment carries the camera noise of both samples:
+        its residual ``e_k`` has lag-1 autocovariance ``-sigma_v^2`` from the shared sample, so
+        ``sigma_v^2 ≈ -cov(e_k, e_{k+1})`` and the model-error variance is
+        ``var(e) - 2 sigma_v^2`` (floored at 0). This separates the bench data's own noise
+        (not present in the plant) from what the 10 basis functions cannot represent.
+
+        Args:
+            x, u, x_next: ``(T, D)`` consecutive transitions [deg, rad, deg].
+            ridge: relative penalty; ``lambda = ridge · trace(A^T A) / N``.
+
+        Returns:
+            per-DoF lists ``rmse``, ``residual_var``, ``noise_var``, ``model_error_var``.
+        """
+        xt, ut, xn = _as_tensor(x, "x"), _as_tensor(u, "u"), _as_tensor(x_next, "x_next")
+        D, N = self.num_dofs, self.num_basis
+        if not (xt.shape == ut.shape == xn.shape) or xt.shape[1] != D:
+            raise ValueError(
+                f"x, u, x_next must all have shape (T, {D}), got {tuple(xt.shape)}, "
+                f"{tuple(ut.shape)}, {tuple(xn.shape)}"
+            )
+        if ridge < 0:
+            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        ref = copy.deepcopy(self).to(torch.float64)  # fit in float64 whatever our dtype
+        out: dict[str, list[float]] = {"rmse": [], "residual_var": [], "noise_var": [],
+                                       "model_error_var": []}
+        weights = torch.zeros(D, N, dtype=torch.float64)
+        phi_all = ref._phi(xt.nan_to_num(), ut.nan_to_num())  # (T, D, N)
+        for d in range(D):
+            ok = torch.isfinite(xt[:, d]) & torch.isfinite(ut[:, d]) & torch.isfinite(xn[:, d])
+            A = (ut[:, d : d + 1] * phi_all[:, d])[ok]  # (T, N)
+            z = (xn[:, d] - xt[:, d])[ok]  # (T,)
+            AtA = A.T @ A
+            lam = ridge * torch.trace(AtA) / N
+            wd = torch.linalg.solve(AtA + lam * torch.eye(N, dtype=torch.float64), A.T @ z)
+            e = z - A @ wd
+            var = float((e * e).mean())
+            # Lag-1 autocovariance over transitions that are consecutive in the recording.
+            both = ok[1:] & ok[:-1]
+            e_full = torch.zeros_like(xt[:, d])
+            e_full[ok] = e
+            lag1 = float((e_full[1:] * e_full[:-1])[both].mean()) if both.any() else 0.0
+            noise = max(-lag1, 0.0)
+            weights[d] = wd
+            out["rmse"].append(math.sqrt(var))
+            out["residual_var"].append(var)
+            out["noise_var"].append(noise)
+            out["model_error_var"].append(max(var - 2.0 * noise, 0.0))
+        dt = self.prior_weights.dtype
+        self.prior_weights.copy_(weights.to(dt))
+        self.residual_var.copy_(torch.tensor(out["residual_var"], dtype=dt))
+        self.model_error_var.copy_(torch.tensor(out["model_error_var"], dtype=dt))
+        self.weights = self.prior_weights.unsqueeze(0).clone()
+        self.covariance = self._initial_covariance(1)
+        return out
+
+    # ------------------------------------------------------------------------------------
+    # Assets
+    # ------------------------------------------------------------------------------------
+
+    _ASSET_BUFFERS = (
+        "input_mean", "input_std", "centers", "widths", "prior_weights", "model_error_var",
+        "residual_var",
+    )
+
+    def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> tuple[Path, Path]:
+        """Write ``<path>.pt`` (the fitted buffers, float64) and ``<path>.json`` (metadata).
+
+        Returns:
+            the two paths written.
+        """
+        base = Path(path).with_suffix("")
+        tensors = {k: getattr(self, k).detach().to("cpu", torch.float64).clone()
+                   for k in self._ASSET_BUFFERS}
+        pt, js = base.with_suffix(".pt"), base.with_suffix(".json")
+        torch.save(tensors, pt)
+        meta = {"num_dofs": self.num_dofs, "num_basis": self.num_basis, **(metadata or {})}
+        meta["buffers"] = {k: v.tolist() for k, v in tensors.items()}
+        js.write_text(json.dumps(meta, indent=2) + "\n")
+        return pt, js
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        kalman: KalmanConfig | None = None,
+        rbf: RBFConfig | None = None,
+    ) -> RBFIdentifier:
+        """Load an identifier written by :meth:`save` (``path`` with or without suffix)."""
+        base = Path(path).with_suffix("")
+        tensors = torch.load(base.with_suffix(".pt"), map_location="cpu", weights_only=True)
+        D, N = tensors["centers"].shape[:2]
+        rbf = rbf if rbf is not None else RBFConfig(num_basis=N)
+        if rbf.num_basis != N:
+            raise ValueError(
+                f"rbf.num_basis={rbf.num_basis} but the asset {base} has N={N}; refit it with "
+                "train/fit_identifier.py --num-basis"
+            )
+        model = cls(D, N, kalman, rbf.init)
+        with torch.no_grad():
+            for k in cls._ASSET_BUFFERS:
+                getattr(model, k).copy_(tensors[k])
+            model.weights = model.prior_weights.unsqueeze(0).clone()
+        model._refresh()
+        return model
+
+    @classmethod
+    def pretrained(
+        cls, kalman: KalmanConfig | None = None, rbf: RBFConfig | None = None
+    ) -> RBFIdentifier:
+        """The identifier fitted on the shipped bench data (``i2ris_torch/assets``)."""
+        asset = resources.files("i2ris_torch") / "assets" / f"{_ASSET}.pt"
+        if not asset.is_file():
+            raise FileNotFoundError(
+                f"identifier asset {asset} is missing; run train/fit_identifier.py"
+            )
+        return cls.load(Path(str(asset)), kalman=kalman, rbf=rbf)
+
+    # ------------------------------------------------------------------------------------
+    # Episodes
+    # ------------------------------------------------------------------------------------
+
+    def _cov_dtype(self) -> torch.dtype:
+        return torch.float32 if self.weights.device.type == "mps" else torch.float64
+
+    def _initial_covariance(self, batch_size: int) -> Tensor:
+        D, N = self.num_dofs, self.num_basis
+        eye = torch.eye(N, dtype=self._cov_dtype(), device=self.weights.device)
+        return (self._p0() * eye).expand(batch_size, D, N, N).clone()
+
+    @torch.no_grad()
+    def reset(self, batch_size: int = 1, generator: torch.Generator | None = None) -> None:
+        """Give each of ``batch_size`` episodes its own weights and ``P = p0·I``.
+
+        With ``init='pretrained'`` every episode copies ``prior_weights``; with
+        ``init='random'`` it draws the paper's ``w0 ~ N(0, I)`` from ``generator``.
+        """
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        D, N = self.num_dofs, self.num_basis
+        ref = self.prior_weights
+        if self.init == "random":
+            gdev = generator.device if generator is not None else ref.device
+            w = torch.randn((batch_size, D, N), generator=generator, dtype=ref.dtype,
+                            device=gdev).to(ref.device)
+        else:
+            w = ref.unsqueeze(0).expand(batch_size, D, N).clone()
+        self.weights = w
+        self.covariance = self._initial_covariance(batch_size)
+
+    # ------------------------------------------------------------------------------------
+    # Prediction (differentiable; the MPPI/MPC hot path)
+    # ------------------------------------------------------------------------------------
+
+    def _phi(self, x: Tensor, u: Tensor) -> Tensor:
+        """Basis values ``(..., D, N)`` for ``x, u (..., D)``: four fused ops plus the exp."""
+        dx = torch.addcmul(-self._x_shift, x.unsqueeze(-1), self._x_scale)  # (..., D, N)
+        du = torch.addcmul(-self._u_shift, u.unsqueeze(-1), self._u_scale)
+        return torch.exp(-torch.addcmul(dx * dx, du, du))
+
+    def _episode_weights(self, shape: torch.Size) -> Tensor:
+        """Weights viewed to broadcast against ``(B, ..., D, N)`` for inputs of ``shape``."""
+        w = self.weights  # (Bw, D, N)
+        Bw, D, N = w.shape
+        if len(shape) == 0 or shape[-1] != D:
+            raise ValueError(f"x and u must have shape (..., {D}), got {tuple(shape)}")
+        if len(shape) == 1:
+            if Bw != 1:
+                raise ValueError(
+                    f"x of shape {tuple(shape)} has no batch dim but {Bw} episodes are reset; "
+                    f"pass (B, ..., {D})"
+                )
+            return w[0]
+        if Bw != 1 and shape[0] != Bw:
+            raise ValueError(
+                f"x and u must have leading dim B={Bw} (episodes after reset), got shape "
+                f"{tuple(shape)}"
+            )
+        return w.view(Bw, *([1] * (len(shape) - 2)), D, N)
+
+    def f_hat(self, x: Tensor, u: Tensor) -> Tensor:
+        """The paper's ``f_hat(x, u) = phi(x, u)^T w`` [deg/rad].
+
+        Args:
+            x: ``(B, D)``, ``(B, M, D)`` or ``(B, M, ..., D)`` tip angles [deg].
+            u: motor increments [rad], broadcastable with ``x``.
+
+        Returns:
+            f_hat with the broadcast shape of ``x`` and ``u``.
+        """
+        shape = torch.broadcast_shapes(x.shape, u.shape)
+        w = self._episode_weights(shape)
+        return (self._phi(x, u) * w).sum(-1)
+
+    def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        """Predicted next state ``x + f_hat(x, u) · u`` (the dynamics protocol, SPEC §4).
+
+        Args:
+            x: ``(B, D)``, ``(B, M, D)`` or ``(B, M, ..., D)`` tip angles [deg]; each episode's
+                weights broadcast over the middle dims (a single prior over everything).
+            u: motor increments [rad], broadcastable with ``x``.
+
+        Returns:
+            ``x_next`` with the broadcast shape of ``x`` and ``u`` [deg].
+        """
+        return torch.addcmul(x, self.f_hat(x, u), u)
+
+    def predict_next(self, x: Tensor, u: Tensor) -> Tensor:
+        """Same as :meth:`forward`."""
+        return self(x, u)
+
+    # ------------------------------------------------------------------------------------
+    # Kalman weight update (SPEC §5)
+    # ------------------------------------------------------------------------------------
+
+    def _increment_variance(self, x: Tensor, x_next: Tensor) -> Tensor:
+        """Noise variance of the measured increment ``x_next - x`` for the default preset.
+
+        Plant (SPEC §3): ``z_k = x_model_k + load + W_k + V_k`` with ``Var W_k = c·|x_model_k|``
+        and ``Var V_k = r_meas``; both samples of the difference carry independent ``W + V``,
+        so ``Var(z_{k+1} - z_k | model) = c(|x_k| + |x_{k+1}|) + 2 r_meas`` (the measured ``|x|``
+        stands in for ``|x_model|``), plus the variance of what the basis cannot represent
+        (``model_error_var``, estimated at pretraining). Shape ``(B, D)`` [deg^2].
+        """
+        k = self.kalman
+        mev = (
+            self.model_error_var.to(x.dtype)
+            if k.model_error_var is None
+            else torch.full_like(self.model_error_var, k.model_error_var, dtype=x.dtype)
+        )
+        return mev + k.noise_law_coeff * (x.abs() + x_next.abs()) + 2.0 * k.camera_noise_var
+
+    @torch.no_grad()
+    def update(self, x: Tensor, u: Tensor, x_next: Tensor) -> KalmanStep:
+        """One Kalman step of every episode's weights from the transition ``x -u-> x_next``.
+
+        Random-walk predict ``P <- P + Q'``, then the measurement of
+        ``KalmanConfig.measurement``: ``increment`` (default) ``z = x_next - x``, ``H = u·phi``;
+        ``ratio`` (paper) ``z = (x_next - x)/u``, ``H = phi``. The measurement update is skipped
+        (the predict kept) for a non-finite ``x``/``u``/``x_next`` or ``|u| < u_eps``.
+
+        Args:
+            x: ``(B, D)`` measured tip angles [deg] (B = batch of the last :meth:`reset`).
+            u: ``(B, D)`` applied motor increments [rad].
+            x_next: ``(B, D)`` measured next tip angles [deg] (NaN allowed: missing).
+
+        Returns:
+            :class:`~i2ris_torch.types.KalmanStep` with ``(B, D)`` diagnostics; its
+            ``prediction_error`` is ``x_next - x_hat`` with the weights before the update.
+        """
+        B, D = self.weights.shape[:2]
+        for name, t in (("x", x), ("u", u), ("x_next", x_next)):
+            if t.shape != (B, D):
+                raise ValueError(
+                    f"{name} must have shape ({B}, {D}) (batch of the last reset), "
+                    f"got {tuple(t.shape)}"
+                )
+        k = self.kalman
+        dt = self.weights.dtype
+        x, u, x_next = x.to(dt), u.to(dt), x_next.to(dt)
+        finite = torch.isfinite(x) & torch.isfinite(u) & torch.isfinite(x_next)
+        mask = finite & (u.abs() >= k.u_eps)
+        zero = torch.zeros((), dtype=dt, device=x.device)
+        x0, u0, xn0 = (torch.where(finite, t, zero) for t in (x, u, x_next))
+
+        phi = self._phi(x0, u0)  # (B, D, N)
+        w = self.weights
+        x_hat = x + (phi * w).sum(-1) * u
+        dx = xn0 - x0
+
+        cdt = self.covariance.dtype
+        if k.measurement_noise is not None:
+            r_form = torch.full_like(x0, k.measurement_noise, dtype=cdt)
+            inc_units = k.measurement == "increment"
+        elif k.preset == "paper":
+            # R' = 0.1 is stated for the paper's ratio measurement (deg/rad)^2.
+            r_form = torch.full_like(x0, float(PRESETS["paper"]["measurement_noise"]), dtype=cdt)
+            inc_units = False
+        else:
+            r_form = self._increment_variance(x0, xn0).to(cdt)
+            inc_units = True
+        u_safe = torch.where(mask, u0, torch.ones((), dtype=dt, device=x.device)).to(cdt)
+        if k.measurement == "increment":
+            H = u0.unsqueeze(-1) * phi
+            z = dx
+            R = r_form if inc_units else r_form * u_safe * u_safe
+        else:
+            H = phi
+            z = dx / u_safe.to(dt)
+            R = r_form / (u_safe * u_safe) if inc_units else r_form
+
+        q = float(self._setting("process_noise"))
+        w_new, P_new, info = kalman_update(w, self.covariance, H, z, R, q, mask)
+        self.weights.copy_(w_new)
+        self.covariance.copy_(P_new)
+        return KalmanStep(
+            innovation=info.innovation.to(dt),
+            innovation_variance=info.innovation_variance.to(dt),
+            gain_norm=info.gain_norm.to(dt),
+            skipped=info.skipped,
+            prediction_error=x_next - x_hat,
+        )

@@ -1,0 +1,171 @@
+"""Table I (Markdown) and Fig. 4 (pitch–yaw plane) from a run's episode rows (SPEC §8)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from .config import RunConfig
+from .metrics import mean_std, paired_test
+
+__all__ = ["results_markdown", "fig4", "summary_rows"]
+
+DOFS = ("pitch", "yaw")
+
+
+def _select(rows: Sequence[Mapping[str, Any]], ctrl: str, ref: str) -> list[Mapping[str, Any]]:
+    return sorted(
+        (r for r in rows if r["controller"] == ctrl and r["reference"] == ref),
+        key=lambda r: r["repeat"],
+    )
+
+
+def _p(v: float) -> str:
+    if not np.isfinite(v):
+        return "n/a"
+    return f"{v:.2g}" if v >= 1e-3 else f"{v:.1e}"
+
+
+def summary_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Per (reference, controller): mean and std over repeats of every metric."""
+    out = []
+    refs = list(dict.fromkeys(r["reference"] for r in rows))
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    for ref in refs:
+        for ctrl in ctrls:
+            sel = _select(rows, ctrl, ref)
+            if not sel:
+                continue
+            item: dict[str, Any] = {"reference": ref, "controller": ctrl, "n": len(sel)}
+            for key in (
+                "rmse_pitch", "rmse_yaw", "ratio_pitch", "ratio_yaw", "rmse_meas_pitch",
+                "rmse_meas_yaw", "ms_per_step", "batched_us_per_episode_step", "ess_mean",
+                "dropped", "skipped_updates",
+            ):
+                item[key] = mean_std([float(r[key]) for r in sel])
+            out.append(item)
+    return out
+
+
+def results_markdown(
+    cfg: RunConfig, rows: Sequence[Mapping[str, Any]], *, interrupted: bool = False
+) -> str:
+    """The paper's Table I layout plus ratios to the noise floor and paired tests."""
+    lines = [f"# Results: {cfg.name}", ""]
+    if interrupted:
+        lines += [
+            "**Interrupted**: this run was stopped before it finished; the tables hold every "
+            "controller whose episodes had all finished.",
+            "",
+        ]
+    if not rows:
+        lines.append("No episode finished.")
+        return "\n".join(lines) + "\n"
+    exp = cfg.experiment
+    lines += [
+        f"{exp.repeats} repeats per reference, T = {exp.num_points}, seed {exp.seed}, "
+        f"dtype {exp.dtype}, device {exp.device}. RMSE of the true tip angle after each step "
+        "against the point it aimed at (mean ± std over repeats); ratio = RMSE / noise floor "
+        "sqrt(mean Q_k). Time per control step: one episode (B = 1) on "
+        f"{exp.timing_threads} CPU thread(s), median over steps, mean ± std over episodes; "
+        "batched: µs per episode-step when all episodes of a controller run as one batch.",
+        "",
+        "| Reference | Controller | RMSE pitch (deg) | RMSE yaw (deg) | ratio pitch | "
+        "ratio yaw | ms / step (B = 1) | batched µs / episode-step |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    summ = summary_rows(rows)
+    for s in summ:
+        lines.append(
+            f"| {s['reference']} | {s['controller']} | {s['rmse_pitch'].format(3)} | "
+            f"{s['rmse_yaw'].format(3)} | {s['ratio_pitch'].format(2)} | "
+            f"{s['ratio_yaw'].format(2)} | {s['ms_per_step'].format(3)} | "
+            f"{s['batched_us_per_episode_step'].mean:.1f} |"
+        )
+    ctrl_types = {c.name: c.type for c in exp.controllers}
+    mpcs = [c for c in ctrl_types if ctrl_types[c] == "mpc" and any(r["controller"] == c for r in rows)]
+    mppis = [c for c in ctrl_types if ctrl_types[c] == "mppi" and any(r["controller"] == c for r in rows)]
+    if mpcs and mppis:
+        ref_name = mpcs[0]
+        lines += [
+            "",
+            f"## MPPI vs {ref_name} (paired over repeats; t: paired t-test, W: Wilcoxon)",
+            "",
+            "| Reference | MPPI variant | time ratio MPC/MPPI | p time (t) | "
+            "p RMSE pitch (t / W) | p RMSE yaw (t / W) | ΔRMSE pitch | ΔRMSE yaw |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        refs = list(dict.fromkeys(r["reference"] for r in rows))
+        for ref in refs:
+            b = _select(rows, ref_name, ref)
+            for m in mppis:
+                a = _select(rows, m, ref)
+                if not a or not b:
+                    continue
+                ta = np.array([r["ms_per_step"] for r in a], dtype=float)
+                tb = np.array([r["ms_per_step"] for r in b], dtype=float)
+                ratio = float(np.nanmean(tb) / np.nanmean(ta)) if np.isfinite(ta).any() else np.nan
+                pt = paired_test(ta, tb)
+                pp = paired_test([r["rmse_pitch"] for r in a], [r["rmse_pitch"] for r in b])
+                py = paired_test([r["rmse_yaw"] for r in a], [r["rmse_yaw"] for r in b])
+                lines.append(
+                    f"| {ref} | {m} | {ratio:.1f}× | {_p(pt.t_pvalue)} | "
+                    f"{_p(pp.t_pvalue)} / {_p(pp.w_pvalue)} | {_p(py.t_pvalue)} / "
+                    f"{_p(py.w_pvalue)} | {pp.mean_difference:+.3f} | {py.mean_difference:+.3f} |"
+                )
+    # Worst-case ratio over references, per controller: what the quality targets are about.
+    lines += ["", "## Worst reference per controller (mean ratio over repeats)", "",
+              "| Controller | worst ratio pitch | worst ratio yaw | mean ESS | dropped | "
+              "skipped identifier updates |", "|---|---|---|---|---|---|"]
+    for ctrl in dict.fromkeys(r["controller"] for r in rows):
+        sel = [s for s in summ if s["controller"] == ctrl]
+        wp = max(s["ratio_pitch"].mean for s in sel)
+        wy = max(s["ratio_yaw"].mean for s in sel)
+        ess = np.nanmean([s["ess_mean"].mean for s in sel])
+        dropped = sum(s["dropped"].mean * s["n"] for s in sel)
+        skipped = sum(s["skipped_updates"].mean * s["n"] for s in sel)
+        ess_txt = f"{ess:.1f}" if np.isfinite(ess) else "n/a"
+        lines.append(
+            f"| {ctrl} | {wp:.3f} | {wy:.3f} | {ess_txt} | {int(dropped)} | {int(skipped)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+_COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan")
+
+
+def fig4(references: Mapping[str, np.ndarray], sims: Mapping[str, Any], layout) -> Any:
+    """Paper Fig. 4: reference (red) and every controller's true tip path, one panel per
+    reference, all repeats overlaid, in the pitch–yaw plane."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(references)
+    n = len(names)
+    cols = min(n, 5)
+    rows_ = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows_, cols, figsize=(3.2 * cols, 3.2 * rows_), squeeze=False)
+    for i, name in enumerate(names):
+        ax = axes[i // cols][i % cols]
+        ref = references[name]
+        for j, (ctrl, sim) in enumerate(sims.items()):
+            state = sim.state.detach().cpu().numpy()
+            idx = [b for b, (nm, _) in enumerate(layout) if nm == name]
+            for k, b in enumerate(idx):
+                ax.plot(state[b, :, 0], state[b, :, 1], color=_COLORS[j % len(_COLORS)],
+                        lw=0.7, alpha=0.6, label=ctrl if k == 0 else None)
+        ax.plot(ref[:, 0], ref[:, 1], color="red", lw=1.2, ls="--", label="reference")
+        ax.set_title(name.replace("_", " "))
+        ax.set_xlabel("pitch (deg)")
+        ax.set_ylabel("yaw (deg)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    for j in range(n, rows_ * cols):
+        axes[j // cols][j % cols].axis("off")
+    axes[0][0].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return fig

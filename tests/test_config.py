@@ -1,0 +1,154 @@
+"""Config system: every error class gives one ConfigError naming file and key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from i2ris_torch.config import (
+    ConfigError,
+    MPPIConfig,
+    RunConfig,
+    dump_config,
+    from_dict,
+    load_config,
+)
+
+CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "c.yaml"
+    p.write_text(text)
+    return p
+
+
+def _error(path, overrides=()) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        load_config(path, overrides)
+    return info.value
+
+
+def test_defaults_are_the_paper_presets():
+    cfg = load_config(None)
+    assert cfg.mppi.num_samples == 20 and cfg.mppi.horizon == 20
+    assert cfg.mppi.temperature == 0.01 and cfg.mppi.noise_std == 0.005
+    assert (cfg.cost.terminal_weight, cfg.cost.state_weight, cfg.cost.control_weight) == (
+        17.0,
+        0.2,
+        0.6,
+    )
+    assert cfg.gmr.num_components == 15 and cfg.rbf.num_basis == 10
+
+
+def test_unknown_key_names_full_key_and_suggestion(tmp_path):
+    err = _error(_write(tmp_path, "mppi:\n  num_sample: 3\n"))
+    assert err.key == "mppi.num_sample"
+    assert "mppi.num_samples" in str(err) and str(tmp_path / "c.yaml") in str(err)
+
+
+def test_unknown_top_level_section(tmp_path):
+    err = _error(_write(tmp_path, "mpi:\n  horizon: 3\n"))
+    assert err.key == "mpi" and "'mppi'" in str(err)
+
+
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("mppi.num_samples=0", "mppi.num_samples"),
+        ("mppi.horizon=-1", "mppi.horizon"),
+        ("mppi.temperature=0", "mppi.temperature"),
+        ("mppi.noise_std=-0.1", "mppi.noise_std"),
+        ("gmr.num_components=0", "gmr.num_components"),
+        ("rbf.num_basis=0", "rbf.num_basis"),
+        ("plant.process_noise_coeff=-1", "plant.process_noise_coeff"),
+        ("mppi.temperature=.nan", "mppi.temperature"),
+        ("mppi.temperature=.inf", "mppi.temperature"),
+        ("mppi.temperature=abc", "mppi.temperature"),
+        ("mppi.num_samples=2.5", "mppi.num_samples"),
+        ("mppi.compile=3", "mppi.compile"),
+        ("mppi.sampling=gausian", "mppi.sampling"),
+        ("mppi.limits.max_increment=0", "mppi.limits.max_increment"),
+        ("experiment.repeats=0", "experiment.repeats"),
+    ],
+)
+def test_bad_values_name_the_key(override, key):
+    err = _error(None, [override])
+    assert err.key == key, str(err)
+    assert key in str(err)
+
+
+def test_float_accepts_exponent_without_dot(tmp_path):
+    # PyYAML reads 1e-9 (no dot) as a string.
+    cfg = load_config(_write(tmp_path, "mppi:\n  temperature: 1e-9\n"))
+    assert cfg.mppi.temperature == pytest.approx(1e-9)
+    cfg = load_config(None, ["mppi.noise_std=2e-3"])
+    assert cfg.mppi.noise_std == pytest.approx(2e-3)
+
+
+def test_empty_file(tmp_path):
+    err = _error(_write(tmp_path, ""))
+    assert "empty" in str(err)
+
+
+def test_missing_file(tmp_path):
+    err = _error(tmp_path / "nope.yaml")
+    assert "not found" in str(err) and "nope.yaml" in str(err)
+
+
+def test_yaml_syntax_error(tmp_path):
+    err = _error(_write(tmp_path, "mppi:\n  horizon: [1, 2\n"))
+    assert "YAML syntax error" in str(err) and "line" in str(err)
+
+
+def test_duplicate_key(tmp_path):
+    err = _error(_write(tmp_path, "mppi:\n  horizon: 3\n  horizon: 4\n"))
+    assert err.key == "horizon" and "duplicate" in str(err)
+
+
+def test_top_level_not_mapping(tmp_path):
+    err = _error(_write(tmp_path, "- 1\n- 2\n"))
+    assert "mapping" in str(err)
+
+
+def test_section_not_mapping():
+    err = _error(None, ["mppi=3"])
+    assert err.key == "mppi"
+
+
+def test_cross_field_check():
+    err = _error(None, ["plant.motor_min=4"])
+    assert err.key == "plant.motor_min"
+
+
+def test_controller_overrides_validated():
+    err = _error(
+        None,
+        ["experiment.controllers=[{name: a, type: mppi, overrides: {num_sampels: 4}}]"],
+    )
+    assert err.key == "experiment.controllers[0].overrides.num_sampels"
+    assert "num_samples" in str(err)
+
+
+def test_override_syntax():
+    err = _error(None, ["mppi.num_samples"])
+    assert "key=value" in str(err)
+
+
+def test_constructor_validates():
+    with pytest.raises(ValueError, match="num_samples"):
+        MPPIConfig(num_samples=0)
+
+
+def test_dump_round_trip(tmp_path):
+    cfg = load_config(None, ["mppi.num_samples=64", "experiment.repeats=2"])
+    p = _write(tmp_path, dump_config(cfg))
+    assert load_config(p) == cfg
+    assert from_dict({}) == RunConfig()
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.name for p in CONFIGS])
+def test_every_shipped_config_loads(path):
+    cfg = load_config(path)
+    assert isinstance(cfg, RunConfig)

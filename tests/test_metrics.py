@@ -1,0 +1,45 @@
+"""Metrics against closed forms and scipy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from i2ris_torch.metrics import mean_std, noise_floor, paired_test, rmse, timing_summary
+
+
+def test_rmse_closed_form_and_nan():
+    e = torch.tensor([[[3.0, 1.0], [4.0, float("nan")]]], dtype=torch.float64)  # (1, 2, 2)
+    out = rmse(e)
+    assert out[0, 0] == pytest.approx(math.sqrt(12.5))
+    assert out[0, 1] == pytest.approx(1.0)
+    assert torch.isnan(rmse(torch.full((1, 3, 1), float("nan"))))[0, 0]
+
+
+def test_noise_floor():
+    q = torch.tensor([[[1.0], [3.0]]], dtype=torch.float64)
+    assert noise_floor(q)[0, 0] == pytest.approx(math.sqrt(2.0))
+
+
+def test_mean_std_and_paired_test_match_scipy():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=8), rng.normal(size=8) + 0.5
+    ms = mean_std(a)
+    assert ms.mean == pytest.approx(a.mean()) and ms.std == pytest.approx(a.std(ddof=1))
+    t = paired_test(a, b)
+    assert t.t_pvalue == pytest.approx(stats.ttest_rel(a, b).pvalue)
+    assert t.w_pvalue == pytest.approx(stats.wilcoxon(a, b).pvalue)
+    assert t.mean_difference == pytest.approx((a - b).mean())
+    assert paired_test(a, a).t_pvalue == 1.0
+    assert math.isnan(paired_test([1.0], [2.0]).t_pvalue)
+    with pytest.raises(ValueError, match="equal shapes"):
+        paired_test([1.0, 2.0], [1.0])
+
+
+def test_timing_summary():
+    s = timing_summary([0.001, 0.002, 0.003])
+    assert s["median_ms"] == pytest.approx(2.0) and s["mean_ms"] == pytest.approx(2.0)
