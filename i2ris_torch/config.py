@@ -225,13 +225,22 @@ class GMRConfig(_Validated):
 
 @dataclass(frozen=True)
 class PlantConfig(_Validated):
-    """Simulated plant around the GMR mean (SPEC §3)."""
+    """Simulated plant around the GMR mean (SPEC §3).
+
+    ``disturbance="output"``: ``x[k] = m(theta[k]) + load(m(theta[k])) + W[k]`` (the paper).
+    ``disturbance="increment"``: ``x[k+1] = x[k] + m(theta[k+1]) - m(theta[k]) + L[k] + W[k]``
+    with ``L[k] = load(m(theta[k+1])) - load(m(theta[k]))`` for ``increment_load="difference"``
+    (noise integrates, the load stays a bend-dependent distortion) or ``L[k] = load(x[k])``
+    for ``increment_load="state"`` (the load pushes every step and accumulates).
+    ``load(x) = load_coeff x sin(load_frequency x [rad or deg])``, ``W ~ N(0, coeff |m|)``.
+    """
 
     disturbance: Literal["output", "increment"] = "output"
     process_noise_coeff: float = _num(0.02, ge=0.0)  # Q_k = coeff * |x_model| [deg^2]
     load_coeff: float = _num(0.03, ge=0.0)
     load_frequency: float = _num(10.0, ge=0.0)
     load_unit: Literal["rad", "deg"] = "rad"
+    increment_load: Literal["difference", "state"] = "difference"
     measurement_noise_var: float = _num(0.01, ge=0.0)  # r_meas [deg^2]
     motor_min: float = -3.5
     motor_max: float = 3.5
@@ -319,10 +328,18 @@ class MPPIConfig(_Validated):
 
 @dataclass(frozen=True)
 class MPCConfig(_Validated):
-    """Gradient-based MPC baseline (SPEC §7)."""
+    """Gradient-based MPC baseline (SPEC §7).
+
+    ``optimizer``: ``lbfgs`` is the batched L-BFGS of ``control/mpc.py`` (each episode its own
+    memory, line search and stopping test); ``torch_lbfgs`` is ``torch.optim.LBFGS`` with a
+    strong-Wolfe line search on the whole batch as one problem; ``adam`` uses
+    ``learning_rate`` (L-BFGS takes the unit quasi-Newton step). ``tolerance_grad`` bounds the
+    largest gradient entry per episode; ``tolerance_change`` bounds the step and the relative
+    change of the cost (absolute cost change for ``torch_lbfgs``).
+    """
 
     horizon: int = _num(20, ge=1)
-    optimizer: Literal["lbfgs", "adam"] = "lbfgs"
+    optimizer: Literal["lbfgs", "torch_lbfgs", "adam"] = "lbfgs"
     max_iterations: int = _num(50, ge=1)
     tolerance_grad: float = _num(1e-7, ge=0.0)
     tolerance_change: float = _num(1e-9, ge=0.0)

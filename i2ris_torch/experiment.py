@@ -32,6 +32,7 @@ from .config import (
     GMRConfig,
     MPCConfig,
     MPPIConfig,
+    RBFConfig,
     RunConfig,
     config_to_dict,
     dump_config,
@@ -128,9 +129,14 @@ def build_plant(cfg: RunConfig) -> nn.Module:
 def build_identifier(cfg: RunConfig) -> nn.Module:
     """The RBF identifier: the shipped centres/weights when ``cfg.rbf`` matches them, else
     fitted on the shipped bench data with ``cfg.rbf`` (e.g. more basis functions)."""
+    from .data import load_bench_data
     from .models.rbf import RBFIdentifier
 
-    return RBFIdentifier.for_config(cfg.rbf, cfg.kalman)
+    # The shipped asset was fitted with the default structure; init only changes reset().
+    if dataclasses.replace(cfg.rbf, init=RBFConfig().init) == RBFConfig():
+        return RBFIdentifier.pretrained(kalman=cfg.kalman, rbf=cfg.rbf)
+    x, u, x_next = load_bench_data().transitions()
+    return RBFIdentifier.from_data(x, u, x_next, cfg.rbf, cfg.kalman)
 
 
 def _with_overrides(base: Any, overrides: dict[str, Any]) -> Any:

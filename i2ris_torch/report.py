@@ -85,8 +85,9 @@ def results_markdown(
             f"{s['batched_us_per_episode_step'].mean:.1f} |"
         )
     ctrl_types = {c.name: c.type for c in exp.controllers}
-    mpcs = [c for c in ctrl_types if ctrl_types[c] == "mpc" and any(r["controller"] == c for r in rows)]
-    mppis = [c for c in ctrl_types if ctrl_types[c] == "mppi" and any(r["controller"] == c for r in rows)]
+    present = {r["controller"] for r in rows}
+    mpcs = [c for c, t in ctrl_types.items() if t == "mpc" and c in present]
+    mppis = [c for c, t in ctrl_types.items() if t == "mppi" and c in present]
     if mpcs and mppis:
         ref_name = mpcs[0]
         lines += [

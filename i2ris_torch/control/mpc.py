@@ -2,41 +2,54 @@
 
 Key symbols::
 
-    B  episodes in a batch     H  horizon     D  degrees of freedom
+    B  episodes in a batch     H  horizon     D  degrees of freedom     n = H·D
 
 Each control step minimises the same cost as MPPI (SPEC §6) over the whole control sequence
 ``U (B, H, D)`` by backpropagating through the differentiable dynamics model (the adaptive
 RBF identifier, a frozen copy of it, or any module with ``model(x, u) -> x_next``), with
-L-BFGS (strong-Wolfe line search, the default) or Adam, warm-started from the shifted
-previous solution.
+L-BFGS (the default) or Adam, warm-started from the shifted previous solution.
 
-Actuator limits (SPEC §1) are kept by a smooth reparametrisation rather than by projection:
-L-BFGS and Adam are unconstrained methods, and clipping inside their iterations would break
-the line search and the curvature pairs, while clipping only at the end would return the
-projection of the unconstrained optimum, which is not the constrained optimum. Instead::
+**Limits by reparametrisation.** Actuator limits (SPEC §1) are kept by a smooth change of
+variables rather than by projection: L-BFGS and Adam are unconstrained methods, clipping
+inside their iterations breaks the line search and the curvature pairs, and clipping only at
+the end returns the projection of the unconstrained optimum, which is not the constrained
+optimum. Instead::
 
     lo_k = max(-a, motor_min - theta_k)      hi_k = min(a, motor_max - theta_k)
-    u_k  = (hi_k + lo_k) / 2 + (hi_k - lo_k) / 2 * tanh(v_k)        theta_{k+1} = theta_k + u_k
+    u_k  = (hi_k + lo_k) / 2 + (hi_k - lo_k) / 2 · tanh(v_k)       theta_{k+1} = theta_k + u_k
 
-with ``a = max_increment``. Without ``theta`` this is ``u = a tanh(v)``. The map is a bijection
-from all of ``R^{H x D}`` onto the interior of the feasible set, so every iterate is feasible,
-the optimum of the problem in ``v`` is the optimum in ``u`` whenever no limit is active, and an
-active limit is approached as ``|v|`` grows (the remaining cost gap is about half the
-``v``-gradient there, so ``tolerance_grad`` bounds it). Near ``u = 0`` the map is almost linear
-(the paper's increments are a few percent of ``a``), so it barely changes the conditioning.
-The returned sequence is passed through :func:`project_controls` as a final guard (a no-op up
-to rounding) and its cost is recomputed when that changed anything.
+with ``a = max_increment``; without ``theta`` this is ``u = a·tanh(v)``. The map is a bijection
+from ``R^{H×D}`` onto the interior of the feasible set, so every iterate is feasible, the
+optimum in ``v`` is the optimum in ``u`` whenever no limit is active, and an active limit is
+approached as ``|v|`` grows (the cost gap left is about half the ``v``-gradient there, so the
+gradient tolerance bounds it). Near ``u = 0`` the map is almost linear (the paper's increments
+are a few percent of ``a``). The result still passes through :func:`project_controls` as a
+final guard (a no-op up to rounding); its cost is recomputed if that changed anything.
 
-Batching: the B episodes' problems are independent, so their costs are summed and optimised
-jointly; the gradient of the sum is each episode's own gradient. L-BFGS's line search,
-curvature pairs and stopping test are then shared by the batch: every episode is stopped
-by the same test (the largest gradient entry over the batch), ``iterations`` is the same for
-all episodes, and a batched solve that has converged agrees with per-episode solves only to
-the solver tolerance (not bitwise). The identifier keeps per-episode weights, so a
-per-episode loop would need per-episode models; the joint solve needs none.
+**Preconditioning.** The decision variable is ``P = cumsum_k v_k``, a fixed linear change of
+variables. The tip angle follows the motor angle (``x_k ≈ x_0 + g·sum_{j<k} u_j``), so in
+``u`` the Hessian is ``g² L^T W L + R`` (``L`` the cumulative-sum matrix): condition numbers of
+1e4–1e6 for the paper's weights, and L-BFGS needs hundreds of iterations. In ``P`` it is
+nearly diagonal (measured on an RBF model: condition 3e2 with two terminal-weight outliers,
+vs 1.5e4 in ``u``).
+
+**Batching.** The ``B`` episodes' problems are independent. ``optimizer="lbfgs"`` is a
+vectorised L-BFGS in which each episode owns its memory, its backtracking (Armijo) line
+search, its curvature test and its stopping test, so a batched solve reproduces per-episode
+solves (up to floating-point reduction order) and ``iterations`` is per episode.
+``optimizer="torch_lbfgs"`` runs ``torch.optim.LBFGS`` (strong-Wolfe line search) on the sum
+of the episodes' costs: the gradient of the sum is every episode's own gradient, but the step
+length, the curvature pairs and the stopping test are shared, so episodes slow each other
+down (measured: 39 iterations alone, 176 in a batch of 4) and the result agrees with
+per-episode solves only to the solver tolerance; its absolute curvature threshold
+(``y^T s > 1e-10``) also stalls it on the small costs of this problem. It is kept as the
+reference implementation. ``adam`` is vectorised per episode (a converged episode stops).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -46,14 +59,32 @@ from ..types import ControlResult
 from .base import Controller, project_controls
 from .cost import QuadraticCost
 
-__all__ = ["GradientMPC", "reparametrize_controls", "inverse_reparametrize_controls"]
+__all__ = [
+    "GradientMPC",
+    "BatchedOptimResult",
+    "batched_lbfgs",
+    "batched_adam",
+    "reparametrize_controls",
+    "inverse_reparametrize_controls",
+]
 
 # A warm start on an active limit is pulled this fraction inside it before inverting the
 # tanh map: exactly on the limit ``v`` would be infinite, and deep in the tanh tail the
-# gradient vanishes (sech^2), so the optimiser could not leave the limit if the new optimum
+# gradient vanishes (sech^2), so the optimiser could not leave the limit when the new optimum
 # is interior. At 1e-3 the gradient is scaled by ~2e-3 at worst, which L-BFGS's curvature
-# scaling recovers in one or two iterations.
+# scaling recovers within a few iterations.
 _WARM_MARGIN = 1e-3
+# Armijo sufficient-decrease constant and trial budget of the backtracking line search
+# (Nocedal & Wright, Alg. 3.1 with quadratic interpolation, steps kept in [0.1 t, 0.5 t]).
+_ARMIJO = 1e-4
+_MAX_LINE_SEARCH = 25
+
+Objective = Callable[[Tensor], tuple[Tensor, Tensor]]
+
+
+# --------------------------------------------------------------------------------------------
+# Control reparametrisation
+# --------------------------------------------------------------------------------------------
 
 
 def _bounds(theta: Tensor, limits: ControlLimits) -> tuple[Tensor, Tensor]:
@@ -68,18 +99,17 @@ def reparametrize_controls(V: Tensor, limits: ControlLimits, theta: Tensor | Non
     """Feasible increments from unconstrained variables (module docstring).
 
     Args:
-        V: ``(B, H, D)`` unconstrained decision variables.
+        V: ``(B, H, D)`` unconstrained variables.
         limits: actuator limits.
         theta: ``(B, D)`` motor angles [rad] or ``None`` (increment limit only).
 
     Returns:
-        ``(B, H, D)`` increments [rad] with ``|u| < max_increment`` and, when ``theta`` is
-        given, ``motor_min < theta + cumsum(u) < motor_max``.
+        ``(B, H, D)`` increments [rad] with ``|u| <= max_increment`` and, when ``theta`` is
+        given, ``motor_min <= theta + cumsum(u) <= motor_max``.
     """
     if theta is None:
         return limits.max_increment * torch.tanh(V)
-    # The plant clips the motor angle (SPEC §1), so a theta outside the range acts as the
-    # nearest limit.
+    # The plant clips the motor angle (SPEC §1): a theta outside the range acts as the limit.
     angle = theta.to(V.dtype).clamp(limits.motor_min, limits.motor_max)
     out = []
     for k in range(V.shape[-2]):
@@ -93,23 +123,23 @@ def reparametrize_controls(V: Tensor, limits: ControlLimits, theta: Tensor | Non
 def inverse_reparametrize_controls(
     U: Tensor, limits: ControlLimits, theta: Tensor | None, margin: float = _WARM_MARGIN
 ) -> Tensor:
-    """Unconstrained variables of a feasible sequence (inverse of the tanh map).
+    """Unconstrained variables of a sequence (inverse of :func:`reparametrize_controls`).
 
-    ``U`` is first projected onto the limits and then kept ``margin`` (relative) inside them.
+    ``U`` is kept ``margin`` (relative to the half-width) inside the limits first.
 
     Args:
         U: ``(B, H, D)`` increments [rad].
         limits: actuator limits.
         theta: ``(B, D)`` motor angles [rad] or ``None``.
-        margin: relative distance kept from an active limit.
+        margin: relative distance kept from an active limit, in ``[0, 1)``.
 
     Returns:
-        ``(B, H, D)`` variables ``V`` with ``reparametrize_controls(V) ~= U``.
+        ``(B, H, D)`` variables ``V``; ``reparametrize_controls(V)`` equals ``U`` wherever
+        ``U`` is inside the margin.
     """
     clip = 1.0 - margin
     if theta is None:
-        r = (U / limits.max_increment).clamp(-clip, clip)
-        return torch.atanh(r)
+        return torch.atanh((U / limits.max_increment).clamp(-clip, clip))
     angle = theta.to(U.dtype).clamp(limits.motor_min, limits.motor_max)
     out = []
     for k in range(U.shape[-2]):
@@ -121,27 +151,222 @@ def inverse_reparametrize_controls(
     return torch.stack(out, dim=-2)
 
 
+# --------------------------------------------------------------------------------------------
+# Batched optimisers: each row of X is its own problem
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BatchedOptimResult:
+    """Outcome of a batched minimisation; every row is one independent problem.
+
+    Attributes:
+        x: ``(B, n)`` final points.
+        value: ``(B,)`` objective at ``x``.
+        grad: ``(B, n)`` gradient at ``x``.
+        iterations: ``(B,)`` iterations taken.
+        evaluations: ``(B,)`` objective evaluations that concerned the row.
+    """
+
+    x: Tensor
+    value: Tensor
+    grad: Tensor
+    iterations: Tensor
+    evaluations: Tensor
+
+
+def _select(mask: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    """Row-wise ``where``: ``mask (B,)`` picks rows of ``a`` else ``b``."""
+    return torch.where(mask.view(-1, *([1] * (a.ndim - 1))), a, b)
+
+
+def _two_loop(g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, gamma: Tensor) -> Tensor:
+    """L-BFGS direction ``-H g`` per row (Nocedal & Wright Alg. 7.4).
+
+    ``S, Y (B, m, n)`` oldest first; rows of ``rho (B, m)`` are 0 for empty slots, which then
+    contribute nothing. ``gamma (B,)`` scales the initial inverse Hessian.
+    """
+    m = S.shape[1]
+    q = -g
+    alpha = [q.new_zeros(())] * m
+    for i in range(m - 1, -1, -1):
+        alpha[i] = rho[:, i] * (S[:, i] * q).sum(-1)  # (B,)
+        q = q - alpha[i].unsqueeze(-1) * Y[:, i]
+    r = gamma.unsqueeze(-1) * q
+    for i in range(m):
+        beta = rho[:, i] * (Y[:, i] * r).sum(-1)
+        r = r + (alpha[i] - beta).unsqueeze(-1) * S[:, i]
+    return r
+
+
+def batched_lbfgs(
+    fun: Objective,
+    x0: Tensor,
+    max_iterations: int,
+    tolerance_grad: float = 1e-7,
+    tolerance_change: float = 1e-9,
+    history_size: int = 10,
+) -> BatchedOptimResult:
+    """Minimise ``B`` independent problems at once by L-BFGS with per-row state.
+
+    Every row has its own curvature memory, its own backtracking line search (Armijo
+    condition, quadratic interpolation) and its own stopping test, so the result for a row
+    does not depend on the other rows. A curvature pair is stored only if
+    ``y^T s > eps·|y||s|`` (a scale-free test; positive curvature keeps ``H`` positive
+    definite); a non-descent direction restarts the row from steepest descent. A row stops
+    when its largest gradient entry is ``<= tolerance_grad``, its largest step entry or its
+    relative cost decrease is ``<= tolerance_change`` (at least machine epsilon), when the line
+    search finds no decrease, or after ``max_iterations``.
+
+    Args:
+        fun: ``X (B, n) -> (f (B,), grad (B, n))``; row ``b`` of the output depends only on
+            row ``b`` of ``X``.
+        x0: ``(B, n)`` starting points.
+        max_iterations: iteration limit per row.
+        tolerance_grad, tolerance_change: stopping tolerances (above).
+        history_size: curvature pairs kept per row.
+
+    Returns:
+        :class:`BatchedOptimResult`.
+    """
+    X = x0.detach().clone()
+    B, n = X.shape
+    eps = torch.finfo(X.dtype).eps
+    ftol = max(tolerance_change, eps)
+    f, g = fun(X)
+    evals = torch.ones(B, dtype=torch.long, device=X.device)
+    iters = torch.zeros(B, dtype=torch.long, device=X.device)
+    S = X.new_zeros(B, history_size, n)
+    Y = X.new_zeros(B, history_size, n)
+    rho = X.new_zeros(B, history_size)
+    gamma = X.new_ones(B)
+    active = torch.isfinite(f) & (g.abs().amax(-1) > tolerance_grad)
+    while bool(active.any()):
+        d = _two_loop(g, S, Y, rho, gamma)
+        gtd = (g * d).sum(-1)
+        restart = ~(gtd < 0)
+        if bool(restart.any()):
+            rho = _select(restart, torch.zeros_like(rho), rho)
+            gamma = torch.where(restart, torch.ones_like(gamma), gamma)
+            d = _select(restart, -g, d)
+            gtd = (g * d).sum(-1)
+        # Without curvature information take torch's first L-BFGS step, min(1, 1/|g|_1).
+        first = (1.0 / g.abs().sum(-1)).clamp(max=1.0)
+        t = torch.where(rho[:, -1] > 0, torch.ones_like(first), first)
+
+        pending = active.clone()
+        Xn, fn, gn = X, f, g
+        for _ in range(_MAX_LINE_SEARCH):
+            Xt = _select(pending, X + t.unsqueeze(-1) * d, X)
+            ft, gt = fun(Xt)
+            evals += pending.long()
+            ok = pending & torch.isfinite(ft) & (ft <= f + _ARMIJO * t * gtd)
+            Xn, fn, gn = _select(ok, Xt, Xn), torch.where(ok, ft, fn), _select(ok, gt, gn)
+            pending = pending & ~ok
+            if not bool(pending.any()):
+                break
+            # Minimiser of the quadratic through f, f'(0) = gtd and f(t); NaN/inf -> 0.1 t.
+            tq = -gtd * t * t / (2.0 * (ft - f - gtd * t))
+            tq = torch.where(torch.isfinite(tq), tq, 0.1 * t)
+            t = torch.where(pending, torch.minimum(torch.maximum(tq, 0.1 * t), 0.5 * t), t)
+        accepted = active & ~pending
+
+        s, y = Xn - X, gn - g
+        ys = (s * y).sum(-1)
+        store = accepted & (ys > eps * s.norm(dim=-1) * y.norm(dim=-1))
+        S = _select(store, torch.cat([S[:, 1:], s.unsqueeze(1)], 1), S)
+        Y = _select(store, torch.cat([Y[:, 1:], y.unsqueeze(1)], 1), Y)
+        rho = _select(store, torch.cat([rho[:, 1:], (1.0 / ys).unsqueeze(1)], 1), rho)
+        gamma = torch.where(store, ys / (y * y).sum(-1), gamma)
+
+        iters += active.long()
+        converged = (
+            (gn.abs().amax(-1) <= tolerance_grad)
+            | ((f - fn).abs() <= ftol * f.abs())
+            | (s.abs().amax(-1) <= tolerance_change)
+        )
+        X, f, g = Xn, fn, gn
+        active = accepted & ~converged & (iters < max_iterations)
+    return BatchedOptimResult(X, f, g, iters, evals)
+
+
+def batched_adam(
+    fun: Objective,
+    x0: Tensor,
+    max_iterations: int,
+    learning_rate: float,
+    tolerance_grad: float = 1e-7,
+    betas: tuple[float, float] = (0.9, 0.999),
+    eps: float = 1e-8,
+) -> BatchedOptimResult:
+    """Adam (the ``torch.optim.Adam`` update) on ``B`` independent problems.
+
+    A row stops when its largest gradient entry is ``<= tolerance_grad`` (Adam's cost is not
+    monotone, so no cost-change test) or after ``max_iterations``; the last iterate is
+    returned.
+
+    Args:
+        fun: ``X (B, n) -> (f (B,), grad (B, n))``, rows independent.
+        x0: ``(B, n)`` starting points.
+        max_iterations: steps per row.
+        learning_rate: Adam's step size.
+        tolerance_grad: stopping tolerance.
+        betas, eps: Adam's moment decays and denominator guard.
+
+    Returns:
+        :class:`BatchedOptimResult`.
+    """
+    X = x0.detach().clone()
+    B = X.shape[0]
+    b1, b2 = betas
+    m1 = torch.zeros_like(X)
+    m2 = torch.zeros_like(X)
+    iters = torch.zeros(B, dtype=torch.long, device=X.device)
+    f, g = fun(X)
+    active = torch.isfinite(f)
+    for _ in range(max_iterations):
+        active = active & (g.abs().amax(-1) > tolerance_grad)
+        if not bool(active.any()):
+            break
+        m1 = _select(active, b1 * m1 + (1 - b1) * g, m1)
+        m2 = _select(active, b2 * m2 + (1 - b2) * g * g, m2)
+        # Per-row bias correction: a row's step count is its iteration count.
+        k = (iters + 1).to(X.dtype).unsqueeze(-1)
+        upd = learning_rate * (m1 / (1 - b1**k)) / ((m2 / (1 - b2**k)).sqrt() + eps)
+        X = _select(active, X - upd, X)
+        iters += active.long()
+        f, g = fun(X)
+    return BatchedOptimResult(X, f, g, iters, iters + 1)
+
+
+# --------------------------------------------------------------------------------------------
+# The controller
+# --------------------------------------------------------------------------------------------
+
+
 class GradientMPC(Controller):
     """Gradient-based MPC over the control sequence ``U (B, H, D)`` (SPEC §7).
 
     Args:
-        dynamics: differentiable model ``dynamics(x, u) -> x_next`` with ``(B, D)`` inputs,
-            e.g. the adaptive ``RBFIdentifier`` or a frozen copy of it (non-adaptive MPC).
-        cfg: optimiser, iteration and tolerance limits, actuator limits. L-BFGS uses its
-            natural unit step (``lr = 1``) and a strong-Wolfe line search;
-            ``learning_rate`` is Adam's step size.
-        cost: ``cost(states, controls, targets) -> (B, D)`` per DoF or ``(B,)`` joint;
-            default the paper's :class:`QuadraticCost` (Q = 0.2, R = 0.6, Q_H = 17).
+        dynamics: differentiable model ``dynamics(x, u) -> x_next`` for ``(B, D)`` inputs, e.g.
+            the adaptive ``RBFIdentifier`` or a frozen copy of it (non-adaptive MPC).
+        cfg: optimiser, iteration and tolerance limits, actuator limits.
+        cost: ``cost(states, controls, targets) -> (B, D)`` per DoF or ``(B,)`` joint
+            (``(B, H, D)`` inputs); default the paper's :class:`QuadraticCost`.
 
     Buffers:
-        U: ``(B, H, D)`` initial guess for the next call: the previous solution shifted left
-            by one step with its last increment repeated. Empty until the first call after
-            :meth:`reset` (then zeros).
+        U: ``(B, H, D)`` initial guess of the next call: the previous solution shifted left
+            one step with its last increment repeated (zeros after :meth:`reset`; empty
+            before, and then sized by the first call).
 
-    The model is never changed: gradients are taken with ``torch.autograd.grad`` with respect
-    to the decision variable only, so no ``.grad`` is written to the model's parameters and
-    no graph outlives a call. Works under an outer ``torch.no_grad()`` or
-    ``torch.inference_mode()``; all returned tensors are detached.
+    ``forward(x, target, generator=None, theta=None)`` returns a
+    :class:`~i2ris_torch.types.ControlResult` with ``iterations (B,)``, ``grad_norm (B,)``
+    (Euclidean norm of the gradient with respect to the optimiser's variable ``P``, which
+    is 0 at the optimum even where a limit is active) and
+    ``extras["function_evaluations"] (B,)``. The model is never changed: gradients are taken
+    with ``torch.autograd.grad`` with respect to the decision variable only, so no ``.grad``
+    is written to the model's parameters and no graph outlives a call. Works under an outer
+    ``torch.no_grad()`` or ``torch.inference_mode()``; returned tensors are detached.
     """
 
     U: Tensor
@@ -155,23 +380,30 @@ class GradientMPC(Controller):
         cfg = MPCConfig() if cfg is None else cfg
         if not isinstance(cfg, MPCConfig):
             raise ValueError(f"cfg must be an MPCConfig, got {type(cfg).__name__}")
-        super().__init__(dynamics, QuadraticCost() if cost is None else cost, cfg.horizon,
-                         cfg.limits)
+        super().__init__(
+            dynamics, QuadraticCost() if cost is None else cost, cfg.horizon, cfg.limits
+        )
         self.cfg = cfg
         self.register_buffer("U", torch.zeros(0, cfg.horizon, 0))
 
-    def reset(self, batch_size: int) -> None:
-        """Forget the warm start; the next call starts from ``U = 0`` for ``batch_size``."""
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        self.U = torch.zeros(batch_size, self.horizon, 0, dtype=self.U.dtype,
-                             device=self.U.device)
+    def reset(self, batch_size: int, num_dofs: int = 2) -> None:
+        """Forget the warm start: the next call starts from ``U = 0``.
+
+        Args:
+            batch_size: B.
+            num_dofs: D (2: pitch, yaw).
+        """
+        if batch_size < 1 or num_dofs < 1:
+            raise ValueError(
+                f"batch_size and num_dofs must be >= 1, got {batch_size}, {num_dofs}"
+            )
+        self.U = self.U.new_zeros(batch_size, self.horizon, num_dofs)
 
     def warm_start(self, U: Tensor) -> None:
         """Set the initial guess of the next call.
 
         Args:
-            U: ``(B, H, D)`` increments [rad]; projected onto the limits at the next call.
+            U: ``(B, H, D)`` increments [rad]; kept inside the limits at the next call.
         """
         if U.ndim != 3 or U.shape[1] != self.horizon:
             raise ValueError(f"U must have shape (B, H={self.horizon}, D), got {tuple(U.shape)}")
@@ -186,8 +418,6 @@ class GradientMPC(Controller):
             f"tolerance_grad={c.tolerance_grad}, tolerance_change={c.tolerance_change}"
         )
 
-    # ------------------------------------------------------------------------------------
-
     def rollout(self, x: Tensor, U: Tensor) -> Tensor:
         """Predicted states ``x_1 .. x_H`` ``(B, H, D)`` from ``x (B, D)`` under ``U (B, H, D)``."""
         states = []
@@ -201,14 +431,21 @@ class GradientMPC(Controller):
             x = nxt
         return torch.stack(states, dim=1)
 
-    def _evaluate(
-        self, P: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Per-episode objective ``(B,)``, per-DoF cost ``(B, D)``, ``U`` and states."""
-        V = torch.diff(P, dim=1, prepend=torch.zeros_like(P[:, :1]))  # (B, H, D)
-        U = reparametrize_controls(V, self.limits, theta)  # (B, H, D)
-        states = self.rollout(x, U)  # (B, H, D)
-        return (*self._cost(states, U, targets), U, states)
+    def evaluate(
+        self, x: Tensor, U: Tensor, targets: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Cost of a given sequence under the controller's model and cost.
+
+        Args:
+            x: ``(B, D)`` start [deg]. U: ``(B, H, D)`` increments [rad].
+            targets: ``(B, H, D)`` desired states [deg].
+
+        Returns:
+            per-episode objective ``(B,)``, per-DoF cost ``(B, D)`` and states ``(B, H, D)``.
+        """
+        states = self.rollout(x, U)
+        objective, cost = self._cost(states, U, targets)
+        return objective, cost, states
 
     def _cost(self, states: Tensor, U: Tensor, targets: Tensor) -> tuple[Tensor, Tensor]:
         c = self.cost(states, U, targets)
@@ -220,19 +457,21 @@ class GradientMPC(Controller):
             return c, c.unsqueeze(-1).expand(B, D)
         raise ValueError(f"cost must return shape {(B, D)} or {(B,)}, got {tuple(c.shape)}")
 
+    def _controls(self, P: Tensor, theta: Tensor | None) -> Tensor:
+        """``U (B, H, D)`` from the optimiser's variable ``P = cumsum(V)`` (module docstring)."""
+        V = torch.diff(P, dim=1, prepend=torch.zeros_like(P[:, :1]))
+        return reparametrize_controls(V, self.limits, theta)
+
     def _initial_guess(self, x: Tensor) -> Tensor:
         B, D = x.shape
         U0 = self.U
-        if U0.shape[0] not in (0, B):
+        if U0.numel() == 0 and U0.shape[0] in (0, B) and U0.shape[-1] in (0, D):
+            return x.new_zeros(B, self.horizon, D)
+        if U0.shape != (B, self.horizon, D):
             raise ValueError(
-                f"x has batch size {B} but the controller was reset for {U0.shape[0]} "
-                "episodes; call reset(batch_size) first"
+                f"x has shape {tuple(x.shape)} but the controller holds U of shape "
+                f"{tuple(U0.shape)}; call reset(batch_size={B}, num_dofs={D})"
             )
-        if U0.shape[0] == 0 or U0.shape[-1] == 0:
-            return torch.zeros(B, self.horizon, D, dtype=x.dtype, device=x.device)
-        if U0.shape[-1] != D:
-            raise ValueError(f"x has D = {D} DoFs but the warm start U has shape "
-                             f"{tuple(U0.shape)}; call reset(batch_size) first")
         return U0.to(dtype=x.dtype, device=x.device)
 
     def _solve(
@@ -240,49 +479,52 @@ class GradientMPC(Controller):
     ) -> ControlResult:
         if not x.is_floating_point():
             raise ValueError(f"x must be a floating-point tensor, got {x.dtype}")
-        U0 = self._initial_guess(x)
+        B, D = x.shape
+        c = self.cfg
         # Inputs may come from inference mode or carry a graph: use plain detached copies.
         with torch.inference_mode(False), torch.enable_grad():
             x = x.detach().clone()
             targets = targets.detach().to(x.dtype).clone()
             theta = None if theta is None else theta.detach().to(x.dtype).clone()
-            V = inverse_reparametrize_controls(U0.detach().clone(), self.limits, theta)
-            V = V.cumsum(dim=1).requires_grad_(True)
-            if self.cfg.optimizer == "lbfgs":
-                iters, evals = self._run_lbfgs(V, x, targets, theta)
+            U0 = self._initial_guess(x).detach().clone()
+            P0 = inverse_reparametrize_controls(U0, self.limits, theta).cumsum(dim=1)
+
+            def fun(Pflat: Tensor) -> tuple[Tensor, Tensor]:
+                P = Pflat.detach().view(B, self.horizon, D).requires_grad_(True)
+                objective = self.evaluate(x, self._controls(P, theta), targets)[0]
+                (grad,) = torch.autograd.grad(objective.sum(), P)
+                return objective.detach(), grad.reshape(B, -1)
+
+            start = P0.reshape(B, -1)
+            if c.optimizer == "lbfgs":
+                res = batched_lbfgs(fun, start, c.max_iterations, c.tolerance_grad,
+                                    c.tolerance_change, c.history_size)
+            elif c.optimizer == "adam":
+                res = batched_adam(fun, start, c.max_iterations, c.learning_rate,
+                                   c.tolerance_grad)
             else:
-                iters, evals = self._run_adam(V, x, targets, theta)
-            per_ep, cost, U, states = self._evaluate(V, x, targets, theta)
-            (grad,) = torch.autograd.grad(per_ep.sum(), V)
+                res = self._torch_lbfgs(fun, start)
         with torch.no_grad():
-            U = U.detach()
-            feasible = project_controls(U, self.limits, theta)
-            if not torch.equal(feasible, U):
-                U = feasible
-                states = self.rollout(x, U)
-                cost = self._cost(states, U, targets)[1]
-            B = x.shape[0]
+            U = self._controls(res.x.view(B, self.horizon, D), theta)
+            U = project_controls(U, self.limits, theta)
+            _, cost, states = self.evaluate(x, U, targets)
             self.U = torch.cat([U[:, 1:], U[:, -1:]], dim=1)
             return ControlResult(
                 u=U[:, 0].clone(),
                 U=U,
-                cost=cost.detach().clone(),
-                predicted=states.detach(),
-                iterations=torch.full((B,), iters, dtype=torch.long, device=x.device),
-                grad_norm=grad.flatten(1).norm(dim=1),
-                extras={
-                    "function_evaluations": torch.full(
-                        (B,), evals, dtype=torch.long, device=x.device
-                    )
-                },
+                cost=cost.clone(),
+                predicted=states,
+                iterations=res.iterations,
+                grad_norm=res.grad.norm(dim=-1),
+                extras={"function_evaluations": res.evaluations},
             )
 
-    def _run_lbfgs(
-        self, V: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None
-    ) -> tuple[int, int]:
+    def _torch_lbfgs(self, fun: Objective, start: Tensor) -> BatchedOptimResult:
+        """``torch.optim.LBFGS`` (strong Wolfe) on the summed costs of the whole batch."""
         c = self.cfg
+        P = start.detach().clone().requires_grad_(True)
         opt = torch.optim.LBFGS(
-            [V],
+            [P],
             lr=1.0,
             max_iter=c.max_iterations,
             tolerance_grad=c.tolerance_grad,
@@ -292,27 +534,16 @@ class GradientMPC(Controller):
         )
 
         def closure() -> Tensor:
-            loss = self._evaluate(V, x, targets, theta)[0].sum()
-            V.grad = torch.autograd.grad(loss, V)[0].contiguous()
-            return loss.detach()
+            value, grad = fun(P)
+            P.grad = grad.contiguous()
+            return value.sum()
 
         opt.step(closure)
-        state = opt.state[V]
-        return int(state.get("n_iter", 0)), int(state.get("func_evals", 0))
-
-    def _run_adam(
-        self, V: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None
-    ) -> tuple[int, int]:
-        c = self.cfg
-        opt = torch.optim.Adam([V], lr=c.learning_rate)
-        iters = evals = 0
-        while iters < c.max_iterations:
-            loss = self._evaluate(V, x, targets, theta)[0].sum()
-            V.grad = torch.autograd.grad(loss, V)[0].contiguous()
-            evals += 1
-            # Adam's loss is not monotone, so only the gradient test stops it early.
-            if V.grad.abs().max() <= c.tolerance_grad:
-                break
-            opt.step()
-            iters += 1
-        return iters, evals
+        state = opt.state[P]
+        B = start.shape[0]
+        value, grad = fun(P)
+        iters = torch.full((B,), int(state.get("n_iter", 0)), dtype=torch.long,
+                           device=start.device)
+        evals = torch.full((B,), int(state.get("func_evals", 0)), dtype=torch.long,
+                           device=start.device)
+        return BatchedOptimResult(P.detach(), value, grad, iters, evals)

@@ -286,6 +286,8 @@ class MPPI(Controller):
     than ``x`` draws there and the noise is copied over.
     """
 
+    _compile_options: dict[str, Any] = {}
+
     def __init__(
         self,
         dynamics: nn.Module,
@@ -343,7 +345,7 @@ class MPPI(Controller):
                             **self._eager_step.keywords,
                         ),
                         dynamic=False,
-                        mode=self.cfg.compile_mode,
+                        **self._compile_kwargs(),
                     )
                 out = self._compiled_step(self.dynamics, self.cost, *args)
                 if self.cfg.compile_mode == "reduce-overhead":
@@ -361,6 +363,11 @@ class MPPI(Controller):
                     stacklevel=3,
                 )
         return self._eager_step(self.dynamics, self.cost, *args)
+
+    def _compile_kwargs(self) -> dict[str, Any]:
+        if self._compile_options:
+            return {"options": dict(self._compile_options)}
+        return {"mode": self.cfg.compile_mode}
 
     def _noise(self, shape: tuple[int, ...], generator: GeneratorLike, like: Tensor) -> Tensor:
         """Standard normal ``(B, M, H, D)`` drawn outside the compiled graph."""
@@ -400,7 +407,8 @@ class MPPI(Controller):
                              None if theta is None else theta.detach().to(x))
         self.U = out["U_next"]
         u = out["U"][:, 0]
-        self.u_prev = u
+        # Contiguous copy: the compiled graph specialises on input strides (dynamic=False).
+        self.u_prev = u.clone(memory_format=torch.contiguous_format)
         return ControlResult(
             u=u,
             U=out["U"],

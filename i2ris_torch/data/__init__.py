@@ -9,6 +9,7 @@ from .bench import (
     BenchData,
     generate_bench_data,
     hysteresis,
+    hysteresis_width,
     load_bench_data,
     motor_sweeps,
 )
@@ -20,6 +21,7 @@ __all__ = [
     "DOF_NAMES",
     "generate_bench_data",
     "hysteresis",
+    "hysteresis_width",
     "load_bench_data",
     "motor_sweeps",
 ]

@@ -37,6 +37,7 @@ __all__ = [
     "load_bench_data",
     "motor_sweeps",
     "hysteresis",
+    "hysteresis_width",
 ]
 
 DOF_NAMES: tuple[str, ...] = ("pitch", "yaw")
@@ -178,6 +179,30 @@ def generate_bench_data(cfg: BenchDataConfig | None = None) -> BenchData:
     noise = rng.normal(0.0, 1.0, size=x_true.shape) * cfg.camera_noise_std_deg
     time = np.arange(base.shape[0]) / cfg.rate_hz
     return BenchData(time=time, theta=theta, x=x_true + noise, x_true=x_true)
+
+
+def hysteresis_width(
+    theta: np.ndarray, x: np.ndarray, window_rad: float = 0.5, bin_rad: float = 0.05
+) -> float:
+    """Loop width near the centre [deg]: mean over motor-angle bins in ``|theta| <=
+    window_rad`` of ``mean(x | falling) - mean(x | rising)`` (model-free; noise averages out).
+
+    Args:
+        theta: ``(T,)`` motor angles [rad] of one DoF, in time order.
+        x: ``(T,)`` tip angles [deg].
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    x = np.asarray(x, dtype=np.float64)
+    step = np.diff(theta)
+    th, xx = theta[1:], x[1:]
+    edges = np.arange(-window_rad, window_rad + 0.5 * bin_rad, bin_rad)
+    gaps = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        inside = (th >= lo) & (th < hi)
+        up, down = inside & (step > 0), inside & (step < 0)
+        if up.any() and down.any():
+            gaps.append(xx[down].mean() - xx[up].mean())
+    return float(np.mean(gaps)) if gaps else float("nan")
 
 
 def load_bench_data(path: str | Path | None = None) -> BenchData:

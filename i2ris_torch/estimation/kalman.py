@@ -45,21 +45,21 @@ class KalmanDiagnostics(NamedTuple):
     skipped: Tensor
 
 
-def _process_noise(Q: Tensor | float | None, P: Tensor) -> Tensor | None:
-    """``Q`` as something that adds to ``P (..., N, N)``: a scalar means ``q·I``."""
+def _predict(P: Tensor, Q: Tensor | float | None) -> Tensor:
+    """``P + Q`` for ``P (..., N, N)``; a scalar ``Q`` means ``q·I`` (added to the diagonal)."""
     if Q is None:
-        return None
+        return P
     n = P.shape[-1]
-    if not isinstance(Q, Tensor):
-        return float(Q) * torch.eye(n, dtype=P.dtype, device=P.device)
-    if Q.dim() == 0:
-        return Q.to(P) * torch.eye(n, dtype=P.dtype, device=P.device)
+    if not isinstance(Q, Tensor) or Q.dim() == 0:
+        out = P.clone()
+        out.diagonal(dim1=-2, dim2=-1).add_(Q if not isinstance(Q, Tensor) else Q.to(P))
+        return out
     if Q.dim() < 2 or Q.shape[-2:] != (n, n):
         raise ValueError(
             f"Q must be a scalar (meaning q*I) or have trailing shape ({n}, {n}), "
             f"got shape {tuple(Q.shape)}"
         )
-    return Q.to(P)
+    return P + Q.to(P)
 
 
 def kalman_update(
@@ -117,34 +117,35 @@ def kalman_update(
         ) from None
 
     # Predict: random-walk state, P <- P + Q (paper eq. P_{k+1|k} = P_k + Q').
-    Qm = _process_noise(Q, P)
-    P_pred = P if Qm is None else P + Qm  # (..., N, N)
+    P_pred = _predict(P, Q)  # (..., N, N)
 
-    w_d = w.to(dt)
-    H_d = H.to(dt)
-    z_d = z.to(dt)
-    valid = torch.isfinite(z_d) & torch.isfinite(H_d).all(-1) & torch.isfinite(R_t) & (R_t >= 0)
+    w_d, H_d, z_d = w.to(dt), H.to(dt), z.to(dt)
+    # One finiteness test for z, every entry of H and R (a NaN or inf anywhere propagates).
+    valid = torch.isfinite(z_d + H_d.sum(-1) + R_t) & (R_t >= 0)
     if mask is not None:
         valid = valid & mask
     # Sanitise so that skipped elements compute finite numbers that are then discarded.
     zero = torch.zeros((), dtype=dt, device=P.device)
+    one = torch.ones((), dtype=dt, device=P.device)
     H_s = torch.where(valid.unsqueeze(-1), H_d, zero)
     z_s = torch.where(valid, z_d, zero)
-    R_s = torch.where(valid, R_t, torch.ones((), dtype=dt, device=P.device))
+    R_s = torch.where(valid, R_t, one)
 
     PH = (P_pred @ H_s.unsqueeze(-1)).squeeze(-1)  # (..., N)
     S = (H_s * PH).sum(-1) + R_s  # (...)
     valid = valid & (S > 0) & torch.isfinite(S)
-    S_safe = torch.where(valid, S, torch.ones((), dtype=dt, device=P.device))
+    S_safe = torch.where(valid, S, one)
     K = torch.where(valid.unsqueeze(-1), PH / S_safe.unsqueeze(-1), zero)  # (..., N)
     innovation = torch.where(valid, z_s - (H_s * w_d).sum(-1), zero)  # (...)
-    w_new = w_d + K * innovation.unsqueeze(-1)
+    w_new = torch.addcmul(w_d, K, innovation.unsqueeze(-1))
 
-    # Joseph form: stays PSD even with a rounded gain; with K = 0 it returns P_pred exactly.
-    eye = torch.eye(n, dtype=dt, device=P.device)
-    A = eye - K.unsqueeze(-1) * H_s.unsqueeze(-2)  # (..., N, N)
-    KKt = K.unsqueeze(-1) * K.unsqueeze(-2)
-    P_new = A @ P_pred @ A.transpose(-1, -2) + R_s[..., None, None] * KKt
+    # Joseph form (I - K H^T) P (I - K H^T)^T + R K K^T, evaluated through the rank-1 factors
+    # in O(N^2): AP = P - K (P H)^T (P symmetric), then (AP) A^T = AP - (AP H) K^T. First-order
+    # errors in K cancel (the Joseph property); with K = 0 it returns P_pred exactly.
+    AP = P_pred - K.unsqueeze(-1) * PH.unsqueeze(-2)  # (..., N, N)
+    APH = (AP @ H_s.unsqueeze(-1)).squeeze(-1)  # (..., N)
+    v = APH - R_s.unsqueeze(-1) * K
+    P_new = AP - v.unsqueeze(-1) * K.unsqueeze(-2)
     P_new = 0.5 * (P_new + P_new.transpose(-1, -2))
 
     diag = KalmanDiagnostics(

@@ -83,7 +83,8 @@ class TipAngleEstimator(nn.Module):
         innov = torch.where(ok, z - x_pred, torch.zeros_like(z))
         # Model-error variance: what the innovations carry beyond their expected part.
         a = cfg.innovation_decay
-        ms = torch.where(ok, a * self.innovation_ms + (1.0 - a) * innov.square(), self.innovation_ms)
+        ms_new = a * self.innovation_ms + (1.0 - a) * innov.square()
+        ms = torch.where(ok, ms_new, self.innovation_ms)
         q_model = (ms - (r + p_base)).clamp_min(0.0)
         q = cfg.process_noise_min + q_model
         # The scalar case (N = 1, H = 1) of the batched linear Kalman step.

@@ -175,6 +175,7 @@ class RBFIdentifier(nn.Module):
         cov = self.covariance
         out = super()._apply(fn, recurse)
         self.covariance = cov.to(device=self.weights.device, dtype=self._cov_dtype())
+        self._refresh()  # rebuild the folded constants at the new precision
         return out
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001

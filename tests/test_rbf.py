@@ -1,0 +1,394 @@
+"""Tests of the RBF identifier and its Kalman weight update (SPEC §4-5)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+from sklearn.cluster import KMeans
+
+from i2ris_torch.config import KalmanConfig, RBFConfig
+from i2ris_torch.models.rbf import RBFIdentifier
+from i2ris_torch.types import Dynamics
+
+
+def _toy_bench(T: int = 1500, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous sine sweeps through a tanh envelope with camera noise (float64)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(T + 1) / 10.0
+    theta = np.stack([3.0 * np.sin(2 * np.pi * 0.03 * t),
+                      2.5 * np.sin(2 * np.pi * 0.05 * t + 1.0)], axis=-1)
+    x = 45.0 * np.tanh(theta * 20.0 / 45.0) + 0.5 * rng.standard_normal(theta.shape)
+    return x[:-1], np.diff(theta, axis=0), x[1:]
+
+
+@pytest.fixture(scope="module")
+def toy_model() -> RBFIdentifier:
+    x, u, xn = _toy_bench()
+    return RBFIdentifier.from_data(x, u, xn, RBFConfig(), KalmanConfig())
+
+
+def _naive_f_hat(model: RBFIdentifier, x: torch.Tensor, u: torch.Tensor,
+                 w: torch.Tensor) -> torch.Tensor:
+    """SPEC §4 written literally: standardise, Gaussian basis, phi^T w. x, u (B, D); w (B, D, N)."""
+    s = torch.stack([(x - model.input_mean[:, 0]) / model.input_std[:, 0],
+                     (u - model.input_mean[:, 1]) / model.input_std[:, 1]], dim=-1)  # (B, D, 2)
+    d2 = ((s.unsqueeze(-2) - model.centers) ** 2).sum(-1)  # (B, D, N)
+    phi = torch.exp(-d2 / (2 * model.widths**2))
+    return (phi * w).sum(-1)
+
+
+def test_satisfies_dynamics_protocol_and_shapes(toy_model):
+    m = toy_model
+    assert isinstance(m, Dynamics)
+    x = torch.zeros(3, 2)
+    u = torch.full((3, 2), 0.05)
+    assert m(x, u).shape == (3, 2)
+    m.reset(batch_size=4)
+    assert m.weights.shape == (4, 2, 10) and m.covariance.shape == (4, 2, 10, 10)
+    assert m(torch.zeros(4, 2), torch.zeros(4, 2)).shape == (4, 2)
+    assert m(torch.zeros(4, 7, 2), torch.full((4, 7, 2), 0.1)).shape == (4, 7, 2)
+    assert m.f_hat(torch.zeros(4, 7, 5, 2), torch.zeros(4, 7, 5, 2)).shape == (4, 7, 5, 2)
+    assert m.predict_next(torch.zeros(4, 1, 2), torch.zeros(4, 6, 2)).shape == (4, 6, 2)
+    with pytest.raises(ValueError, match="leading dim B=4"):
+        m(torch.zeros(3, 2), torch.zeros(3, 2))
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 2\)"):
+        m(torch.zeros(4, 3), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="x must have shape"):
+        m.update(torch.zeros(3, 2), torch.zeros(3, 2), torch.zeros(3, 2))
+    m.reset(batch_size=1)
+
+
+def test_forward_matches_literal_formula_float64(toy_model):
+    m = copy.deepcopy(toy_model).to(torch.float64)
+    g = torch.Generator().manual_seed(0)
+    m.reset(5)
+    m.weights.add_(torch.randn(5, 2, 10, generator=g, dtype=torch.float64))
+    x = 15 * torch.randn(5, 2, generator=g, dtype=torch.float64)
+    u = 0.1 * torch.randn(5, 2, generator=g, dtype=torch.float64)
+    f = _naive_f_hat(m, x, u, m.weights)
+    torch.testing.assert_close(m.f_hat(x, u), f, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(m(x, u), x + f * u, rtol=1e-12, atol=1e-12)
+    # (B, M, D): each episode's weights broadcast over the samples.
+    xs = x.unsqueeze(1).expand(5, 3, 2) + torch.arange(3.0, dtype=torch.float64)[:, None]
+    us = u.unsqueeze(1).expand(5, 3, 2)
+    for j in range(3):
+        torch.testing.assert_close(m.f_hat(xs, us)[:, j],
+                                   _naive_f_hat(m, xs[:, j], us[:, j], m.weights))
+
+
+def test_slope_of_toy_envelope(toy_model):
+    """Pretrained on tanh(20 theta / 45) data: f_hat near the centre ~ 20 deg/rad (SPEC §2).
+
+    Sine sweeps put (x, u) on an ellipse (|u| largest at x = 0), so evaluate on the data:
+    at x = 0 with the sweep's peak increments (0.0565 and 0.0785 rad). Measured: 20.3 / 17.0
+    against the envelope's 20 (secant slope over one step, 19.9 / 19.8, minus noise bias).
+    """
+    u = torch.tensor([[0.0565, 0.0785], [-0.0565, -0.0785]])
+    f = toy_model.f_hat(torch.zeros(2, 2), u)
+    assert ((f - 20.0).abs() < 3.5).all(), f
+
+
+def test_gradcheck_float64(toy_model):
+    m = copy.deepcopy(toy_model).to(torch.float64)
+    g = torch.Generator().manual_seed(1)
+    m.reset(2)
+    x = (10 * torch.randn(2, 3, 2, generator=g, dtype=torch.float64)).requires_grad_()
+    u = (0.1 * torch.randn(2, 3, 2, generator=g, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(m, (x, u), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(m.f_hat, (x, u), eps=1e-6, atol=1e-6)
+
+
+def test_fit_centers_match_sklearn_and_width_rule():
+    x, u, xn = _toy_bench()
+    m = RBFIdentifier(2, 10).fit_centers(x, u, seed=0, n_init=10)
+    for d in range(2):
+        pair = np.stack([x[:, d], u[:, d]], axis=-1)
+        mean, std = pair.mean(0), pair.std(0, ddof=1)
+        km = KMeans(n_clusters=10, random_state=0, n_init=10).fit((pair - mean) / std)
+        np.testing.assert_allclose(m.input_mean[d].numpy(), mean, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(m.input_std[d].numpy(), std, rtol=1e-6)
+        np.testing.assert_allclose(m.centers[d].numpy(), km.cluster_centers_, atol=1e-6)
+        c = km.cluster_centers_
+        d_max = np.max(np.linalg.norm(c[:, None] - c[None], axis=-1))
+        np.testing.assert_allclose(m.widths[d].numpy(), d_max / math.sqrt(20), rtol=1e-6)
+
+
+def test_pretrain_is_ridge_least_squares():
+    x, u, xn = _toy_bench()
+    m = RBFIdentifier(2, 10).to(torch.float64).fit_centers(x, u)
+    ridge = 1e-2
+    out = m.pretrain(x, u, xn, ridge=ridge)
+    xt, ut = torch.tensor(x), torch.tensor(u)
+    for d in range(2):
+        onehot = torch.zeros(1, 2, 10, dtype=torch.float64)
+        A = []
+        for i in range(10):
+            onehot.zero_()
+            onehot[0, d, i] = 1.0
+            A.append(_naive_f_hat(m, xt, ut, onehot)[:, d] * ut[:, d])
+        A = torch.stack(A, -1).numpy()
+        z = xn[:, d] - x[:, d]
+        lam = ridge * np.trace(A.T @ A) / 10
+        w = np.linalg.solve(A.T @ A + lam * np.eye(10), A.T @ z)
+        np.testing.assert_allclose(m.prior_weights[d].numpy(), w, rtol=1e-8, atol=1e-8)
+        e = z - A @ w
+        assert out["rmse"][d] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-10)
+        # Camera noise 0.5 deg: the increment carries 2 * 0.25 deg^2; lag-1 finds most of it.
+        assert 0.15 < out["noise_var"][d] < 0.3
+    assert torch.allclose(m.weights[0], m.prior_weights)
+
+
+def test_reset_prior_copies_and_random_init_is_seeded(toy_model):
+    m = toy_model
+    m.reset(3)
+    assert torch.equal(m.weights, m.prior_weights.expand(3, 2, 10))
+    m.weights[0].add_(1.0)  # each episode owns its copy
+    assert torch.equal(m.weights[1], m.prior_weights)
+    eye = torch.eye(10, dtype=torch.float64)
+    torch.testing.assert_close(m.covariance, eye.expand(3, 2, 10, 10))
+    r = RBFIdentifier(2, 10, init="random")
+    r.load_state_dict(m.state_dict())
+    r.reset(4, generator=torch.Generator().manual_seed(5))
+    w1 = r.weights.clone()
+    r.reset(4, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(w1, r.weights)
+    assert not torch.equal(w1[0], w1[1])
+    m.reset(1)
+
+
+def test_state_dict_round_trip(toy_model):
+    m = toy_model
+    m.reset(3)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 2, generator=g) * 5
+    m.update(x, torch.full((3, 2), 0.05), x + 1.0)
+    other = RBFIdentifier(2, 10)
+    other.load_state_dict(m.state_dict())
+    assert other.weights.shape == (3, 2, 10) and other.covariance.dtype == torch.float64
+    for k, v in m.state_dict().items():
+        assert torch.equal(other.state_dict()[k], v), k
+    xs, us = torch.randn(3, 4, 2, generator=g), torch.randn(3, 4, 2, generator=g) * 0.1
+    assert torch.equal(other(xs, us), m(xs, us))
+    m.reset(1)
+
+
+def test_save_load_asset(toy_model, tmp_path):
+    pt, js = toy_model.save(tmp_path / "ident", {"note": "toy"})
+    assert pt.is_file() and js.is_file()
+    loaded = RBFIdentifier.load(tmp_path / "ident", rbf=RBFConfig(init="random"))
+    assert loaded.init == "random"
+    x, u = torch.randn(5, 2) * 10, torch.randn(5, 2) * 0.1
+    torch.testing.assert_close(loaded(x, u), toy_model(x, u), rtol=1e-6, atol=1e-5)
+    with pytest.raises(ValueError, match="num_basis"):
+        RBFIdentifier.load(tmp_path / "ident", rbf=RBFConfig(num_basis=12))
+
+
+def test_dtype_and_device(toy_model, device, dtype):
+    m = RBFIdentifier(2, 10)
+    m.load_state_dict(toy_model.state_dict())
+    m = m.to(device=device, dtype=dtype)
+    m.reset(2)
+    assert m.weights.dtype == dtype and m.covariance.dtype == torch.float64
+    assert m.weights.device.type == device.type
+    x = torch.randn(2, 8, 2, device=device, dtype=dtype) * 10
+    u = torch.randn(2, 8, 2, device=device, dtype=dtype) * 0.1
+    y = m(x, u)
+    assert y.dtype == dtype and y.device.type == device.type
+    step = m.update(x[:, 0], u[:, 0], y[:, 0] + 0.1)
+    assert step.innovation.dtype == dtype and step.skipped.shape == (2, 2)
+    assert torch.isfinite(m.weights).all()
+
+
+def test_batched_update_equals_per_episode_loop(toy_model):
+    """B x D episodes in one call == B separate identifiers (float64, 1e-12)."""
+    B, steps = 5, 30
+    g = torch.Generator().manual_seed(11)
+    batched = RBFIdentifier(2, 10, init="random")
+    batched.load_state_dict(toy_model.state_dict())
+    batched = batched.to(torch.float64)
+    batched.reset(B, generator=torch.Generator().manual_seed(0))
+    singles = []
+    for b in range(B):
+        s = RBFIdentifier(2, 10).to(torch.float64)
+        s.load_state_dict(batched.state_dict())
+        s.reset(1)
+        s.weights.copy_(batched.weights[b : b + 1])
+        singles.append(s)
+    for _ in range(steps):
+        x = 10 * torch.randn(B, 2, generator=g, dtype=torch.float64)
+        u = 0.1 * torch.randn(B, 2, generator=g, dtype=torch.float64)
+        u[0, 1] = 0.0
+        xn = x + 18 * u + 0.5 * torch.randn(B, 2, generator=g, dtype=torch.float64)
+        xn[2, 0] = float("nan")
+        batched.update(x, u, xn)
+        for b, s in enumerate(singles):
+            s.update(x[b : b + 1], u[b : b + 1], xn[b : b + 1])
+    for b, s in enumerate(singles):
+        torch.testing.assert_close(batched.weights[b], s.weights[0], rtol=0, atol=1e-12)
+        torch.testing.assert_close(batched.covariance[b], s.covariance[0], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("preset", ["paper", "default"])
+def test_ratio_and_increment_forms_agree(toy_model, preset):
+    """Same information (SPEC §5): ratio z = dx/u, H = phi, R/u^2 == increment z = dx, H = u phi."""
+    g = torch.Generator().manual_seed(4)
+    models = {}
+    for form in ("increment", "ratio"):
+        m = RBFIdentifier(2, 10, KalmanConfig(preset=preset, measurement=form))
+        m.load_state_dict(toy_model.state_dict())
+        m = m.to(torch.float64)
+        m.reset(3)
+        models[form] = m
+    for _ in range(40):
+        x = 10 * torch.randn(3, 2, generator=g, dtype=torch.float64)
+        u = 0.05 + 0.1 * torch.rand(3, 2, generator=g, dtype=torch.float64)
+        xn = x + 18 * u + 0.5 * torch.randn(3, 2, generator=g, dtype=torch.float64)
+        a = models["increment"].update(x, u, xn)
+        b = models["ratio"].update(x, u, xn)
+        torch.testing.assert_close(a.prediction_error, b.prediction_error, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(models["increment"].weights, models["ratio"].weights,
+                               rtol=1e-7, atol=1e-7)
+
+
+def test_presets_and_overrides(toy_model):
+    x = torch.tensor([[10.0, -5.0]], dtype=torch.float64)
+    xn = torch.tensor([[11.0, -4.0]], dtype=torch.float64)
+    m = RBFIdentifier(2, 10).to(torch.float64)
+    m.load_state_dict(toy_model.state_dict())
+    k = m.kalman
+    mev = m.model_error_var
+    expected = mev + k.noise_law_coeff * (x.abs() + xn.abs()) + 2 * k.camera_noise_var
+    torch.testing.assert_close(m._increment_variance(x, xn), expected)
+    # One default-preset step from P0 = I: S = H^T (I + 1e-4 I) H + R.
+    u = torch.tensor([[0.05, 0.05]], dtype=torch.float64)
+    m.reset(1)
+    step = m.update(x, u, xn)
+    H = u.unsqueeze(-1) * _basis(m, x, u)
+    S = (1 + 1e-4) * (H * H).sum(-1) + expected
+    torch.testing.assert_close(step.innovation_variance, S, rtol=1e-12, atol=1e-12)
+    # Paper preset: R' = 0.1 in ratio units, Q' = 0.07, P0 = I.
+    p = RBFIdentifier(2, 10, KalmanConfig(preset="paper", measurement="ratio")).to(torch.float64)
+    p.load_state_dict(toy_model.state_dict())
+    p.reset(1)
+    step = p.update(x, u, xn)
+    S = 1.07 * (_basis(p, x, u) ** 2).sum(-1) + 0.1
+    torch.testing.assert_close(step.innovation_variance, S, rtol=1e-12, atol=1e-12)
+    # Explicit values override the preset.
+    o = RBFIdentifier(2, 10, KalmanConfig(preset="paper", p0=2.0, process_noise=0.0,
+                                          measurement_noise=0.3)).to(torch.float64)
+    o.load_state_dict(toy_model.state_dict())
+    o.reset(1)
+    torch.testing.assert_close(o.covariance[0, 0], 2.0 * torch.eye(10, dtype=torch.float64))
+    step = o.update(x, u, xn)
+    H = u.unsqueeze(-1) * _basis(o, x, u)
+    torch.testing.assert_close(step.innovation_variance, 2.0 * (H * H).sum(-1) + 0.3)
+
+
+def _basis(m: RBFIdentifier, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    eye = torch.eye(10, dtype=x.dtype).expand(2, 10, 10)  # (D, N, N)
+    return torch.stack([_naive_f_hat(m, x, u, eye[:, i].unsqueeze(0)) for i in range(10)], -1)
+
+
+def test_skip_and_never_nan_float32_1e5_updates(toy_model):
+    """10^5 float32 updates (B = 1000 x D = 2 x 50 steps) with exact zeros and NaNs."""
+    m = RBFIdentifier(2, 10, init="random")
+    m.load_state_dict(toy_model.state_dict())
+    m.reset(1000, generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(1)
+    x = torch.zeros(1000, 2)
+    for _ in range(50):
+        u = 0.1 * torch.randn(1000, 2, generator=g)
+        u[torch.rand(1000, 2, generator=g) < 0.1] = 0.0
+        xn = x + 18 * u + 0.5 * torch.randn(1000, 2, generator=g)
+        xn[torch.rand(1000, 2, generator=g) < 0.1] = float("nan")
+        w_before, P_before = m.weights.clone(), m.covariance.clone()
+        step = m.update(x, u, xn)
+        skip = (u == 0) | xn.isnan()
+        assert torch.equal(step.skipped, skip)
+        assert torch.equal(m.weights[skip], w_before[skip])
+        eye = torch.eye(10, dtype=torch.float64)
+        torch.testing.assert_close(m.covariance[skip], (P_before + 1e-4 * eye)[skip])
+        assert torch.isfinite(step.innovation).all() and torch.isfinite(step.gain_norm).all()
+        x = torch.where(xn.isnan(), x, xn).clamp(-40, 40)
+    assert torch.isfinite(m.weights).all()
+    P = m.covariance
+    assert torch.equal(P, P.transpose(-1, -2))
+    eig = torch.linalg.eigvalsh(P)
+    assert (eig[..., 0] >= -1e-6 * eig[..., -1]).all()
+
+
+def test_compiles_fullgraph(toy_model):
+    """No data-dependent Python branching or .item() in forward (torch.compile-friendly)."""
+    m = RBFIdentifier(2, 10)
+    m.load_state_dict(toy_model.state_dict())
+    m.reset(2)
+    x, u = torch.randn(2, 16, 2) * 10, torch.randn(2, 16, 2) * 0.1
+    compiled = torch.compile(m, fullgraph=True, dynamic=False)
+    torch.testing.assert_close(compiled(x, u), m(x, u), rtol=1e-6, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# On the plant (SPEC §3 default: output disturbance, load 0.03 x sin(10 x [rad]) switched on)
+# ---------------------------------------------------------------------------------------------
+
+
+def _plant_run(kalman: KalmanConfig, init: str, seed: int, batch: int = 16, steps: int = 400,
+               amp: float = 0.05) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """400 steps of random motor increments; one-step prediction RMSE over the last 100.
+
+    Increments ``u = clip(-0.05 theta + amp eps, +-0.2)`` (eps ~ N(0, 1); the weak pull
+    keeps the motor near the working region, |x| of a few to ~15 deg; amp = 0.05 rad is the
+    bench data's increment std). The identifier sees the measured z and the applied
+    increment; the frozen copy keeps the episode's initial weights.
+
+    Returns:
+        pooled RMSE per DoF with updates ``(D,)``, frozen ``(D,)``, per-episode ratio ``(B, D)``.
+    """
+    from i2ris_torch.models.plant import I2RISPlant
+
+    plant = I2RISPlant.pretrained(dtype=torch.float64)
+    assert plant.cfg.load_coeff > 0
+    z = plant.reset(batch, generator=torch.Generator().manual_seed(seed))
+    ident = RBFIdentifier.pretrained(kalman=kalman, rbf=RBFConfig(init=init)).double()
+    ident.reset(batch, generator=torch.Generator().manual_seed(seed + 100))
+    frozen = copy.deepcopy(ident)
+    gu = torch.Generator().manual_seed(seed + 200)
+    err_upd, err_frz = [], []
+    for _ in range(steps):
+        theta = plant.theta.clone()
+        eps = torch.randn(batch, 2, generator=gu, dtype=torch.float64)
+        z_next = plant.step((-0.05 * theta + amp * eps).clamp(-0.2, 0.2))
+        u = plant.theta - theta  # the applied increment (after motor clipping)
+        err_frz.append(z_next - frozen(z, u))
+        err_upd.append(ident.update(z, u, z_next).prediction_error)
+        z = z_next
+    eu = torch.stack(err_upd)[-100:]  # (100, B, D)
+    ef = torch.stack(err_frz)[-100:]
+    assert torch.isfinite(eu).all() and torch.isfinite(ident.weights).all()
+    per = (eu.square().mean(0) / ef.square().mean(0)).sqrt()
+    return eu.square().mean((0, 1)).sqrt(), ef.square().mean((0, 1)).sqrt(), per
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_plant_adaptation_from_random_init(seed):
+    """Paper init w0 ~ N(0, I): updates (default preset) cut the last-100 RMSE by >= 30%."""
+    upd, frz, _ = _plant_run(KalmanConfig(preset="default"), "random", seed)
+    assert (upd <= 0.7 * frz).all(), (upd, frz)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_plant_pretrained_default_preset_never_worse(seed):
+    """Pretrained weights + default preset: updated one-step RMSE <= frozen, per DoF."""
+    upd, frz, _ = _plant_run(KalmanConfig(preset="default"), "pretrained", seed)
+    assert (upd <= frz).all(), (upd, frz)
+
+
+def test_plant_paper_preset_chases_noise():
+    """SPEC §5: the paper's R' = 0.1 is far below the noise on z = dx/u in deg/rad units, so the
+    filter chases measurement noise and one-step prediction degrades (kept, reported)."""
+    upd, frz, _ = _plant_run(KalmanConfig(preset="paper", measurement="ratio"), "pretrained", 0)
+    assert (upd > frz).all(), (upd, frz)
