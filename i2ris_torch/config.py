@@ -309,7 +309,9 @@ class MPPIConfig(_Validated):
 
     ``include_nominal`` makes sample 0 the warm-started nominal itself (zero noise), in both
     sampling modes; off in the paper preset (Algorithm 1 samples only the random walk).
-    ``compile_mode`` is passed to ``torch.compile`` (``reduce-overhead`` = CUDA graphs).
+    ``compile_mode``: ``auto`` = inductor with its C++ wrapper on CPU (lowest per-call
+    overhead), plain inductor on GPU; any other value is passed to ``torch.compile(mode=...)``
+    (``reduce-overhead`` = CUDA graphs).
     """
 
     num_samples: int = _num(20, ge=1)
@@ -322,7 +324,9 @@ class MPPIConfig(_Validated):
     temperature_iterations: int = _num(12, ge=1)
     include_nominal: bool = False
     compile: bool = True
-    compile_mode: Literal["default", "reduce-overhead", "max-autotune-no-cudagraphs"] = "default"
+    compile_mode: Literal[
+        "auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"
+    ] = "auto"
     limits: ControlLimits = field(default_factory=ControlLimits)
 
 
@@ -335,7 +339,9 @@ class MPCConfig(_Validated):
     strong-Wolfe line search on the whole batch as one problem; ``adam`` uses
     ``learning_rate`` (L-BFGS takes the unit quasi-Newton step). ``tolerance_grad`` bounds the
     largest gradient entry per episode; ``tolerance_change`` bounds the step and the relative
-    change of the cost (absolute cost change for ``torch_lbfgs``).
+    change of the cost (absolute cost change for ``torch_lbfgs``). ``probe_step`` > 0 gives
+    ``lbfgs`` a diagonal initial Hessian from one extra gradient (0: the ``gamma·I`` of
+    ``torch.optim.LBFGS``).
     """
 
     horizon: int = _num(20, ge=1)
@@ -345,6 +351,7 @@ class MPCConfig(_Validated):
     tolerance_change: float = _num(1e-9, ge=0.0)
     learning_rate: float = _num(0.01, gt=0.0)
     history_size: int = _num(10, ge=1)
+    probe_step: float = _num(1e-2, ge=0.0)
     limits: ControlLimits = field(default_factory=ControlLimits)
 
 

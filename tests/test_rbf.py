@@ -187,6 +187,34 @@ def test_save_load_asset(toy_model, tmp_path):
         RBFIdentifier.load(tmp_path / "ident", rbf=RBFConfig(num_basis=12))
 
 
+def test_load_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        RBFIdentifier.load(tmp_path / "nothing")
+    (tmp_path / "bad.pt").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="cannot read identifier asset"):
+        RBFIdentifier.load(tmp_path / "bad")
+
+
+def test_shipped_asset_reproduces_from_bench_data():
+    """The asset is what train/fit_identifier.py fits on the shipped CSV (float64)."""
+    import json
+    from importlib import resources
+
+    from i2ris_torch.data import load_bench_data
+
+    x, u, xn = load_bench_data().transitions()
+    shipped = RBFIdentifier.pretrained(dtype=torch.float64)
+    assert RBFIdentifier.pretrained().centers.dtype == torch.get_default_dtype()
+    refit = RBFIdentifier.from_data(x, u, xn).double()  # float32 buffers: agree to ~1e-7
+    for k in RBFIdentifier._ASSET_BUFFERS:
+        torch.testing.assert_close(getattr(refit, k), getattr(shipped, k), rtol=1e-6, atol=1e-6)
+    meta = json.loads((resources.files("i2ris_torch") / "assets" / "identifier.json").read_text())
+    pred = shipped(torch.tensor(x), torch.tensor(u))
+    rmse = (pred - torch.tensor(xn)).square().mean(0).sqrt()
+    np.testing.assert_allclose(rmse.numpy(), meta["fit"]["rmse"], rtol=1e-9)
+    assert (rmse < 0.8).all()  # measured 0.745 / 0.744 deg (camera noise alone: ~0.6-0.7)
+
+
 def test_dtype_and_device(toy_model, device, dtype):
     m = RBFIdentifier(2, 10)
     m.load_state_dict(toy_model.state_dict())
@@ -333,62 +361,98 @@ def test_compiles_fullgraph(toy_model):
 
 # ---------------------------------------------------------------------------------------------
 # On the plant (SPEC §3 default: output disturbance, load 0.03 x sin(10 x [rad]) switched on)
+#
+# Measured (shipped assets, float64, B = 16 episodes, last 100 of 400 steps, one-step RMSE of
+# the measured z [deg] pooled per DoF pitch/yaw; seeds 0 | 1; amp = 0.05 as in the tests):
+#   w0 ~ N(0, I), default preset:  updated 0.515/0.505 | 0.508/0.510, frozen 1.075/1.029 |
+#                                  1.047/1.013 -> ratio 0.48-0.50 (>= 50% lower; worst single
+#                                  episode 0.58)
+#   pretrained, default preset:    updated 0.399/0.369 | 0.383/0.402, frozen 0.416/0.383 |
+#                                  0.398/0.414 -> ratio 0.958-0.970 (worst single episode 1.001,
+#                                  1 of 32 episode-DoFs above 1)
+#   paper preset (ratio form; the increment form gives identical numbers): updated
+#                                  5.02/5.91 | 67.3/60.2 from either start (12-170x the
+#                                  pretrained frozen RMSE, 5-64x the random one): chases noise
+#   oracle (true noise-free increment) 0.34 deg: the measurement-noise floor of this metric.
+# With amp = 0.1 (|u| up to the 0.2 clip, beyond most bench increments): random+default 0.52-0.55
+# of frozen, pretrained+default 0.988-0.990 (worst episode 1.007), paper 4-13x frozen.
 # ---------------------------------------------------------------------------------------------
 
 
-def _plant_run(kalman: KalmanConfig, init: str, seed: int, batch: int = 16, steps: int = 400,
-               amp: float = 0.05) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+_PLANT_CASES = {
+    "random_default": (KalmanConfig(preset="default"), "random"),
+    "pretrained_default": (KalmanConfig(preset="default"), "pretrained"),
+    "paper": (KalmanConfig(preset="paper", measurement="ratio"), "pretrained"),
+}
+
+
+def _plant_run(seed: int, batch: int = 16, steps: int = 400,
+               amp: float = 0.05) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
     """400 steps of random motor increments; one-step prediction RMSE over the last 100.
 
     Increments ``u = clip(-0.05 theta + amp eps, +-0.2)`` (eps ~ N(0, 1); the weak pull
     keeps the motor near the working region, |x| of a few to ~15 deg; amp = 0.05 rad is the
-    bench data's increment std). The identifier sees the measured z and the applied
-    increment; the frozen copy keeps the episode's initial weights.
+    bench data's increment std). Every identifier of ``_PLANT_CASES`` sees the same measured
+    z and applied increments; its frozen copy keeps the episode's initial weights.
 
     Returns:
-        pooled RMSE per DoF with updates ``(D,)``, frozen ``(D,)``, per-episode ratio ``(B, D)``.
+        per case: pooled RMSE per DoF with updates ``(D,)``, frozen ``(D,)``, and the
+        per-episode ratio ``(B, D)``.
     """
     from i2ris_torch.models.plant import I2RISPlant
 
     plant = I2RISPlant.pretrained(dtype=torch.float64)
     assert plant.cfg.load_coeff > 0
     z = plant.reset(batch, generator=torch.Generator().manual_seed(seed))
-    ident = RBFIdentifier.pretrained(kalman=kalman, rbf=RBFConfig(init=init)).double()
-    ident.reset(batch, generator=torch.Generator().manual_seed(seed + 100))
-    frozen = copy.deepcopy(ident)
+    idents, frozens = {}, {}
+    for name, (kalman, init) in _PLANT_CASES.items():
+        ident = RBFIdentifier.pretrained(kalman, RBFConfig(init=init), dtype=torch.float64)
+        ident.reset(batch, generator=torch.Generator().manual_seed(seed + 100))
+        idents[name], frozens[name] = ident, copy.deepcopy(ident)
     gu = torch.Generator().manual_seed(seed + 200)
-    err_upd, err_frz = [], []
+    err_upd: dict[str, list[torch.Tensor]] = {name: [] for name in idents}
+    err_frz: dict[str, list[torch.Tensor]] = {name: [] for name in idents}
     for _ in range(steps):
         theta = plant.theta.clone()
         eps = torch.randn(batch, 2, generator=gu, dtype=torch.float64)
         z_next = plant.step((-0.05 * theta + amp * eps).clamp(-0.2, 0.2))
         u = plant.theta - theta  # the applied increment (after motor clipping)
-        err_frz.append(z_next - frozen(z, u))
-        err_upd.append(ident.update(z, u, z_next).prediction_error)
+        for name, ident in idents.items():
+            err_frz[name].append(z_next - frozens[name](z, u))
+            err_upd[name].append(ident.update(z, u, z_next).prediction_error)
         z = z_next
-    eu = torch.stack(err_upd)[-100:]  # (100, B, D)
-    ef = torch.stack(err_frz)[-100:]
-    assert torch.isfinite(eu).all() and torch.isfinite(ident.weights).all()
-    per = (eu.square().mean(0) / ef.square().mean(0)).sqrt()
-    return eu.square().mean((0, 1)).sqrt(), ef.square().mean((0, 1)).sqrt(), per
+    out = {}
+    for name, ident in idents.items():
+        eu = torch.stack(err_upd[name])[-100:]  # (100, B, D)
+        ef = torch.stack(err_frz[name])[-100:]
+        assert torch.isfinite(eu).all() and torch.isfinite(ident.weights).all()
+        per = (eu.square().mean(0) / ef.square().mean(0)).sqrt()
+        out[name] = (eu.square().mean((0, 1)).sqrt(), ef.square().mean((0, 1)).sqrt(), per)
+    return out
+
+
+@pytest.fixture(scope="module")
+def plant_runs() -> dict[int, dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]]:
+    return {seed: _plant_run(seed) for seed in (0, 1)}
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_plant_adaptation_from_random_init(seed):
+def test_plant_adaptation_from_random_init(plant_runs, seed):
     """Paper init w0 ~ N(0, I): updates (default preset) cut the last-100 RMSE by >= 30%."""
-    upd, frz, _ = _plant_run(KalmanConfig(preset="default"), "random", seed)
+    upd, frz, _ = plant_runs[seed]["random_default"]
     assert (upd <= 0.7 * frz).all(), (upd, frz)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_plant_pretrained_default_preset_never_worse(seed):
+def test_plant_pretrained_default_preset_never_worse(plant_runs, seed):
     """Pretrained weights + default preset: updated one-step RMSE <= frozen, per DoF."""
-    upd, frz, _ = _plant_run(KalmanConfig(preset="default"), "pretrained", seed)
+    upd, frz, _ = plant_runs[seed]["pretrained_default"]
     assert (upd <= frz).all(), (upd, frz)
 
 
-def test_plant_paper_preset_chases_noise():
+@pytest.mark.parametrize("seed", [0, 1])
+def test_plant_paper_preset_chases_noise(plant_runs, seed):
     """SPEC §5: the paper's R' = 0.1 is far below the noise on z = dx/u in deg/rad units, so the
     filter chases measurement noise and one-step prediction degrades (kept, reported)."""
-    upd, frz, _ = _plant_run(KalmanConfig(preset="paper", measurement="ratio"), "pretrained", 0)
+    upd, frz, _ = plant_runs[seed]["paper"]
     assert (upd > frz).all(), (upd, frz)

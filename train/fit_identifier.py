@@ -11,8 +11,11 @@ to ``<out>.pt`` (tensors) and ``<out>.json`` (the same numbers plus a fit summar
 from __future__ import annotations
 
 import argparse
+import hashlib
 import sys
 from pathlib import Path
+
+import torch
 
 from i2ris_torch.config import ConfigError, config_to_dict, load_config
 from i2ris_torch.data import DEFAULT_BENCH_CSV, DOF_NAMES, load_bench_data
@@ -33,11 +36,13 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config, args.set)
         x, u, x_next = load_bench_data(args.data).transitions()
         model = RBFIdentifier(x.shape[1], cfg.rbf.num_basis, cfg.kalman, cfg.rbf.init)
+        model = model.to(torch.float64)  # fit and store the asset at full precision
         model.fit_centers(x, u, seed=cfg.rbf.kmeans_seed, n_init=cfg.rbf.kmeans_n_init)
         summary = model.pretrain(x, u, x_next, ridge=cfg.rbf.ridge)
         meta = {
             "rbf": config_to_dict(cfg.rbf),
             "data": Path(args.data).name,
+            "data_sha256": hashlib.sha256(Path(args.data).read_bytes()).hexdigest(),
             "num_transitions": int(x.shape[0]),
             "fit": summary,
         }

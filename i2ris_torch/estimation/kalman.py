@@ -20,6 +20,7 @@ Key symbols: ``...`` arbitrary batch dims (e.g. ``(B, D)``), ``N`` state dimensi
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -121,22 +122,21 @@ def kalman_update(
 
     w_d, H_d, z_d = w.to(dt), H.to(dt), z.to(dt)
     # One finiteness test for z, every entry of H and R (a NaN or inf anywhere propagates).
-    valid = torch.isfinite(z_d + H_d.sum(-1) + R_t) & (R_t >= 0)
+    # (|t| < inf is isfinite in two kernels: False for NaN and +-inf.)
+    valid = ((z_d + H_d.sum(-1) + R_t).abs() < math.inf) & (R_t >= 0)
     if mask is not None:
         valid = valid & mask
     # Sanitise so that skipped elements compute finite numbers that are then discarded.
-    zero = torch.zeros((), dtype=dt, device=P.device)
-    one = torch.ones((), dtype=dt, device=P.device)
-    H_s = torch.where(valid.unsqueeze(-1), H_d, zero)
-    z_s = torch.where(valid, z_d, zero)
-    R_s = torch.where(valid, R_t, one)
+    H_s = torch.where(valid.unsqueeze(-1), H_d, 0.0)
+    z_s = torch.where(valid, z_d, 0.0)
+    R_s = torch.where(valid, R_t, 1.0)
 
     PH = (P_pred @ H_s.unsqueeze(-1)).squeeze(-1)  # (..., N)
     S = (H_s * PH).sum(-1) + R_s  # (...)
-    valid = valid & (S > 0) & torch.isfinite(S)
-    S_safe = torch.where(valid, S, one)
-    K = torch.where(valid.unsqueeze(-1), PH / S_safe.unsqueeze(-1), zero)  # (..., N)
-    innovation = torch.where(valid, z_s - (H_s * w_d).sum(-1), zero)  # (...)
+    valid = valid & (S > 0)
+    S_safe = torch.where(valid, S, 1.0)
+    K = torch.where(valid.unsqueeze(-1), PH / S_safe.unsqueeze(-1), 0.0)  # (..., N)
+    innovation = torch.where(valid, z_s - (H_s * w_d).sum(-1), 0.0)  # (...)
     w_new = torch.addcmul(w_d, K, innovation.unsqueeze(-1))
 
     # Joseph form (I - K H^T) P (I - K H^T)^T + R K K^T, evaluated through the rank-1 factors

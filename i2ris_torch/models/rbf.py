@@ -156,18 +156,18 @@ class RBFIdentifier(nn.Module):
 
     @torch.no_grad()
     def _refresh(self) -> None:
-        """Fold standardisation, centres and widths into ``dx = x·a - b`` (one fused op each).
+        """Fold standardisation, centres and widths into ``dx = x·a + b`` (one fused op each).
 
-        ``(x - mu)/sd - c`` over ``sqrt(2)·sigma`` equals ``x·a - b`` with
-        ``a = 1/(sqrt(2)·sigma·sd)`` and ``b = (mu/sd + c)/(sqrt(2)·sigma)``, so
+        ``((x - mu)/sd - c) / (sqrt(2)·sigma)`` equals ``x·a + b`` with
+        ``a = 1/(sqrt(2)·sigma·sd)`` and ``b = -(mu/sd + c)/(sqrt(2)·sigma)``, so
         ``phi = exp(-(dx^2 + du^2))``.
         """
         denom = math.sqrt(2.0) * self.widths  # (D, N)
         mean, std = self.input_mean, self.input_std  # (D, 2)
         self._x_scale.copy_(1.0 / (denom * std[:, :1]))
-        self._x_shift.copy_((mean[:, :1] / std[:, :1] + self.centers[..., 0]) / denom)
+        self._x_shift.copy_(-(mean[:, :1] / std[:, :1] + self.centers[..., 0]) / denom)
         self._u_scale.copy_(1.0 / (denom * std[:, 1:]))
-        self._u_shift.copy_((mean[:, 1:] / std[:, 1:] + self.centers[..., 1]) / denom)
+        self._u_shift.copy_(-(mean[:, 1:] / std[:, 1:] + self.centers[..., 1]) / denom)
 
     def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
         # .to()/.float()/.cuda() move P but keep it in float64 (DESIGN: "the Kalman covariance
@@ -212,10 +212,10 @@ class RBFIdentifier(nn.Module):
         """
         cfg = cfg if cfg is not None else RBFConfig()
         xt = _as_tensor(x, "x")
-        model = cls(xt.shape[1], cfg.num_basis, kalman, cfg.init)
+        model = cls(xt.shape[1], cfg.num_basis, kalman, cfg.init).to(torch.float64)
         model.fit_centers(x, u, seed=cfg.kmeans_seed, n_init=cfg.kmeans_n_init)
         model.pretrain(x, u, x_next, ridge=cfg.ridge)
-        return model
+        return model.to(torch.get_default_dtype())
 
     @torch.no_grad()
     def fit_centers(
@@ -294,7 +294,7 @@ class RBFIdentifier(nn.Module):
             )
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
-        ref = copy.deepcopy(self).to(torch.float64)  # fit in float64 whatever our dtype
+        ref = copy.deepcopy(self).to("cpu", torch.float64)  # fit in float64 on the CPU
         out: dict[str, list[float]] = {"rmse": [], "residual_var": [], "noise_var": [],
                                        "model_error_var": []}
         weights = torch.zeros(D, N, dtype=torch.float64)
@@ -358,36 +358,52 @@ class RBFIdentifier(nn.Module):
         path: str | Path,
         kalman: KalmanConfig | None = None,
         rbf: RBFConfig | None = None,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
     ) -> RBFIdentifier:
-        """Load an identifier written by :meth:`save` (``path`` with or without suffix)."""
-        base = Path(path).with_suffix("")
-        tensors = torch.load(base.with_suffix(".pt"), map_location="cpu", weights_only=True)
-        D, N = tensors["centers"].shape[:2]
+        """Load an identifier written by :meth:`save` (``path`` with or without ``.pt``).
+
+        ``dtype`` defaults to ``torch.get_default_dtype()`` (the asset itself is float64);
+        ``rbf`` supplies the init mode (its ``num_basis`` must match the asset).
+        """
+        pt = Path(path).with_suffix(".pt")
+        if not pt.is_file():
+            raise FileNotFoundError(f"{pt}: identifier asset not found")
+        try:
+            tensors = torch.load(pt, map_location="cpu", weights_only=True)
+            D, N = tensors["centers"].shape[:2]
+            missing = [k for k in cls._ASSET_BUFFERS if k not in tensors]
+        except Exception as err:  # torch raises many types for a bad zip/pickle
+            raise ValueError(f"{pt}: cannot read identifier asset ({err})") from None
+        if missing:
+            raise ValueError(f"{pt}: identifier asset lacks {missing}")
         rbf = rbf if rbf is not None else RBFConfig(num_basis=N)
         if rbf.num_basis != N:
             raise ValueError(
-                f"rbf.num_basis={rbf.num_basis} but the asset {base} has N={N}; refit it with "
-                "train/fit_identifier.py --num-basis"
+                f"rbf.num_basis={rbf.num_basis} but the asset {pt} has N={N}; refit it with "
+                f"train/fit_identifier.py --set rbf.num_basis={rbf.num_basis} --out PATH"
             )
-        model = cls(D, N, kalman, rbf.init)
+        model = cls(D, N, kalman, rbf.init).to(torch.float64)
         with torch.no_grad():
             for k in cls._ASSET_BUFFERS:
                 getattr(model, k).copy_(tensors[k])
             model.weights = model.prior_weights.unsqueeze(0).clone()
         model._refresh()
-        return model
+        dtype = torch.get_default_dtype() if dtype is None else dtype
+        return model.to(dtype=dtype, device=device)
 
     @classmethod
     def pretrained(
-        cls, kalman: KalmanConfig | None = None, rbf: RBFConfig | None = None
+        cls,
+        kalman: KalmanConfig | None = None,
+        rbf: RBFConfig | None = None,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
     ) -> RBFIdentifier:
-        """The identifier fitted on the shipped bench data (``i2ris_torch/assets``)."""
+        """The identifier fitted on the shipped bench data (``i2ris_torch/assets``, no
+        network); arguments as in :meth:`load`."""
         asset = resources.files("i2ris_torch") / "assets" / f"{_ASSET}.pt"
-        if not asset.is_file():
-            raise FileNotFoundError(
-                f"identifier asset {asset} is missing; run train/fit_identifier.py"
-            )
-        return cls.load(Path(str(asset)), kalman=kalman, rbf=rbf)
+        return cls.load(Path(str(asset)), kalman=kalman, rbf=rbf, dtype=dtype, device=device)
 
     # ------------------------------------------------------------------------------------
     # Episodes
@@ -427,8 +443,8 @@ class RBFIdentifier(nn.Module):
 
     def _phi(self, x: Tensor, u: Tensor) -> Tensor:
         """Basis values ``(..., D, N)`` for ``x, u (..., D)``: four fused ops plus the exp."""
-        dx = torch.addcmul(-self._x_shift, x.unsqueeze(-1), self._x_scale)  # (..., D, N)
-        du = torch.addcmul(-self._u_shift, u.unsqueeze(-1), self._u_scale)
+        dx = torch.addcmul(self._x_shift, x.unsqueeze(-1), self._x_scale)  # (..., D, N)
+        du = torch.addcmul(self._u_shift, u.unsqueeze(-1), self._u_scale)
         return torch.exp(-torch.addcmul(dx * dx, du, du))
 
     def _episode_weights(self, shape: torch.Size) -> Tensor:
@@ -496,12 +512,8 @@ class RBFIdentifier(nn.Module):
         (``model_error_var``, estimated at pretraining). Shape ``(B, D)`` [deg^2].
         """
         k = self.kalman
-        mev = (
-            self.model_error_var.to(x.dtype)
-            if k.model_error_var is None
-            else torch.full_like(self.model_error_var, k.model_error_var, dtype=x.dtype)
-        )
-        return mev + k.noise_law_coeff * (x.abs() + x_next.abs()) + 2.0 * k.camera_noise_var
+        mev = self.model_error_var if k.model_error_var is None else k.model_error_var
+        return (x.abs() + x_next.abs()) * k.noise_law_coeff + (mev + 2.0 * k.camera_noise_var)
 
     @torch.no_grad()
     def update(self, x: Tensor, u: Tensor, x_next: Tensor) -> KalmanStep:
@@ -530,36 +542,36 @@ class RBFIdentifier(nn.Module):
                 )
         k = self.kalman
         dt = self.weights.dtype
+        cdt = self.covariance.dtype  # the whole step runs in the covariance's float64
         x, u, x_next = x.to(dt), u.to(dt), x_next.to(dt)
-        finite = torch.isfinite(x) & torch.isfinite(u) & torch.isfinite(x_next)
+        # A NaN/inf in any input propagates into the sum; |t| < inf is isfinite in two kernels.
+        finite = (x + u + x_next).abs() < math.inf
         mask = finite & (u.abs() >= k.u_eps)
-        zero = torch.zeros((), dtype=dt, device=x.device)
-        x0, u0, xn0 = (torch.where(finite, t, zero) for t in (x, u, x_next))
-
-        phi = self._phi(x0, u0)  # (B, D, N)
-        w = self.weights
-        x_hat = x + (phi * w).sum(-1) * u
+        phi = self._phi(torch.where(finite, x, 0.0), torch.where(finite, u, 0.0)).to(cdt)
+        x, u, x_next = x.to(cdt), u.to(cdt), x_next.to(cdt)
+        x0, u0, xn0 = (torch.where(finite, t, 0.0) for t in (x, u, x_next))
+        w = self.weights.to(cdt)
+        x_hat = torch.addcmul(x, (phi * w).sum(-1), u)  # NaN where an input is missing
         dx = xn0 - x0
 
-        cdt = self.covariance.dtype
+        # R in the units of the measurement form (SPEC §5); see KalmanConfig.
         if k.measurement_noise is not None:
-            r_form = torch.full_like(x0, k.measurement_noise, dtype=cdt)
+            r_form: Tensor | float = k.measurement_noise
             inc_units = k.measurement == "increment"
         elif k.preset == "paper":
-            # R' = 0.1 is stated for the paper's ratio measurement (deg/rad)^2.
-            r_form = torch.full_like(x0, float(PRESETS["paper"]["measurement_noise"]), dtype=cdt)
+            r_form = float(PRESETS["paper"]["measurement_noise"])  # R' in (deg/rad)^2
             inc_units = False
         else:
-            r_form = self._increment_variance(x0, xn0).to(cdt)
+            r_form = self._increment_variance(x0, xn0)  # deg^2
             inc_units = True
-        u_safe = torch.where(mask, u0, torch.ones((), dtype=dt, device=x.device)).to(cdt)
+        u_safe = torch.where(mask, u0, 1.0)
         if k.measurement == "increment":
             H = u0.unsqueeze(-1) * phi
             z = dx
-            R = r_form if inc_units else r_form * u_safe * u_safe
+            R = r_form if inc_units else r_form * (u_safe * u_safe)
         else:
             H = phi
-            z = dx / u_safe.to(dt)
+            z = dx / u_safe
             R = r_form / (u_safe * u_safe) if inc_units else r_form
 
         q = float(self._setting("process_noise"))
@@ -571,5 +583,5 @@ class RBFIdentifier(nn.Module):
             innovation_variance=info.innovation_variance.to(dt),
             gain_norm=info.gain_norm.to(dt),
             skipped=info.skipped,
-            prediction_error=x_next - x_hat,
+            prediction_error=(x_next - x_hat).to(dt),
         )
