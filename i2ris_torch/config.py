@@ -334,24 +334,33 @@ class MPPIConfig(_Validated):
 class MPCConfig(_Validated):
     """Gradient-based MPC baseline (SPEC §7).
 
-    ``optimizer``: ``lbfgs`` is the batched L-BFGS of ``control/mpc.py`` (each episode its own
-    memory, line search and stopping test); ``torch_lbfgs`` is ``torch.optim.LBFGS`` with a
+    ``optimizer``: ``lbfgs`` is the batched L-BFGS of ``control/mpc.py`` (every problem its
+    own memory, line search and stopping test); ``torch_lbfgs`` is ``torch.optim.LBFGS`` with a
     strong-Wolfe line search on the whole batch as one problem; ``adam`` uses
     ``learning_rate`` (L-BFGS takes the unit quasi-Newton step). ``tolerance_grad`` bounds the
     largest gradient entry per episode; ``tolerance_change`` bounds the step and the relative
-    change of the cost (absolute cost change for ``torch_lbfgs``). ``probe_step`` > 0 gives
-    ``lbfgs`` a diagonal initial Hessian from one extra gradient (0: the ``gamma·I`` of
-    ``torch.optim.LBFGS``).
+    change of the cost (absolute cost change for ``torch_lbfgs``). ``max_step`` caps every
+    entry of an ``lbfgs`` step in the optimiser's variable (about ``u / max_increment``; 0: no
+    cap): a trust region that keeps the line search from jumping into another basin of the
+    identifier's non-convex cost. ``max_iterations`` = 100 lets a warm-started step converge
+    (measured: 33 iterations on average, at most 47, on a 50-step closed loop). ``per_dof``
+    optimises every (episode, DoF) as its own problem (the DoFs are decoupled, SPEC §1); a
+    cost returning one joint ``(B,)`` value, or ``per_dof=False`` for a model that couples
+    the DoFs, makes every episode one problem. ``compile`` runs the cost-and-gradient
+    evaluation and the L-BFGS direction through ``torch.compile`` (same numbers to rounding;
+    the first call of each shape compiles for tens of seconds).
     """
 
     horizon: int = _num(20, ge=1)
     optimizer: Literal["lbfgs", "torch_lbfgs", "adam"] = "lbfgs"
-    max_iterations: int = _num(50, ge=1)
+    max_iterations: int = _num(100, ge=1)
     tolerance_grad: float = _num(1e-7, ge=0.0)
     tolerance_change: float = _num(1e-9, ge=0.0)
     learning_rate: float = _num(0.01, gt=0.0)
     history_size: int = _num(10, ge=1)
-    probe_step: float = _num(1e-2, ge=0.0)
+    max_step: float = _num(0.5, ge=0.0)
+    per_dof: bool = True
+    compile: bool = False
     limits: ControlLimits = field(default_factory=ControlLimits)
 
 

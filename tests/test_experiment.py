@@ -45,6 +45,8 @@ def test_every_shipped_config_runs_shortened(path, tmp_path):
                 continue
             if key == "ess_mean" and row["controller"].upper().startswith("MPC"):
                 continue
+            if key == "ms_per_step" and int(row["repeat"]) >= cfg.experiment.timing_episodes:
+                continue  # only the first timing_episodes repeats are timed alone
             assert math.isfinite(float(row[key])), (path.name, key, row)
     assert (res.run_dir / "results.md").read_text().startswith("# Results")
     assert load_config(res.run_dir / "config.yaml") == cfg

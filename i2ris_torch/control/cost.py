@@ -39,7 +39,9 @@ class QuadraticCost(nn.Module):
             ("control_weight", control_weight),
             ("terminal_weight", terminal_weight),
         ):
-            t = torch.as_tensor(value, dtype=torch.get_default_dtype())
+            # float64 so that a float64 cost gets the exact weights (cast to the states' dtype
+            # on use); .float()/.double() on the module convert them like any buffer.
+            t = torch.as_tensor(value, dtype=torch.float64)
             if t.ndim > 1 or not torch.isfinite(t).all() or (t < 0).any():
                 raise ValueError(
                     f"{name} must be a finite non-negative scalar or (D,) tensor, got {value!r}"

@@ -85,9 +85,16 @@ def _cost_spread(costs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def _weights_from_spread(delta: Tensor, temperature: Tensor | float, valid: Tensor) -> Tensor:
-    # -inf logits (non-finite costs) give exactly 0 weight; an all -inf column gives NaN from
-    # softmax and is zeroed by `valid`.
-    w = torch.softmax(-delta / temperature, dim=1)
+    """Softmax over ``M`` of ``-delta / lambda``. The largest logit is exactly 0 (the best
+    sample has ``delta = 0``), so no max-shift is needed and nothing overflows; infinite
+    ``delta`` (non-finite costs) gives exactly 0. An all-invalid column (0/0) is zeroed.
+
+    Written out rather than ``torch.softmax(dim=1)``: ATen's softmax over a non-last dim
+    always enters a parallel region, which costs milliseconds per call on a busy machine
+    (measured 7 ms for a (2, 8, 2) tensor with 2 threads, 10 µs with 1).
+    """
+    e = torch.exp(-delta / temperature)
+    w = e / e.sum(dim=1, keepdim=True)
     return torch.where(valid, w, torch.zeros_like(w))
 
 
@@ -126,8 +133,11 @@ def adaptive_temperature(
     hi = torch.full_like(spread, _LOG_REL_TEMP_MAX)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        w = torch.softmax(-scaled * torch.exp(-mid), dim=1)
-        too_peaked = w.square().sum(dim=1, keepdim=True).reciprocal() < target
+        e = torch.exp(-scaled * torch.exp(-mid))  # unnormalised weights, max exactly 1
+        # ESS = (sum e)^2 / sum e^2, the same as 1 / sum rho^2 without normalising.
+        too_peaked = e.sum(dim=1, keepdim=True).square() < target * e.square().sum(
+            dim=1, keepdim=True
+        )
         lo = torch.where(too_peaked, mid, lo)
         hi = torch.where(too_peaked, hi, mid)
     rel = torch.exp(hi)
@@ -183,7 +193,7 @@ def mppi_step(
         dynamics: ``dynamics(x, u) -> x_next`` for ``(B, M, D)`` inputs.
         cost: ``cost(states, controls, targets) -> (B, M, D)`` or ``(B, M)``.
         x: ``(B, D)`` current state.
-        targets: ``(B, H, D)`` desired ``x_1 .. x_H``.
+        targets: ``(B, H, D)`` desired ``x_1 .. x_H``, or ``(B, D)`` held over the horizon.
         eps: ``(B, M, H, D)`` standard normal noise.
         U: ``(B, H, D)`` warm-started nominal sequence.
         u_prev: ``(B, D)`` previously applied control.
@@ -192,10 +202,15 @@ def mppi_step(
         target_ess_fraction, iterations: see :class:`~i2ris_torch.config.MPPIConfig`.
 
     Returns:
-        dict with ``U (B, H, D)`` (new sequence), ``U_next (B, H, D)`` (shifted warm start),
-        ``predicted (B, H, D)``, ``cost (B, D)``, ``samples (B, M, H, D)``,
-        ``sample_costs / weights (B, M, D)``, ``ess / temperature (B, D)``, ``valid (B, D)``.
+        dict with ``u (B, D)`` (contiguous copy of ``U[:, 0]``), ``U (B, H, D)`` (new
+        sequence), ``U_next (B, H, D)`` (shifted warm start), ``predicted (B, H, D)``,
+        ``cost (B, D)``, ``samples (B, M, H, D)``, ``sample_costs / weights (B, M, D)``,
+        ``ess / temperature (B, D)``, ``all_invalid (B, D)`` and ``inputs_finite (2,)``
+        (``x`` and ``targets`` finite; checked here so that the caller needs one host read).
     """
+    inputs_finite = torch.stack([torch.isfinite(x).all(), torch.isfinite(targets).all()])
+    if targets.ndim == 2:
+        targets = targets.unsqueeze(1).expand(-1, eps.shape[2], -1)
     if sampling == "random_walk":
         # Paper Algorithm 1: u_k^i = u_{k-1}^i + sigma N(0, 1), starting at u_prev.
         samples = u_prev[:, None, None, :] + noise_std * eps.cumsum(dim=2)
@@ -230,6 +245,7 @@ def mppi_step(
     # rate rather than stopping abruptly; the tail is resampled anyway).
     U_next = torch.cat([U_new[:, 1:], U_new[:, -1:]], dim=1)
     return {
+        "u": U_new[:, 0].clone(),
         "U": U_new,
         "U_next": U_next,
         "predicted": predicted,
@@ -239,20 +255,62 @@ def mppi_step(
         "weights": weights,
         "ess": ess,
         "temperature": temp,
-        "valid": valid,
+        "all_invalid": ~valid,
+        "inputs_finite": inputs_finite,
     }
 
 
-def _fresh_function(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """A copy of ``fn`` with its own code object.
+def _bind_step(settings: dict[str, Any]) -> Callable[..., dict[str, Tensor]]:
+    """``mppi_step`` with its settings bound, as a function with its own code object.
 
-    Dynamo keeps its compiled-graph cache (and its recompile limit, 8 by default) on the
-    code object; giving each MPPI instance its own copy keeps instances with different
-    shapes or settings from evicting each other's graphs.
+    Dynamo keeps its compiled graphs (and its recompile limit, 8 by default) per code
+    object, and a ``functools.partial`` is traced through one shared wrapper: with several
+    MPPI instances (shapes, settings, thread counts) the limit was hit and the step silently
+    ran eager. A fresh code object per instance keeps every instance's graphs apart.
     """
-    return types.FunctionType(
-        fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__
-    )
+
+    def step(dynamics, cost, x, targets, eps, U, u_prev, theta):  # noqa: ANN001, ANN202
+        return mppi_step(dynamics, cost, x, targets, eps, U, u_prev, theta, **settings)
+
+    code = step.__code__.replace()  # a copy: distinct identity, same behaviour
+    return types.FunctionType(code, step.__globals__, "mppi_step", None, step.__closure__)
+
+
+def _compile_candidates(mode: str, device_type: str) -> list[dict[str, Any]]:
+    """``torch.compile`` keyword sets to try, best first (SPEC §6: compiled by default).
+
+    ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
+    buffers in C++ instead of ~100 Python calls, about 20-30 µs less per step at M = 20
+    (PITFALLS: the per-call overhead is what bounds small problems). If that fails to
+    build, plain inductor is tried before giving up on compilation.
+    """
+    if mode == "auto":
+        if device_type == "cpu":
+            return [{"options": {"cpp_wrapper": True}}, {}]
+        return [{}]
+    return [{"mode": mode}]
+
+
+def _canonical(t: Tensor) -> Tensor:
+    """Row-major strides, also on size-1 dims (a view, no copy, when already contiguous).
+
+    The compiled step is specialised on input strides (``dynamic=False``); a ``(1, D)``
+    tensor counts as contiguous whatever its first stride, and graph outputs fed back as
+    the next step's ``u_prev`` came with stride ``H·D`` there, which forced a recompile.
+    """
+    if not t.is_contiguous():
+        return t.contiguous()
+    shape = t.shape
+    if 1 not in shape:  # contiguous without size-1 dims: strides are already row-major
+        return t
+    expected, acc = [], 1
+    for size in reversed(shape):
+        expected.append(acc)
+        acc *= size
+    expected.reverse()
+    if t.stride() != tuple(expected):
+        t = t.as_strided(shape, expected)
+    return t
 
 
 GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
@@ -271,22 +329,27 @@ class MPPI(Controller):
             default :class:`QuadraticCost` with the paper weights.
 
     Buffers:
-        U: ``(B, H, D)`` warm-started nominal sequence (already shifted for the next step).
+        U: ``(B, H, D)`` warm-started nominal sequence (already shifted for the next step:
+            left by one, last control repeated).
         u_prev: ``(B, D)`` control applied at the previous step (random-walk start).
 
     Both are empty until :meth:`reset` (or the first call, which sizes them from ``x``).
+    Gaussian sampling centres on ``U``; the paper's random walk starts at ``u_prev`` and uses
+    ``U`` only as sample 0 when ``include_nominal`` is set (and as the fallback below).
     ``forward(x, target, generator=None, theta=None)`` returns a
     :class:`~i2ris_torch.types.ControlResult`; ``extras`` holds ``samples (B, M, H, D)``
-    (projected sample sequences) and ``all_invalid (B, D)`` (True where every sample cost
-    was non-finite and the previous nominal was kept; weights are 0 and ESS is 0 there).
+    (the projected sample sequences) and ``all_invalid (B, D)`` (True where every sample
+    cost was non-finite: the previous nominal is kept there, its weights and ESS are 0).
 
     ``generator`` may be one ``torch.Generator`` (one ``randn`` call for the whole batch;
     episodes get independent noise) or a sequence of ``B`` generators, one per episode, so
     that a batched run reproduces per-episode runs exactly. A generator on another device
     than ``x`` draws there and the noise is copied over.
-    """
 
-    _compile_options: dict[str, Any] = {}
+    With ``cfg.compile`` the step is compiled lazily on the first call per input shape,
+    dtype and device (``dynamic=False``: every shape gets its own specialised graph); if
+    compilation fails, the eager step is used from then on, with one ``RuntimeWarning``.
+    """
 
     def __init__(
         self,
@@ -295,8 +358,9 @@ class MPPI(Controller):
         cost: nn.Module | None = None,
     ) -> None:
         cfg = MPPIConfig() if cfg is None else cfg
-        super().__init__(dynamics, QuadraticCost() if cost is None else cost, cfg.horizon,
-                         cfg.limits)
+        super().__init__(
+            dynamics, QuadraticCost() if cost is None else cost, cfg.horizon, cfg.limits
+        )
         self.cfg = cfg
         self.num_samples = cfg.num_samples
         self.register_buffer("U", torch.zeros(0, cfg.horizon, 0))
@@ -312,7 +376,9 @@ class MPPI(Controller):
             target_ess_fraction=cfg.target_ess_fraction,
             iterations=cfg.temperature_iterations,
         )
-        self._compiled_step: Callable[..., dict[str, Tensor]] | None = None
+        # Per device type: the compiled step and the index of the torch.compile settings
+        # in use (see _compile_candidates).
+        self._compiled: dict[str, tuple[int, Callable[..., dict[str, Tensor]]]] = {}
         self._compile_failed = not cfg.compile
 
     def reset(self, batch_size: int, num_dofs: int = 2) -> None:
@@ -332,50 +398,69 @@ class MPPI(Controller):
 
     @property
     def compiled(self) -> bool:
-        """True while the compiled step is in use (False after a fallback or compile=False)."""
+        """True unless compilation is off (``compile=False``) or has failed."""
         return not self._compile_failed
 
-    def _step(self, *args: Any) -> dict[str, Tensor]:
-        if not self._compile_failed:
-            try:
-                if self._compiled_step is None:
-                    self._compiled_step = torch.compile(
-                        functools.partial(
-                            _fresh_function(mppi_step), *self._eager_step.args,
-                            **self._eager_step.keywords,
-                        ),
-                        dynamic=False,
-                        **self._compile_kwargs(),
-                    )
-                out = self._compiled_step(self.dynamics, self.cost, *args)
-                if self.cfg.compile_mode == "reduce-overhead":
-                    # CUDA-graph outputs live in static memory that the next replay
-                    # overwrites; U and the result must outlive it.
-                    out = {k: v.clone() for k, v in out.items()}
-                return out
-            except Exception as err:  # noqa: BLE001 - any compiler failure falls back once
-                self._compile_failed = True
-                self._compiled_step = None
-                warnings.warn(
-                    f"MPPI: torch.compile failed ({type(err).__name__}: {err}); "
-                    "falling back to the eager step",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-        return self._eager_step(self.dynamics, self.cost, *args)
+    # ----------------------------------------------------------------------------------
+    # Compiled / eager step
+    # ----------------------------------------------------------------------------------
 
-    def _compile_kwargs(self) -> dict[str, Any]:
-        if self._compile_options:
-            return {"options": dict(self._compile_options)}
-        return {"mode": self.cfg.compile_mode}
+    def _compiled_for(self, device_type: str, start: int = 0) -> Callable[..., Any] | None:
+        entry = self._compiled.get(device_type)
+        if entry is not None and entry[0] >= start:
+            return entry[1]
+        candidates = _compile_candidates(self.cfg.compile_mode, device_type)
+        if start >= len(candidates):
+            return None
+        fn = torch.compile(
+            _bind_step(dict(self._eager_step.keywords)),
+            dynamic=False,
+            **candidates[start],
+        )
+        self._compiled[device_type] = (start, fn)
+        return fn
+
+    def _step(self, *args: Tensor | None) -> dict[str, Tensor]:
+        """Run the compiled step, falling back to the eager one (same numbers, SPEC §6)."""
+        if self._compile_failed:
+            return self._eager_step(self.dynamics, self.cost, *args)
+        device_type = args[0].device.type  # type: ignore[union-attr]
+        fn = self._compiled_for(device_type)
+        while fn is not None:
+            try:
+                out = fn(self.dynamics, self.cost, *args)
+            except Exception as err:  # noqa: BLE001 - decided by the eager rerun below
+                # A user error (bad dynamics or cost) raises again in eager and propagates
+                # with compilation left on; otherwise the compiler is at fault: try the
+                # next settings, then give up on compiling with one warning.
+                eager = self._eager_step(self.dynamics, self.cost, *args)
+                fn = self._compiled_for(device_type, self._compiled[device_type][0] + 1)
+                if fn is None:
+                    self._compile_failed = True
+                    self._compiled.clear()
+                    warnings.warn(
+                        f"MPPI: torch.compile failed ({type(err).__name__}: "
+                        f"{str(err)[:300]}); using the eager step from now on",
+                        RuntimeWarning,
+                        stacklevel=4,
+                    )
+                    return eager
+                continue
+            if self.cfg.compile_mode == "reduce-overhead":
+                # CUDA-graph outputs live in static memory that the next replay overwrites;
+                # U and the result must outlive it.
+                out = {k: v.clone() for k, v in out.items()}
+            return out
+        return self._eager_step(self.dynamics, self.cost, *args)
 
     def _noise(self, shape: tuple[int, ...], generator: GeneratorLike, like: Tensor) -> Tensor:
         """Standard normal ``(B, M, H, D)`` drawn outside the compiled graph."""
         if generator is None:
             return torch.randn(shape, device=like.device, dtype=like.dtype)
         if isinstance(generator, torch.Generator):
-            eps = torch.randn(shape, generator=generator, device=generator.device,
-                              dtype=like.dtype)
+            eps = torch.randn(
+                shape, generator=generator, device=generator.device, dtype=like.dtype
+            )
             return eps.to(like.device)
         if len(generator) != shape[0]:
             raise ValueError(
@@ -387,30 +472,74 @@ class MPPI(Controller):
             for g in generator
         ]).to(like.device)
 
+    # ----------------------------------------------------------------------------------
+    # Public step
+    # ----------------------------------------------------------------------------------
+
+    def forward(
+        self,
+        x: Tensor,
+        target: Tensor,
+        generator: GeneratorLike = None,
+        theta: Tensor | None = None,
+    ) -> ControlResult:
+        """One control step; validates like :meth:`Controller.forward`.
+
+        The shape checks are the base class's; the NaN/inf checks of ``x`` and ``target``
+        run inside the step and are read back once, instead of two host syncs up front
+        (each eager op costs microseconds, PITFALLS). Nothing is updated when they fail.
+
+        Args:
+            x: ``(B, D)`` current state (measurement or estimate) [deg].
+            target: ``(B, D)`` held over the horizon, or ``(B, H, D)`` preview [deg].
+            generator: one generator, ``B`` generators (one per episode) or ``None``.
+            theta: ``(B, D)`` current motor angles [rad]; when given, the motor range is kept.
+
+        Returns:
+            :class:`~i2ris_torch.types.ControlResult` with ``u (B, D)`` to apply.
+        """
+        if x.ndim != 2:
+            raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
+        B, D = x.shape
+        if target.shape != x.shape and target.shape != (B, self.horizon, D):
+            self.expand_target(x, target)  # raises the base class's message
+        if theta is not None and theta.shape != x.shape:
+            raise ValueError(f"theta must have shape {tuple(x.shape)}, got {tuple(theta.shape)}")
+        return self._solve(x, target, generator, theta)
+
     def _solve(
         self, x: Tensor, targets: Tensor, generator: GeneratorLike, theta: Tensor | None
     ) -> ControlResult:
+        """``targets`` is ``(B, D)`` (held) or ``(B, H, D)`` (preview)."""
         B, D = x.shape
-        if self.U.numel() == 0 and self.U.shape[0] in (0, B) and self.U.shape[-1] in (0, D):
-            self.U = x.new_zeros(B, self.horizon, D)
-            self.u_prev = x.new_zeros(B, D)
-        elif self.U.shape != (B, self.horizon, D):
-            raise ValueError(
-                f"x has shape {tuple(x.shape)} but the controller holds U of shape "
-                f"{tuple(self.U.shape)}; call reset(batch_size={B}, num_dofs={D})"
-            )
+        U = self.U
+        if U.shape != (B, self.horizon, D):
+            if U.numel() != 0 or U.shape[0] not in (0, B) or U.shape[-1] not in (0, D):
+                raise ValueError(
+                    f"x has shape {tuple(x.shape)} but the controller holds U of shape "
+                    f"{tuple(U.shape)}; call reset(batch_size={B}, num_dofs={D})"
+                )
+            self.reset(B, D)
+            U = self.U
+        u_prev = self.u_prev
+        if U.dtype != x.dtype or U.device != x.device:
+            U, u_prev = U.to(x), u_prev.to(x)
         eps = self._noise((B, self.num_samples, self.horizon, D), generator, x)
-        U = self.U.to(x)
-        u_prev = self.u_prev.to(x)
+        if theta is not None:
+            theta = _canonical(theta.detach().to(x))
         with torch.no_grad():
-            out = self._step(x.detach(), targets.detach(), eps, U, u_prev,
-                             None if theta is None else theta.detach().to(x))
-        self.U = out["U_next"]
-        u = out["U"][:, 0]
-        # Contiguous copy: the compiled graph specialises on input strides (dynamic=False).
-        self.u_prev = u.clone(memory_format=torch.contiguous_format)
+            out = self._step(_canonical(x.detach()), _canonical(targets.detach().to(x)), eps,
+                             _canonical(U), _canonical(u_prev), theta)
+        ok_x, ok_target = out["inputs_finite"].tolist()
+        if not ok_x:
+            raise ValueError("x contains NaN or inf; pass a finite state estimate")
+        if not ok_target:
+            raise ValueError("target contains NaN or inf")
+        # Plain dict writes: nn.Module.__setattr__ costs microseconds per call.
+        self._buffers["U"] = out["U_next"]
+        self._buffers["u_prev"] = out["u"]
         return ControlResult(
-            u=u,
+            u=out["u"],
             U=out["U"],
             cost=out["cost"],
             predicted=out["predicted"],
@@ -418,7 +547,7 @@ class MPPI(Controller):
             weights=out["weights"],
             ess=out["ess"],
             temperature=out["temperature"],
-            extras={"samples": out["samples"], "all_invalid": ~out["valid"]},
+            extras={"samples": out["samples"], "all_invalid": out["all_invalid"]},
         )
 
     def extra_repr(self) -> str:

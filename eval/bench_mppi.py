@@ -1,0 +1,279 @@
+"""Latency of one MPPI control step (SPEC §6) against ``pytorch_mppi.MPPI``.
+
+    python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
+                              [--out eval/results/bench_mppi.json]
+
+Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
+identifier, cost, softmin weights, weighted mean, predicted rollout of the result, warm
+start) for (B, M, H) in (1,20,20), (25,20,20), (1,1024,20), (1,4096,20), (256,256,20);
+``--device cuda`` adds (4096,1024,20) and a CUDA-graph column. Columns: ours eager
+(``compile=False``), ours compiled (``compile=True``, the default; first-call compile time
+beside it) and ``pytorch_mppi.MPPI`` (peer library) on the same identifier dynamics, cost
+(Q (x - x_d)^2 + R u^2 per step, Q_H terminal, summed over the two DoFs: the peer handles a
+joint state, nx = nu = 2) and limits. The peer plans one state at a time, so for B > 1 it
+runs once per episode per step (B instances, a Python loop) and its time is the sum.
+Both use Gaussian sampling around the warm-started nominal (the peer's scheme); paper
+parameters otherwise (lambda = 0.01, sigma = 0.005). Every setting is measured once with
+``torch.set_num_threads(1)`` and once with the default thread count, each in its own
+process (fresh controllers and compiled graphs per thread count).
+
+Prints a Markdown table and writes JSON (settings, medians, compile times, targets).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_mppi.json"
+CPU_CASES = [(1, 20, 20), (25, 20, 20), (1, 1024, 20), (1, 4096, 20), (256, 256, 20)]
+GPU_EXTRA = [(4096, 1024, 20)]
+Q, R, QH = 0.2, 0.6, 17.0
+LAMBDA, SIGMA, MAX_INC = 0.01, 0.005, 0.2
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _median_us(step, device: torch.device, min_reps: int, max_reps: int,  # noqa: ANN001
+               min_time: float) -> tuple[float, int]:
+    """Median wall time of ``step()`` [µs] over at least ``min_reps`` calls / ``min_time`` s."""
+    for _ in range(2):
+        step()
+    _sync(device)
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < max_reps and (len(times) < min_reps or
+                                     time.perf_counter() - start < min_time):
+        t0 = time.perf_counter()
+        step()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e6, len(times)
+
+
+def _identifier(batch: int, device: torch.device):  # noqa: ANN202
+    from i2ris_torch.models.rbf import RBFIdentifier
+
+    ident = RBFIdentifier.pretrained().to(device)
+    ident.reset(batch)
+    return ident
+
+
+def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    x = (5.0 * torch.randn(batch, 2, generator=g)).to(device)
+    target = x + (2.0 * torch.randn(batch, 2, generator=g)).to(device)
+    return x, target
+
+
+def _ours(batch: int, samples: int, horizon: int, device: torch.device, compile_: bool,
+          mode: str, args: argparse.Namespace) -> dict[str, Any]:
+    from i2ris_torch.config import MPPIConfig
+    from i2ris_torch.control.cost import QuadraticCost
+    from i2ris_torch.control.mppi import MPPI
+
+    cfg = MPPIConfig(num_samples=samples, horizon=horizon, temperature=LAMBDA,
+                     noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode)
+    ctrl = MPPI(_identifier(batch, device), cfg, QuadraticCost(Q, R, QH)).to(device)
+    x, target = _inputs(batch, device)
+    g = torch.Generator(device=device).manual_seed(0)
+    t0 = time.perf_counter()
+    ctrl(x, target, generator=g)
+    _sync(device)
+    first = time.perf_counter() - t0
+    median, reps = _median_us(lambda: ctrl(x, target, generator=g), device, args.min_reps,
+                              args.max_reps, args.min_time)
+    return {"us": median, "reps": reps, "first_call_s": first,
+            "compiled": ctrl.compiled if compile_ else False}
+
+
+def _peer(batch: int, samples: int, horizon: int, device: torch.device,
+          args: argparse.Namespace) -> dict[str, Any]:
+    import pytorch_mppi
+
+    ident = _identifier(1, device)  # every episode has the same (pretrained) weights
+    x, target = _inputs(batch, device)
+
+    def make(xd: torch.Tensor) -> Any:
+        def dynamics(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:  # (K, 2)
+            return ident(s.unsqueeze(0), a.unsqueeze(0))[0]
+
+        def running_cost(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+            return Q * (s - xd).square().sum(-1) + R * a.square().sum(-1)
+
+        def terminal_cost(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+            return QH * (s[..., -1, :] - xd).square().sum(-1)
+
+        return pytorch_mppi.MPPI(
+            dynamics, running_cost, nx=2,
+            noise_sigma=SIGMA**2 * torch.eye(2, device=device), num_samples=samples,
+            horizon=horizon, device=device, lambda_=LAMBDA, terminal_state_cost=terminal_cost,
+            u_min=torch.full((2,), -MAX_INC, device=device),
+            u_max=torch.full((2,), MAX_INC, device=device),
+            U_init=torch.zeros(horizon, 2, device=device),
+        )
+
+    ctrls = [make(target[b]) for b in range(batch)]
+
+    def step() -> None:
+        with torch.no_grad():
+            for b, c in enumerate(ctrls):
+                c.command(x[b])
+
+    median, reps = _median_us(step, device, max(1, args.min_reps // max(1, batch // 8)),
+                              args.max_reps, args.min_time)
+    return {"us": median, "reps": reps}
+
+
+def _measure(n_threads: int, cases: list[tuple[int, ...]], modes: list[tuple[str, bool, str]],
+             device: torch.device, args: argparse.Namespace) -> list[dict[str, Any]]:
+    rows = []
+    for B, M, H in cases:
+        row: dict[str, Any] = {"threads": n_threads, "B": B, "M": M, "H": H}
+        for name, comp, mode in modes:
+            row[name] = _ours(B, M, H, device, comp, mode, args)
+        big_peer = device.type == "cuda" and B > 256
+        row["pytorch_mppi"] = (None if args.no_peer or big_peer
+                               else _peer(B, M, H, device, args))
+        rows.append(row)
+        print(f"done threads={n_threads} B={B} M={M} H={H}", file=sys.stderr, flush=True)
+    return rows
+
+
+def _fmt(v: float | None) -> str:
+    if v is None:
+        return "n/a"
+    return f"{v:,.0f}" if v >= 100 else f"{v:.1f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--quick", action="store_true", help="few repetitions (smoke run)")
+    parser.add_argument("--threads", default="1,default",
+                        help="comma list of thread counts; 'default' = torch's default")
+    parser.add_argument("--cases", default=None,
+                        help="override the cases, e.g. '1x20x20,1x4096x20' (BxMxH)")
+    parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
+    parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    args.min_reps, args.max_reps, args.min_time = (5, 30, 0.2) if args.quick else (20, 300, 1.0)
+
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("error: --device cuda but torch.cuda.is_available() is False", file=sys.stderr)
+        return 2
+    default_threads = torch.get_num_threads()
+    threads = [default_threads if t == "default" else int(t) for t in args.threads.split(",")]
+    if args.cases:
+        cases = [tuple(int(v) for v in c.split("x")) for c in args.cases.split(",")]
+    else:
+        cases = CPU_CASES + (GPU_EXTRA if device.type == "cuda" else [])
+    modes = [("eager", False, "auto"), ("compiled", True, "auto")]
+    if device.type == "cuda":
+        modes.append(("cuda_graphs", True, "reduce-overhead"))
+
+    if args.child:
+        if threads[0] != default_threads:
+            # Only ever to go below the default: an explicit torch.set_num_threads(2) here
+            # (even equal to the default) made aten::exp on 400 elements take ~7 ms per call
+            # on this machine (the VML kernels then thread tiny arrays).
+            torch.set_num_threads(threads[0])
+        rows = _measure(threads[0], cases, modes, device, args)
+        Path(args.out).write_text(json.dumps(rows))
+        return 0
+    # One fresh process per thread count: switching torch.set_num_threads inside a process
+    # made tiny eager ops (aten::exp on 400 elements) take milliseconds afterwards on this
+    # oversubscribed machine, and every compiled graph is built for its thread count.
+    rows = []
+    for n_threads in threads:
+        with tempfile.TemporaryDirectory() as tmp:
+            part = Path(tmp) / "rows.json"
+            cmd = [sys.executable, __file__, "--child", "--device", args.device, "--threads",
+                   str(n_threads), "--out", str(part)]
+            cmd += ["--quick"] if args.quick else []
+            cmd += ["--no-peer"] if args.no_peer else []
+            cmd += ["--cases", ",".join("x".join(map(str, c)) for c in cases)]
+            subprocess.run(cmd, check=True)
+            rows += json.loads(part.read_text())
+
+    head = ["threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
+    if device.type == "cuda":
+        head.append("ours CUDA graphs [µs]")
+    head += ["pytorch_mppi [µs]", "speed-up vs pytorch_mppi", "compile (first call) [s]"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        peer = r["pytorch_mppi"]["us"] if r["pytorch_mppi"] else None
+        best = min(r[m[0]]["us"] for m in modes[1:])
+        r["speedup_vs_pytorch_mppi"] = peer / best if peer else None
+        cells = [str(r["threads"]) + (" (default)" if r["threads"] == default_threads else ""),
+                 str(r["B"]), str(r["M"]), str(r["H"]), _fmt(r["eager"]["us"]),
+                 _fmt(r["compiled"]["us"]) + ("" if r["compiled"]["compiled"] else " (eager!)")]
+        if device.type == "cuda":
+            cells.append(_fmt(r["cuda_graphs"]["us"]))
+        cells += [_fmt(peer), f"{r['speedup_vs_pytorch_mppi']:.1f}x" if peer else "n/a",
+                  f"{r['compiled']['first_call_s']:.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    table = "\n".join(lines)
+    print(table)
+
+    def find(B: int, M: int, t: int) -> dict[str, Any] | None:
+        return next((r for r in rows if (r["B"], r["M"], r["threads"]) == (B, M, t)), None)
+
+    targets = {}
+    small, large = find(1, 20, 1), find(1, 4096, 1)
+    if small:
+        targets["(1,20,20) <= 100 us on 1 thread"] = small["compiled"]["us"] <= 100
+        if small["speedup_vs_pytorch_mppi"]:
+            targets["(1,20,20) >= 10x pytorch_mppi"] = small["speedup_vs_pytorch_mppi"] >= 10
+    if large and large["speedup_vs_pytorch_mppi"]:
+        targets["(1,4096,20) >= 5x pytorch_mppi"] = large["speedup_vs_pytorch_mppi"] >= 5
+    gpu = find(4096, 1024, default_threads)
+    if gpu:
+        targets["(4096,1024,20) <= 2 ms on GPU"] = min(
+            gpu[m[0]]["us"] for m in modes[1:]) <= 2000
+    out = {
+        "benchmark": "mppi_step",
+        "device": str(device),
+        "device_name": (torch.cuda.get_device_name(device) if device.type == "cuda"
+                        else platform.processor() or platform.machine()),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "default_threads": default_threads,
+        "quick": args.quick,
+        "settings": {"sampling": "gaussian", "temperature": LAMBDA, "noise_std": SIGMA,
+                     "Q": Q, "R": R, "Q_H": QH, "dtype": "float32",
+                     "dynamics": "RBFIdentifier.pretrained() (N=10, D=2)"},
+        "rows": rows,
+        "targets_met": targets,
+        "table_markdown": table,
+    }
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except (ImportError, FileNotFoundError, ValueError, RuntimeError) as err:
+        print(f"error: {type(err).__name__}: {err}", file=sys.stderr)
+        sys.exit(1)
