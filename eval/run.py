@@ -1,6 +1,10 @@
 """Run an evaluation config: ``python eval/run.py CONFIG [--set key=value ...] [--out DIR]``.
 
 Writes a new run folder (config.yaml, TensorBoard events, results.csv, results.md, fig4.png).
+``--resume DIR`` continues an interrupted run in its folder: the resolved config (CONFIG or, if
+omitted, DIR/config.yaml, plus ``--set``) must equal DIR/config.yaml; controllers whose
+episodes are all in results.csv are kept, the others run. Without it every run is a restart
+in a new folder.
 Exit codes: 0 success, 2 bad input (one line on stderr; ``--debug`` shows the traceback),
 130 interrupted (finished results kept).
 """
@@ -16,26 +20,51 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("config", help="YAML run config, e.g. configs/paper.yaml")
+    parser.add_argument("config", nargs="?", default=None,
+                        help="YAML run config, e.g. configs/paper.yaml (with --resume: "
+                             "default DIR/config.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="dotted override, e.g. mppi.num_samples=64")
-    parser.add_argument("--out", default=None, help="run folder (must be new or empty)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--out", default=None, help="run folder (must be new or empty)")
+    where.add_argument("--resume", default=None, metavar="DIR",
+                       help="continue the run in DIR (same config), skipping finished work")
     parser.add_argument("--root", default="runs", help="where new run folders go (default runs/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     args = parser.parse_args(argv)
+    if args.config is None and args.resume is None:
+        parser.error("the config is required (or --resume DIR)")
 
     # A run started from a shell or job that ignores SIGINT inherits that; install our own
     # handler so Ctrl-C always stops cleanly with the finished results written.
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
-    from i2ris_torch.config import ConfigError, load_config
-    from i2ris_torch.experiment import RunInterrupted, make_run_dir, run_experiment
+    try:
+        from i2ris_torch.config import ConfigError, load_config
+        from i2ris_torch.experiment import (
+            RunInterrupted,
+            check_resume,
+            make_run_dir,
+            run_experiment,
+            validate_config,
+        )
+    except KeyboardInterrupt:
+        print("interrupted before the run started", file=sys.stderr)
+        return 130
 
     try:
-        cfg = load_config(args.config, args.overrides)
-        run_dir = make_run_dir(args.root, cfg.name, args.out)
-    except (ConfigError, ValueError) as err:
+        if args.resume is not None:
+            config = args.config if args.config is not None else Path(args.resume) / "config.yaml"
+            cfg = load_config(config, args.overrides)
+            validate_config(cfg, config)
+            check_resume(cfg, args.resume)
+            run_dir = Path(args.resume)
+        else:
+            cfg = load_config(args.config, args.overrides)
+            validate_config(cfg, args.config)
+            run_dir = make_run_dir(args.root, cfg.name, args.out)
+    except (ConfigError, ValueError, OSError) as err:
         if args.debug:
             traceback.print_exc()
         print(f"error: {err}", file=sys.stderr)
@@ -54,13 +83,20 @@ def main(argv: list[str] | None = None) -> int:
         bar = tqdm(total=total, unit="step", desc=cfg.name, file=sys.stderr)
         progress = bar.update
     try:
-        result = run_experiment(cfg, run_dir, progress=progress)
+        result = run_experiment(cfg, run_dir, progress=progress, resume=args.resume is not None)
     except RunInterrupted as err:
         if bar is not None:
             bar.close()
         print(f"interrupted: partial results in {err.run_dir}", file=sys.stderr)
         return 130
-    except (ConfigError, ValueError) as err:
+    except KeyboardInterrupt:
+        # A second Ctrl-C while the partial results were being written, or one after
+        # results.csv was complete (while the report or figure was drawn).
+        if bar is not None:
+            bar.close()
+        print(f"interrupted: results so far in {run_dir}", file=sys.stderr)
+        return 130
+    except (ConfigError, ValueError, OSError) as err:
         if bar is not None:
             bar.close()
         if args.debug:

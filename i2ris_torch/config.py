@@ -348,7 +348,9 @@ class MPCConfig(_Validated):
     cost returning one joint ``(B,)`` value, or ``per_dof=False`` for a model that couples
     the DoFs, makes every episode one problem. ``compile`` runs the cost-and-gradient
     evaluation and the L-BFGS direction through ``torch.compile`` (same numbers to rounding;
-    the first call of each shape compiles for tens of seconds).
+    the first call of each shape compiles for tens of seconds). ``hold_start`` starts every
+    problem from the cheaper of the shifted warm start and ``u = 0`` (hold the motor), which
+    frees a solver that the warm start keeps in a spurious minimum at the increment limit.
     """
 
     horizon: int = _num(20, ge=1)
@@ -361,6 +363,7 @@ class MPCConfig(_Validated):
     max_step: float = _num(0.5, ge=0.0)
     per_dof: bool = True
     compile: bool = False
+    hold_start: bool = True
     limits: ControlLimits = field(default_factory=ControlLimits)
 
 
@@ -555,7 +558,22 @@ def _build(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
         raise ConfigError(msg.split(" ", 1)[1] if " " in msg else msg, key=key) from None
     if cls is ControllerSpec:
         _check_controller(obj, prefix)
+    if cls is ExperimentConfig:
+        _check_controller_names(obj, prefix)
     return obj
+
+
+def _check_controller_names(exp: ExperimentConfig, prefix: str) -> None:
+    # results.csv, the report and --resume key every episode by controller name.
+    first: dict[str, int] = {}
+    for i, spec in enumerate(exp.controllers):
+        if spec.name in first:
+            raise ConfigError(
+                f"duplicate controller name {spec.name!r} (also in "
+                f"controllers[{first[spec.name]}]); results are keyed by name",
+                key=f"{prefix}.controllers[{i}].name",
+            )
+        first[spec.name] = i
 
 
 def _check_controller(spec: ControllerSpec, prefix: str) -> None:

@@ -55,6 +55,9 @@ __all__ = [
     "make_run_dir",
     "run_experiment",
     "CSV_COLUMNS",
+    "check_resume",
+    "read_results_csv",
+    "validate_config",
 ]
 
 DOFS = ("pitch", "yaw")
@@ -387,24 +390,35 @@ def run_experiment(
     *,
     logger: Logger | None = None,
     progress: Callable[[int], None] | None = None,
+    resume: bool = False,
 ) -> ExperimentResult:
     """Run every controller of ``cfg.experiment`` and write the run folder.
 
     Args:
         cfg: the resolved run config.
-        run_dir: an existing (empty) folder, see :func:`make_run_dir`.
+        run_dir: an existing (empty) folder, see :func:`make_run_dir`; with ``resume`` an
+            earlier run folder of the same config (see :func:`check_resume`).
         logger: where TensorBoard data goes; default a TensorBoard logger in ``run_dir``
             when ``cfg.experiment.tensorboard`` is on, else nothing.
         progress: called with the number of control steps just finished.
+        resume: keep the rows of every controller whose episodes are all in ``results.csv``
+            and run only the others (results equal a run from scratch: each controller's
+            random streams depend only on the seed). ``fig4.png`` is drawn only when every
+            controller ran in this call.
 
     Raises:
+        ConfigError: ``resume`` and the folder's ``config.yaml`` differs from ``cfg``.
         RunInterrupted: on KeyboardInterrupt, after writing every finished result.
     """
     from .report import fig4, results_markdown
 
     run_dir = Path(run_dir)
     exp = cfg.experiment
-    (run_dir / "config.yaml").write_text(dump_config(cfg))
+    previous: list[dict[str, Any]] = []
+    if resume:
+        previous = check_resume(cfg, run_dir)
+    else:
+        (run_dir / "config.yaml").write_text(dump_config(cfg))
     if logger is None:
         logger = TensorBoardLogger(run_dir) if exp.tensorboard else NullLogger()
     result = ExperimentResult(run_dir)
@@ -425,15 +439,25 @@ def run_experiment(
         theta0 = torch.cat([setup.theta0[n] for n, _ in layout])  # (B, D)
         tick = (lambda _k: progress(1)) if progress is not None else None
         for spec in exp.controllers:
+            kept = _complete_rows(previous, spec.name, layout, exp)
+            if kept is not None:
+                # Resumed run: this controller's episodes all finished before; keep them.
+                result.rows.extend(kept)
+                if progress is not None:
+                    progress(reference.shape[1] - 1)
+                continue
             sim = _loop(spec, cfg, setup, reference, theta0, exp.seed, tick)
             steps = sim.solve_time.numel()
             batched_us = float(sim.solve_time[min(5, steps - 1):].median()) * 1e6 / len(layout)
             rows = _rows_for(spec, sim, layout, exp.seed, batched_us)
+            # Write the finished batch before the (long) timing runs, so an interruption
+            # there keeps these episodes; the timing fills ms_per_step and is rewritten.
+            result.rows.extend(rows)
+            result.sims[spec.name] = sim
+            _write_csv(csv_path, result.rows)
             timing = _time_episodes(spec, cfg, setup, exp.seed)
             for row in rows:
                 row["ms_per_step"] = timing.get((row["reference"], row["repeat"]), float("nan"))
-            result.rows.extend(rows)
-            result.sims[spec.name] = sim
             _write_csv(csv_path, result.rows)
             _log_episodes(logger, spec, sim, layout, reference)
             logger.flush()
@@ -444,7 +468,8 @@ def run_experiment(
             _write_csv(csv_path, result.rows)
     result.table = results_markdown(cfg, result.rows, interrupted=result.interrupted)
     (run_dir / "results.md").write_text(result.table)
-    if result.sims and exp.figures and not result.interrupted:
+    all_ran = len(result.sims) == len(exp.controllers)
+    if result.sims and all_ran and exp.figures and not result.interrupted:
         fig = fig4(setup.references, result.sims, layout)
         fig.savefig(run_dir / "fig4.png", dpi=120, bbox_inches="tight")
         logger.figure("figures/fig4", fig)
@@ -458,6 +483,131 @@ def run_experiment(
     if result.interrupted:
         raise RunInterrupted(run_dir)
     return result
+
+
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+    """Dotted key of the first difference between two ``config_to_dict`` views."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in list(a) + [k for k in b if k not in a]:
+            sub = f"{prefix}.{key}" if prefix else str(key)
+            if key not in a or key not in b:
+                return sub
+            found = _first_difference(a[key], b[key], sub)
+            if found is not None:
+                return found
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            found = _first_difference(x, y, f"{prefix}[{i}]")
+            if found is not None:
+                return found
+        return None
+    return None if a == b else (prefix or "(top level)")
+
+
+_INT_COLUMNS = ("repeat", "seed", "dropped", "skipped_updates")
+_STR_COLUMNS = ("controller", "reference")
+
+
+def read_results_csv(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a ``results.csv`` with their types back (``nan`` for missing numbers).
+
+    Raises:
+        ValueError: the file is not a results table of this version (names the file).
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="") as fh:
+            reader = csv.DictReader(fh)
+            if reader.fieldnames is None:
+                return []
+            if tuple(reader.fieldnames) != CSV_COLUMNS:
+                raise ValueError(f"{path}: columns {reader.fieldnames} are not {list(CSV_COLUMNS)}")
+            rows = []
+            for line, raw in enumerate(reader, start=2):
+                row: dict[str, Any] = {}
+                for key in CSV_COLUMNS:
+                    value = raw[key]
+                    if value is None:
+                        raise ValueError(f"{path}: line {line} is truncated")
+                    if key in _STR_COLUMNS:
+                        row[key] = value
+                    elif key in _INT_COLUMNS:
+                        row[key] = int(value)
+                    else:
+                        row[key] = float(value)
+                rows.append(row)
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: cannot read results ({err})") from None
+    except ValueError as err:
+        if str(err).startswith(str(path)):
+            raise
+        raise ValueError(f"{path}: bad value in results ({err})") from None
+    return rows
+
+
+def validate_config(cfg: RunConfig, path: str | Path | None = None) -> None:
+    """Checks the YAML loader cannot make alone: every reference resolves (built-in name,
+    custom key or CSV file) and all have one length. Cheap: call before making a run folder.
+
+    Raises:
+        ConfigError: naming ``path`` (the config file, if given) and ``experiment.references``.
+    """
+    from .config import ConfigError
+
+    exp = cfg.experiment
+    where = None if path is None else str(path)
+    try:
+        refs = resolve_references(exp.references, exp.num_points, exp.custom_references)
+    except (ValueError, OSError) as err:
+        raise ConfigError(str(err), key="experiment.references", path=where) from None
+    lengths = {len(p) for p in refs.values()}
+    if len(lengths) > 1:
+        raise ConfigError(f"all references of a run need the same number of points, got "
+                          f"{sorted(lengths)}", key="experiment.references", path=where)
+
+
+def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
+    """Check that ``run_dir`` is a run folder of exactly ``cfg``; return its finished rows.
+
+    Raises:
+        ConfigError: no ``config.yaml`` there, or it differs from ``cfg`` (names the first
+            differing key).
+        ValueError: ``run_dir`` is not a folder, or its ``results.csv`` is unreadable.
+    """
+    from .config import ConfigError, load_config
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"--resume {run_dir}: not a run folder")
+    saved_path = run_dir / "config.yaml"
+    if not saved_path.is_file():
+        raise ConfigError("no config.yaml: not a run folder, cannot resume", path=str(saved_path))
+    saved = load_config(saved_path)
+    if saved != cfg:
+        key = _first_difference(config_to_dict(saved), config_to_dict(cfg))
+        raise ConfigError(
+            "differs from the resolved config; resume needs the same config and overrides "
+            "(or start a new run folder)", key=key, path=str(saved_path),
+        )
+    csv_path = run_dir / "results.csv"
+    return read_results_csv(csv_path) if csv_path.is_file() else []
+
+
+def _complete_rows(
+    previous: Sequence[dict[str, Any]], name: str, layout: list[tuple[str, int]], exp: Any
+) -> list[dict[str, Any]] | None:
+    """The earlier rows of controller ``name`` if they hold every episode of ``layout``
+    (and their timing when timing runs are on), in layout order; else ``None``."""
+    by_key = {(r["reference"], r["repeat"]): r for r in previous
+              if r["controller"] == name and r["seed"] == exp.seed}
+    if any(k not in by_key for k in layout):
+        return None
+    rows = [by_key[k] for k in layout]
+    timed = min(exp.timing_episodes, exp.repeats)
+    if any(r["repeat"] < timed and not math.isfinite(r["ms_per_step"]) for r in rows):
+        return None  # interrupted during its timing runs: run it again
+    return rows
 
 
 def _hparams(cfg: RunConfig) -> dict[str, Any]:

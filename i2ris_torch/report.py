@@ -124,7 +124,9 @@ def results_markdown(
         sel = [s for s in summ if s["controller"] == ctrl]
         wp = max(s["ratio_pitch"].mean for s in sel)
         wy = max(s["ratio_yaw"].mean for s in sel)
-        ess = np.nanmean([s["ess_mean"].mean for s in sel])
+        ess_values = np.array([s["ess_mean"].mean for s in sel], dtype=float)
+        # MPC has no ESS: all NaN (np.nanmean would warn "Mean of empty slice").
+        ess = np.nanmean(ess_values) if np.isfinite(ess_values).any() else float("nan")
         dropped = sum(s["dropped"].mean * s["n"] for s in sel)
         skipped = sum(s["skipped_updates"].mean * s["n"] for s in sel)
         ess_txt = f"{ess:.1f}" if np.isfinite(ess) else "n/a"

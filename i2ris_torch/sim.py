@@ -182,6 +182,8 @@ def simulate(
             drop = torch.rand(B, D, generator=dropout_generator, device=device) < dropout_rate
             z_next = z_next.masked_fill(drop, float("nan"))
         missing = ~torch.isfinite(z_next)
+        # A faulty sensor's +-inf is a missing sample like a dropout: recorded as NaN.
+        z_next = z_next.masked_fill(missing, float("nan"))
         dropped += missing.long()
 
         if estimator is not None:
