@@ -386,9 +386,6 @@ def test_identifier_asset_truncated_or_wrong_kind_names_the_file(ident_copy, tmp
         RBFIdentifier.load(ident_copy)
 
 
-@pytest.mark.xfail(strict=True, reason="models/rbf.py RBFIdentifier.load copies buffers "
-                   "without checking their shapes: a (D, N, 1) centres tensor broadcasts "
-                   "silently, a short widths tensor raises a bare RuntimeError")
 @pytest.mark.parametrize("key,bad", [
     ("centers", lambda t: t[..., :1]),  # broadcasts into (D, N, 2) without an error
     ("widths", lambda t: t[:, :5]),
@@ -401,8 +398,6 @@ def test_identifier_asset_mismatched_shapes_name_the_file(ident_copy, key, bad):
         RBFIdentifier.load(ident_copy)
 
 
-@pytest.mark.xfail(strict=True, reason="models/rbf.py RBFIdentifier.load accepts non-finite "
-                   "buffers: NaN prior weights load and every prediction is NaN")
 def test_identifier_asset_non_finite_names_the_file(ident_copy):
     state = torch.load(ASSET_DIR / "identifier.pt", weights_only=True)
     state["prior_weights"][0, 0] = float("nan")
@@ -428,9 +423,6 @@ def test_plant_asset_mismatched_metadata_and_empty_file(tmp_path):
         I2RISPlant.from_directory(d)
 
 
-@pytest.mark.xfail(strict=True, reason="models/gmr.py from_state_dict checks weights, means, "
-                   "covariances and data_std but not data_mean: a NaN there loads and every "
-                   "plant output is NaN")
 def test_plant_asset_non_finite_data_mean_names_the_file(tmp_path):
     state = I2RISPlant.pretrained().plant_state()
     state["gmrs"][0]["data_mean"][0] = float("nan")

@@ -136,7 +136,17 @@ class GaussianMixtureRegression(nn.Module):
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any]) -> GaussianMixtureRegression:
-        """Build a module of the right shape from a ``state_dict`` (as saved by this class)."""
+        """Build a module of the right shape from a ``state_dict`` (as saved by this class).
+
+        Raises:
+            ValueError: a key is missing, or a buffer is not a finite floating tensor (a NaN
+                ``data_mean`` would otherwise load and make every output NaN).
+        """
+        for name in ("weights", "means", "covariances", "data_mean", "data_std"):
+            t = state.get(name) if isinstance(state, Mapping) else None
+            if isinstance(t, Tensor) and t.is_floating_point() and not torch.isfinite(t).all():
+                raise ValueError(f"GMR buffer {name!r} must be finite, got non-finite values "
+                                 f"(shape {tuple(t.shape)})")
         try:
             extra = state["_extra_state"]
             module = cls(

@@ -352,6 +352,33 @@ class RBFIdentifier(nn.Module):
         js.write_text(json.dumps(meta, indent=2) + "\n")
         return pt, js
 
+    @staticmethod
+    def _check_asset_tensors(pt: Path, tensors: dict[str, Any], D: int, N: int) -> None:
+        """Reject a loaded asset whose buffers have the wrong shape or non-finite values.
+
+        ``copy_`` would broadcast e.g. a ``(D, N, 1)`` centres tensor into ``(D, N, 2)``
+        silently, and NaN/inf buffers would make every prediction NaN, so both are checked
+        against the layout implied by ``D, N`` (from ``centers``) before anything is copied.
+        """
+        expected = {
+            "input_mean": (D, 2), "input_std": (D, 2), "centers": (D, N, 2), "widths": (D, N),
+            "prior_weights": (D, N), "model_error_var": (D,), "residual_var": (D,),
+        }
+        for k, shape in expected.items():
+            t = tensors[k]
+            if not isinstance(t, Tensor) or not t.dtype.is_floating_point:
+                raise ValueError(f"{pt}: identifier asset buffer {k!r} must be a floating "
+                                 f"tensor, got {type(t).__name__}")
+            if tuple(t.shape) != shape:
+                raise ValueError(f"{pt}: identifier asset buffer {k!r} has shape "
+                                 f"{tuple(t.shape)}, expected {shape} (D={D}, N={N})")
+            if not torch.isfinite(t).all():
+                raise ValueError(f"{pt}: identifier asset buffer {k!r} has non-finite values")
+        # Zero widths or scales would make the folded feature constants (_refresh) infinite.
+        for k in ("input_std", "widths"):
+            if not (tensors[k] > 0).all():
+                raise ValueError(f"{pt}: identifier asset buffer {k!r} must be positive")
+
     @classmethod
     def load(
         cls,
@@ -377,6 +404,7 @@ class RBFIdentifier(nn.Module):
             raise ValueError(f"{pt}: cannot read identifier asset ({err})") from None
         if missing:
             raise ValueError(f"{pt}: identifier asset lacks {missing}")
+        cls._check_asset_tensors(pt, tensors, int(D), int(N))
         rbf = rbf if rbf is not None else RBFConfig(num_basis=N)
         if rbf.num_basis != N:
             raise ValueError(
