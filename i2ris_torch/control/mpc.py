@@ -13,43 +13,66 @@ L-BFGS (the default) or Adam, warm-started from the shifted previous solution.
 variables rather than by projection: L-BFGS and Adam are unconstrained methods, clipping
 inside their iterations breaks the line search and the curvature pairs, and clipping only at
 the end returns the projection of the unconstrained optimum, which is not the constrained
-optimum. Instead::
+optimum. Instead (the sine transform MINUIT uses for doubly bounded parameters)::
 
     lo_k = max(-a, motor_min - theta_k)      hi_k = min(a, motor_max - theta_k)
-    u_k  = (hi_k + lo_k) / 2 + (hi_k - lo_k) / 2 · tanh(v_k)       theta_{k+1} = theta_k + u_k
+    u_k  = (hi_k + lo_k) / 2 + (hi_k - lo_k) / 2 · sin(v_k)        theta_{k+1} = theta_k + u_k
 
-with ``a = max_increment``; without ``theta`` this is ``u = a·tanh(v)``. The map is a bijection
-from ``R^{H×D}`` onto the interior of the feasible set, so every iterate is feasible, the
-optimum in ``v`` is the optimum in ``u`` whenever no limit is active, and an active limit is
-approached as ``|v|`` grows (the cost gap left is about half the ``v``-gradient there, so the
-gradient tolerance bounds it). Near ``u = 0`` the map is almost linear (the paper's increments
-are a few percent of ``a``). The result still passes through :func:`project_controls` as a
-final guard (a no-op up to rounding); its cost is recomputed if that changed anything.
+with ``a = max_increment``; without ``theta`` this is ``u = a·sin(v)``. Every ``v`` gives a
+feasible sequence and every feasible sequence has a ``v``, so the optimum in ``v`` is the
+optimum in ``u``. A limit is reached at a finite ``v = ±π/2``, where the cost in ``v`` has
+curvature ``|dJ/du|·half``: a minimum when the gradient pushes outward (the limit is active,
+KKT) and a maximum when it pushes inward, so the optimiser leaves a limit it should not be
+on. ``tanh`` was tried first and rejected: it reaches a limit only as ``|v| -> inf`` and its
+gradient vanishes there whatever the sign of ``dJ/du``, so saturated increments stayed stuck
+(measured: 9 % above the L-BFGS-B optimum on a 30° step). Near ``u = 0`` the map is almost
+linear (the paper's increments are a few percent of ``a``). The result still passes through
+:func:`project_controls` as a final guard (a no-op up to rounding); its cost is recomputed if
+that changed anything.
 
 **Preconditioning.** The decision variable is ``P = cumsum_k v_k``, a fixed linear change of
 variables. The tip angle follows the motor angle (``x_k ≈ x_0 + g·sum_{j<k} u_j``), so in
 ``u`` the Hessian is ``g² L^T W L + R`` (``L`` the cumulative-sum matrix): condition numbers of
 1e4–1e6 for the paper's weights, and L-BFGS needs hundreds of iterations. In ``P`` it is
-nearly diagonal (measured on an RBF model: condition 3e2 with two terminal-weight outliers,
-vs 1.5e4 in ``u``).
+nearly diagonal (measured on the shipped identifier: eigenvalues clustered at 3 with
+outliers 1.5, 9 and 275, vs 20 to 1.4e5 in ``u``).
 
-**Batching.** The ``B`` episodes' problems are independent. ``optimizer="lbfgs"`` is a
-vectorised L-BFGS in which each episode owns its memory, its backtracking (Armijo) line
-search, its curvature test and its stopping test, so a batched solve reproduces per-episode
-solves (up to floating-point reduction order) and ``iterations`` is per episode.
+**Non-convexity.** The identifier's ``u·f_hat(x, u)`` is not monotone in ``u`` beyond the bench
+data (``|u|`` above about 0.12 rad, 2 standard deviations of the bench increments), so a
+target can be reached by a small and by a large increment, and the cost has spurious local
+minima at the increment limit (measured: a minimiser at ``u_{H-1} = -max_increment`` with 100×
+the optimal cost, found by L-BFGS whose first steepest-descent step in ``P`` loads the last
+increments, which the terminal weight dominates). ``MPCConfig.max_step`` caps each step's
+entries (a trust region), which keeps the iterates in the basin of the warm start; on a
+50-step closed loop this removed every such case. A warm start that already sits in such a
+minimum would hold the solver there at every later step (seen on the smoke config: the tip
+driven 15° past its target at ``u = +max_increment``), so ``MPCConfig.hold_start`` starts each
+problem from the cheaper of the warm start and ``u = 0``. A gradient method is a local
+method: the reference solvers it is checked against (SciPy L-BFGS-B, IPOPT) are local too.
+
+**Batching.** The problems of the ``B`` episodes are independent, and so are those of the
+``D`` DoFs when the cost is per DoF (SPEC §1; ``MPCConfig.per_dof``). ``optimizer="lbfgs"`` is
+a vectorised L-BFGS in which every such problem (a row) owns its memory, its backtracking
+(Armijo) line search, its curvature test and its stopping test, so a batched solve
+reproduces per-episode solves (measured: equal costs to 1e-15 relative, equal iteration
+counts) and ``iterations`` is per episode (the largest over its DoFs). Splitting the DoFs
+cut the iterations of a 50-step closed loop from 48 to 33 on average.
 ``optimizer="torch_lbfgs"`` runs ``torch.optim.LBFGS`` (strong-Wolfe line search) on the sum
-of the episodes' costs: the gradient of the sum is every episode's own gradient, but the step
-length, the curvature pairs and the stopping test are shared, so episodes slow each other
-down (measured: 39 iterations alone, 176 in a batch of 4) and the result agrees with
-per-episode solves only to the solver tolerance; its absolute curvature threshold
-(``y^T s > 1e-10``) also stalls it on the small costs of this problem. It is kept as the
-reference implementation. ``adam`` is vectorised per episode (a converged episode stops).
+of all costs: the gradient of the sum is every row's own gradient, but the step length, the
+curvature pairs and the stopping test are shared, so the problems slow each other down
+(measured on 4 episodes: 38–73 iterations alone, 142 together) and the result agrees with
+per-episode solves only to the solver tolerance (measured: 3e-6 relative); its absolute
+curvature threshold (``y^T s > 1e-10``) also stalls it on the small costs of this problem.
+It is kept as the reference implementation. ``adam`` is vectorised per row as well.
 """
 
 from __future__ import annotations
 
+import functools
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -68,11 +91,9 @@ __all__ = [
     "inverse_reparametrize_controls",
 ]
 
-# A warm start on an active limit is pulled this fraction inside it before inverting the
-# tanh map: exactly on the limit ``v`` would be infinite, and deep in the tanh tail the
-# gradient vanishes (sech^2), so the optimiser could not leave the limit when the new optimum
-# is interior. At 1e-3 the gradient is scaled by ~2e-3 at worst, which L-BFGS's curvature
-# scaling recovers within a few iterations.
+# A warm start on a limit is pulled this fraction inside it before inverting the sine map:
+# exactly on the limit (v = ±π/2) the gradient in v is 0, so an increment that should leave
+# the limit would never move. At 1e-3 the gradient keeps cos(asin(0.999)) ≈ 4.5 % of its size.
 _WARM_MARGIN = 1e-3
 # Armijo sufficient-decrease constant and trial budget of the backtracking line search
 # (Nocedal & Wright, Alg. 3.1 with quadratic interpolation, steps kept in [0.1 t, 0.5 t]).
@@ -108,13 +129,13 @@ def reparametrize_controls(V: Tensor, limits: ControlLimits, theta: Tensor | Non
         given, ``motor_min <= theta + cumsum(u) <= motor_max``.
     """
     if theta is None:
-        return limits.max_increment * torch.tanh(V)
+        return limits.max_increment * torch.sin(V)
     # The plant clips the motor angle (SPEC §1): a theta outside the range acts as the limit.
     angle = theta.to(V.dtype).clamp(limits.motor_min, limits.motor_max)
     out = []
     for k in range(V.shape[-2]):
         mid, half = _bounds(angle, limits)
-        u = mid + half * torch.tanh(V[:, k])  # (B, D)
+        u = mid + half * torch.sin(V[:, k])  # (B, D)
         out.append(u)
         angle = angle + u
     return torch.stack(out, dim=-2)
@@ -123,7 +144,8 @@ def reparametrize_controls(V: Tensor, limits: ControlLimits, theta: Tensor | Non
 def inverse_reparametrize_controls(
     U: Tensor, limits: ControlLimits, theta: Tensor | None, margin: float = _WARM_MARGIN
 ) -> Tensor:
-    """Unconstrained variables of a sequence (inverse of :func:`reparametrize_controls`).
+    """Unconstrained variables of a sequence (the inverse of :func:`reparametrize_controls`
+    on ``|v| <= π/2``).
 
     ``U`` is kept ``margin`` (relative to the half-width) inside the limits first.
 
@@ -139,15 +161,15 @@ def inverse_reparametrize_controls(
     """
     clip = 1.0 - margin
     if theta is None:
-        return torch.atanh((U / limits.max_increment).clamp(-clip, clip))
+        return torch.asin((U / limits.max_increment).clamp(-clip, clip))
     angle = theta.to(U.dtype).clamp(limits.motor_min, limits.motor_max)
     out = []
     for k in range(U.shape[-2]):
         mid, half = _bounds(angle, limits)
-        v = torch.atanh(((U[:, k] - mid) / half).clamp(-clip, clip))  # (B, D)
+        v = torch.asin(((U[:, k] - mid) / half).clamp(-clip, clip))  # (B, D)
         out.append(v)
         # Follow the angle the forward map will produce, so both stay consistent.
-        angle = angle + mid + half * torch.tanh(v)
+        angle = angle + mid + half * torch.sin(v)
     return torch.stack(out, dim=-2)
 
 
@@ -180,11 +202,11 @@ def _select(mask: Tensor, a: Tensor, b: Tensor) -> Tensor:
     return torch.where(mask.view(-1, *([1] * (a.ndim - 1))), a, b)
 
 
-def _two_loop(g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, gamma: Tensor) -> Tensor:
+def _two_loop(g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, h0: Tensor) -> Tensor:
     """L-BFGS direction ``-H g`` per row (Nocedal & Wright Alg. 7.4).
 
     ``S, Y (B, m, n)`` oldest first; rows of ``rho (B, m)`` are 0 for empty slots, which then
-    contribute nothing. ``gamma (B,)`` scales the initial inverse Hessian.
+    contribute nothing. ``h0 (B, n)`` is the diagonal of the initial inverse Hessian.
     """
     m = S.shape[1]
     q = -g
@@ -192,7 +214,7 @@ def _two_loop(g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, gamma: Tensor) -> Te
     for i in range(m - 1, -1, -1):
         alpha[i] = rho[:, i] * (S[:, i] * q).sum(-1)  # (B,)
         q = q - alpha[i].unsqueeze(-1) * Y[:, i]
-    r = gamma.unsqueeze(-1) * q
+    r = h0 * q
     for i in range(m):
         beta = rho[:, i] * (Y[:, i] * r).sum(-1)
         r = r + (alpha[i] - beta).unsqueeze(-1) * S[:, i]
@@ -206,6 +228,8 @@ def batched_lbfgs(
     tolerance_grad: float = 1e-7,
     tolerance_change: float = 1e-9,
     history_size: int = 10,
+    max_step: float | None = None,
+    direction: Callable[..., Tensor] | None = None,
 ) -> BatchedOptimResult:
     """Minimise ``B`` independent problems at once by L-BFGS with per-row state.
 
@@ -225,6 +249,10 @@ def batched_lbfgs(
         max_iterations: iteration limit per row.
         tolerance_grad, tolerance_change: stopping tolerances (above).
         history_size: curvature pairs kept per row.
+        max_step: largest entry of a step (a trust region against jumps into another
+            basin of a non-convex cost), or ``None``.
+        direction: replacement for the two-loop recursion with its signature (e.g. a
+            compiled copy), or ``None``.
 
     Returns:
         :class:`BatchedOptimResult`.
@@ -239,20 +267,23 @@ def batched_lbfgs(
     S = X.new_zeros(B, history_size, n)
     Y = X.new_zeros(B, history_size, n)
     rho = X.new_zeros(B, history_size)
-    gamma = X.new_ones(B)
+    h0 = X.new_ones(B, n)
+    two_loop = _two_loop if direction is None else direction
     active = torch.isfinite(f) & (g.abs().amax(-1) > tolerance_grad)
     while bool(active.any()):
-        d = _two_loop(g, S, Y, rho, gamma)
+        d = two_loop(g, S, Y, rho, h0)
         gtd = (g * d).sum(-1)
         restart = ~(gtd < 0)
         if bool(restart.any()):
             rho = _select(restart, torch.zeros_like(rho), rho)
-            gamma = torch.where(restart, torch.ones_like(gamma), gamma)
-            d = _select(restart, -g, d)
+            h0 = _select(restart, torch.ones_like(h0), h0)
+            d = _select(restart, -h0 * g, d)
             gtd = (g * d).sum(-1)
         # Without curvature information take torch's first L-BFGS step, min(1, 1/|g|_1).
         first = (1.0 / g.abs().sum(-1)).clamp(max=1.0)
         t = torch.where(rho[:, -1] > 0, torch.ones_like(first), first)
+        if max_step is not None:
+            t = torch.minimum(t, max_step / d.abs().amax(-1).clamp_min(torch.finfo(X.dtype).tiny))
 
         pending = active.clone()
         Xn, fn, gn = X, f, g
@@ -277,7 +308,7 @@ def batched_lbfgs(
         S = _select(store, torch.cat([S[:, 1:], s.unsqueeze(1)], 1), S)
         Y = _select(store, torch.cat([Y[:, 1:], y.unsqueeze(1)], 1), Y)
         rho = _select(store, torch.cat([rho[:, 1:], (1.0 / ys).unsqueeze(1)], 1), rho)
-        gamma = torch.where(store, ys / (y * y).sum(-1), gamma)
+        h0 = _select(store, (ys / (y * y).sum(-1)).unsqueeze(-1).expand(B, n), h0)
 
         iters += active.long()
         converged = (
@@ -385,6 +416,9 @@ class GradientMPC(Controller):
         )
         self.cfg = cfg
         self.register_buffer("U", torch.zeros(0, cfg.horizon, 0))
+        self._cost_is_joint: bool | None = None
+        self._compiled: dict[str, Callable[..., Tensor]] = {}
+        self._compile_failed = False
 
     def reset(self, batch_size: int, num_dofs: int = 2) -> None:
         """Forget the warm start: the next call starts from ``U = 0``.
@@ -488,36 +522,114 @@ class GradientMPC(Controller):
             theta = None if theta is None else theta.detach().to(x.dtype).clone()
             U0 = self._initial_guess(x).detach().clone()
             P0 = inverse_reparametrize_controls(U0, self.limits, theta).cumsum(dim=1)
+            per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
+            if c.hold_start:
+                P0 = self._better_start(P0, x, targets, theta, per_dof)
+            # Rows of the batched optimiser: (episode, DoF) problems of H variables when the
+            # DoFs are independent (SPEC §1), else episodes of H·D variables.
+            rows = (B, D, self.horizon) if per_dof else (B, self.horizon, D)
 
-            def fun(Pflat: Tensor) -> tuple[Tensor, Tensor]:
-                P = Pflat.detach().view(B, self.horizon, D).requires_grad_(True)
-                objective = self.evaluate(x, self._controls(P, theta), targets)[0]
-                (grad,) = torch.autograd.grad(objective.sum(), P)
-                return objective.detach(), grad.reshape(B, -1)
+            def fun(X: Tensor) -> tuple[Tensor, Tensor]:
+                leaf = X.detach().view(rows).requires_grad_(True)
+                f = self._call("objective", leaf, x, targets, theta, per_dof)
+                (grad,) = torch.autograd.grad(f.sum(), leaf)
+                return f.detach().reshape(-1), grad.reshape(X.shape)
 
-            start = P0.reshape(B, -1)
+            if per_dof:
+                start = P0.transpose(1, 2).reshape(B * D, self.horizon)
+            else:
+                start = P0.reshape(B, self.horizon * D)
             if c.optimizer == "lbfgs":
                 res = batched_lbfgs(fun, start, c.max_iterations, c.tolerance_grad,
-                                    c.tolerance_change, c.history_size)
+                                    c.tolerance_change, c.history_size,
+                                    c.max_step if c.max_step > 0 else None,
+                                    functools.partial(self._call, "two_loop"))
             elif c.optimizer == "adam":
                 res = batched_adam(fun, start, c.max_iterations, c.learning_rate,
                                    c.tolerance_grad)
             else:
                 res = self._torch_lbfgs(fun, start)
         with torch.no_grad():
-            U = self._controls(res.x.view(B, self.horizon, D), theta)
+            P = res.x.view(rows)
+            U = self._controls(P.transpose(1, 2) if per_dof else P, theta)
             U = project_controls(U, self.limits, theta)
             _, cost, states = self.evaluate(x, U, targets)
             self.U = torch.cat([U[:, 1:], U[:, -1:]], dim=1)
+            iters, evals = res.iterations.view(B, -1), res.evaluations.view(B, -1)
             return ControlResult(
                 u=U[:, 0].clone(),
                 U=U,
                 cost=cost.clone(),
                 predicted=states,
-                iterations=res.iterations,
-                grad_norm=res.grad.norm(dim=-1),
-                extras={"function_evaluations": res.evaluations},
+                iterations=iters.amax(1),
+                grad_norm=res.grad.reshape(B, -1).norm(dim=-1),
+                extras={
+                    "function_evaluations": evals.amax(1),
+                    "iterations_per_row": iters,
+                },
             )
+
+    def _objective(
+        self, leaf: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+    ) -> Tensor:
+        """Row objectives: ``(B, D)`` per-DoF costs for ``leaf (B, D, H)`` (``per_dof``), else
+        ``(B,)`` per-episode objectives for ``leaf (B, H, D)``; ``leaf`` holds ``P``."""
+        P = leaf.transpose(1, 2) if per_dof else leaf  # (B, H, D)
+        objective, cost, _ = self.evaluate(x, self._controls(P, theta), targets)
+        return cost if per_dof else objective
+
+    def _call(self, name: str, *args: Any) -> Tensor:
+        """Run ``_objective`` or ``_two_loop``, compiled when ``cfg.compile`` (one graph per
+        input shape; one-time fallback to eager with a warning if compilation fails)."""
+        eager = self._objective if name == "objective" else _two_loop
+        if not self.cfg.compile or self._compile_failed:
+            return eager(*args)
+        try:
+            fn = self._compiled.get(name)
+            if fn is None:
+                fn = self._compiled[name] = torch.compile(eager, dynamic=False)
+            return fn(*args)
+        except Exception as err:  # noqa: BLE001 - any compiler failure falls back once
+            self._compile_failed = True
+            self._compiled.clear()
+            warnings.warn(
+                f"GradientMPC: torch.compile failed ({type(err).__name__}: {err}); "
+                "falling back to eager",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return eager(*args)
+
+    @property
+    def compiled(self) -> bool:
+        """True while the compiled path is in use (False after a fallback or compile=False)."""
+        return self.cfg.compile and not self._compile_failed
+
+    @torch.no_grad()
+    def _better_start(
+        self, P0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+    ) -> Tensor:
+        """Per row, the warm start ``P0 (B, H, D)`` or the hold start (``u = 0``), whichever
+        costs less. A warm start can sit in a spurious local minimum at the increment limit
+        (module docstring, non-convexity) and would keep the solver there step after step;
+        holding the motor is the natural fallback (one extra rollout)."""
+        zero = inverse_reparametrize_controls(torch.zeros_like(P0), self.limits, theta)
+        P_hold = zero.cumsum(dim=1)
+        J_warm = self.evaluate(x, self._controls(P0, theta), targets)
+        J_hold = self.evaluate(x, self._controls(P_hold, theta), targets)
+        if per_dof:
+            use = (J_hold[1] < J_warm[1]).unsqueeze(1)  # (B, 1, D)
+        else:
+            use = (J_hold[0] < J_warm[0]).view(-1, 1, 1)  # (B, 1, 1)
+        return torch.where(use, P_hold, P0)
+
+    def _joint_cost(self, x: Tensor, U: Tensor, targets: Tensor) -> bool:
+        """Whether the cost returns one joint ``(B,)`` value (checked once, on the first call)."""
+        if self._cost_is_joint is None:
+            with torch.no_grad():
+                c = self.cost(self.rollout(x, U), U, targets)
+            self._cost_is_joint = c.ndim == 1
+        return self._cost_is_joint
 
     def _torch_lbfgs(self, fun: Objective, start: Tensor) -> BatchedOptimResult:
         """``torch.optim.LBFGS`` (strong Wolfe) on the summed costs of the whole batch."""

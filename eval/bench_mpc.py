@@ -1,0 +1,330 @@
+"""Latency and optimality of one gradient-MPC control step (SPEC §7) against MPPI and IPOPT.
+
+    python eval/bench_mpc.py [--steps 50] [--dtype float32] [--frozen] [--no-casadi]
+                             [--no-compile] [--adam-iterations 500]
+                             [--out eval/results/bench_mpc.json]
+
+Paper settings: B = 1 episode, H = 20, D = 2, Q = 0.2, R = 0.6, Q_H = 17, the shipped RBF
+identifier (adaptive: updated after every step; ``--frozen`` keeps its pretrained weights)
+and the actuator limits of ``ControlLimits`` (motor angle given, so the motor range is kept).
+Everything runs on one CPU thread (``torch.set_num_threads(1)``), as the paper's table.
+
+A closed loop of ``--steps`` control steps tracks the start of the horizontal oval on the
+simulated plant (``I2RISPlant.pretrained()``, seeded noise, measurement feedback, the
+paper's held target). Every solver solves the *same* problem at every step (same state,
+target, motor angle and identifier weights), each warm-started from its own previous
+solution; the plant is driven by GradientMPC (L-BFGS, eager). Solvers:
+
+* GradientMPC L-BFGS (eager, and compiled unless ``--no-compile``) and Adam (eager);
+* MPPI, paper preset (M = 20, lambda = 0.01, sigma = 0.005, random walk), eager and compiled;
+* CasADi + IPOPT on the same identifier written symbolically from its buffers (exact
+  Hessian, warm-started from the shifted previous solution, ``print_level 0``), unless
+  ``--no-casadi``.
+
+Each solver's returned sequence is scored by the same torch cost function in float64, so the
+comparison is fair: per solver the median / mean / p90 µs per control step, mean iterations,
+mean cost and the relative gap to IPOPT's cost at the same step. The first solve of every
+solver (compilation, IPOPT set-up) is a warm-up outside the statistics. Prints a Markdown
+table and the MPC / MPPI time ratios, writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_mpc.json"
+H, Q, R, QH = 20, 0.2, 0.6, 17.0
+
+
+class TorchSolver:
+    """A GradientMPC or MPPI controller behind one interface."""
+
+    def __init__(self, name: str, make: Callable[[], Any], dtype: torch.dtype) -> None:
+        self.name, self.make, self.dtype = name, make, dtype
+        self.ctrl = make()
+        self.gen = torch.Generator().manual_seed(0)
+
+    def reset(self) -> None:
+        self.ctrl.reset(1)
+        self.gen = torch.Generator().manual_seed(0)
+
+    def solve(self, x: torch.Tensor, target: torch.Tensor, theta: torch.Tensor,
+              weights: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        dt = self.dtype
+        res = self.ctrl(x.to(dt), target.to(dt), generator=self.gen, theta=theta.to(dt))
+        info = {}
+        if res.iterations is not None:
+            info["iterations"] = float(res.iterations[0])
+        if res.ess is not None:
+            info["ess"] = float(res.ess.mean())
+        return res.U.double(), info
+
+
+class CasadiSolver:
+    """IPOPT on the identifier written in CasADi: ``x+ = x + (phi(x, u)^T w) u`` per DoF with
+    ``phi_i = exp(-||[(x - mu_x)/sd_x, (u - mu_u)/sd_u] - c_i||^2 / (2 s_i^2))`` (SPEC §4),
+    parameters ``[x0 (D), x_d (H·D), w (D·N), theta (D)]``, bounds ``|u| <= max_increment`` and
+    ``motor_min <= theta + cumsum(u) <= motor_max``."""
+
+    name = "CasADi+IPOPT"
+
+    def __init__(self, ident, limits) -> None:  # noqa: ANN001
+        import casadi as ca
+
+        self.ca = ca
+        D, N = ident.num_dofs, ident.num_basis
+        mean = ident.input_mean.double().numpy()
+        std = ident.input_std.double().numpy()
+        centers = ident.centers.double().numpy()
+        widths = ident.widths.double().numpy()
+        self.D, self.N, self.limits = D, N, limits
+        U = ca.SX.sym("U", H * D)
+        x0, xd = ca.SX.sym("x0", D), ca.SX.sym("xd", H * D)
+        w, th = ca.SX.sym("w", D * N), ca.SX.sym("th", D)
+        u_s, x_s = ca.SX.sym("u_s"), ca.SX.sym("x_s")
+        J, g, fhat = 0, [], []
+        for d in range(D):
+            sx = (x_s - mean[d, 0]) / std[d, 0]
+            su = (u_s - mean[d, 1]) / std[d, 1]
+            phi = [ca.exp(-((sx - centers[d, i, 0]) ** 2 + (su - centers[d, i, 1]) ** 2)
+                          / (2.0 * widths[d, i] ** 2)) for i in range(N)]
+            wd = ca.SX.sym("wd", N)
+            fhat.append(ca.Function(f"f{d}", [x_s, u_s, wd], [sum(wd[i] * phi[i]
+                                                                  for i in range(N))]))
+        for d in range(D):
+            x, angle = x0[d], th[d]
+            wd = w[d * N:(d + 1) * N]
+            for k in range(H):
+                u = U[k * D + d]
+                x = x + fhat[d](x, u, wd) * u
+                J += Q * (x - xd[k * D + d]) ** 2 + R * u ** 2
+                angle = angle + u
+                g.append(angle)
+            J += QH * (x - xd[(H - 1) * D + d]) ** 2
+        self.fhat = fhat
+        nlp = {"x": U, "p": ca.vertcat(x0, xd, w, th), "f": J, "g": ca.vertcat(*g)}
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.tol": 1e-10, "ipopt.max_iter": 500}
+        self.solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
+        a = limits.max_increment
+        self.lbx, self.ubx = -a * np.ones(H * D), a * np.ones(H * D)
+        self.reset()
+
+    def reset(self) -> None:
+        self.warm = np.zeros(H * self.D)
+
+    def model_error(self, ident, x: torch.Tensor, u: torch.Tensor) -> float:  # noqa: ANN001
+        """Largest |CasADi f_hat - torch f_hat| over the given points (``(n, D)`` each)."""
+        torch_f = ident.f_hat(x, u).detach().numpy()
+        w = ident.weights[0].double().numpy()
+        err = 0.0
+        for d in range(self.D):
+            for j in range(x.shape[0]):
+                v = float(self.fhat[d](float(x[j, d]), float(u[j, d]), w[d]))
+                err = max(err, abs(v - torch_f[j, d]))
+        return err
+
+    def solve(self, x: torch.Tensor, target: torch.Tensor, theta: torch.Tensor,
+              weights: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        D, lim = self.D, self.limits
+        xd = np.tile(target.double().numpy().reshape(1, D), (H, 1)).ravel()
+        p = np.concatenate([x.double().numpy().ravel(), xd,
+                            weights.double().numpy().ravel(), theta.double().numpy().ravel()])
+        sol = self.solver(x0=self.warm, p=p, lbx=self.lbx, ubx=self.ubx,
+                          lbg=lim.motor_min * np.ones(H * D), ubg=lim.motor_max * np.ones(H * D))
+        U = np.asarray(sol["x"]).ravel()
+        # Warm start of the next step: shifted left, last increment repeated (as GradientMPC).
+        Uk = U.reshape(H, D)
+        self.warm = np.concatenate([Uk[1:], Uk[-1:]]).ravel()
+        stats = self.solver.stats()
+        return (torch.tensor(Uk, dtype=torch.float64).unsqueeze(0),
+                {"iterations": float(stats.get("iter_count", float("nan"))),
+                 "success": float(bool(stats.get("success", False)))})
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    parser.add_argument("--frozen", action="store_true", help="no identifier update")
+    parser.add_argument("--no-casadi", action="store_true")
+    parser.add_argument("--no-compile", action="store_true", help="skip compiled solvers")
+    parser.add_argument("--adam-iterations", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
+    args = parser.parse_args(argv)
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+
+    from i2ris_torch.config import MPCConfig, MPPIConfig
+    from i2ris_torch.control.cost import QuadraticCost
+    from i2ris_torch.control.mpc import GradientMPC
+    from i2ris_torch.control.mppi import MPPI
+    from i2ris_torch.models.plant import I2RISPlant
+    from i2ris_torch.models.rbf import RBFIdentifier
+    from i2ris_torch.trajectories import reference_trajectory
+
+    default_threads = torch.get_num_threads()
+    if default_threads != 1:
+        torch.set_num_threads(1)  # the paper's one-CPU timing (only ever lowered, see bench_mppi)
+    dtype = getattr(torch, args.dtype)
+    cost = QuadraticCost(Q, R, QH)
+
+    ident = RBFIdentifier.pretrained().to(dtype)
+    ident.reset(1)
+    ident64 = copy.deepcopy(ident).double()  # the scorer: same weights, float64
+    scorer = GradientMPC(ident64, MPCConfig(horizon=H), cost).double()
+    limits = MPCConfig().limits
+
+    def mpc(**kw: Any) -> Callable[[], GradientMPC]:
+        return lambda: GradientMPC(ident, MPCConfig(horizon=H, **kw), cost).to(dtype)
+
+    def mppi(compile_: bool) -> Callable[[], MPPI]:
+        return lambda: MPPI(ident, MPPIConfig(horizon=H, compile=compile_), cost).to(dtype)
+
+    solvers: list[Any] = [TorchSolver("MPC L-BFGS (eager)", mpc(), dtype)]
+    if not args.no_compile:
+        solvers.append(TorchSolver("MPC L-BFGS (compiled)", mpc(compile=True), dtype))
+    solvers.append(TorchSolver(f"MPC Adam {args.adam_iterations} it (eager)",
+                               mpc(optimizer="adam", max_iterations=args.adam_iterations), dtype))
+    solvers.append(TorchSolver("MPPI paper (eager)", mppi(False), dtype))
+    if not args.no_compile:
+        solvers.append(TorchSolver("MPPI paper (compiled)", mppi(True), dtype))
+    casadi_err = None
+    if not args.no_casadi:
+        cas = CasadiSolver(ident64, limits)
+        g = torch.Generator().manual_seed(1)
+        pts_x = 15.0 * torch.randn(20, 2, generator=g, dtype=torch.float64)
+        pts_u = 0.1 * torch.randn(20, 2, generator=g, dtype=torch.float64)
+        casadi_err = cas.model_error(ident64, pts_x, pts_u)
+        solvers.append(cas)
+
+    plant = I2RISPlant.pretrained(dtype=torch.float64)
+    ref = torch.tensor(reference_trajectory("horizontal_oval", 200), dtype=torch.float64)
+    plant_gen = torch.Generator().manual_seed(args.seed)
+    z = plant.reset(1, plant.motor_angle_for(ref[:1]), generator=plant_gen)
+
+    # Warm-up (compilation, IPOPT set-up) on the first problem, then fresh warm starts.
+    for s in solvers:
+        s.solve(z, ref[1:2], plant.theta, ident.weights[0])
+        s.reset()
+
+    names = [s.name for s in solvers]
+    times = {n: [] for n in names}
+    costs = {n: [] for n in names}
+    infos: dict[str, list[dict[str, float]]] = {n: [] for n in names}
+    for k in range(args.steps):
+        target = ref[k + 1:k + 2]
+        theta = plant.theta.clone()
+        w = ident.weights[0].clone()
+        ident64.weights = ident.weights.double().clone()
+        u_drive = None
+        for s in solvers:
+            t0 = time.perf_counter()
+            U, info = s.solve(z, target, theta, w)
+            times[s.name].append(time.perf_counter() - t0)
+            J = scorer.evaluate(z, U, scorer.expand_target(z, target))[0]
+            costs[s.name].append(float(J[0]))
+            infos[s.name].append(info)
+            if u_drive is None:
+                u_drive = U[:, 0]
+        z_next = plant.step(u_drive)
+        if not args.frozen:
+            ident.update(z.to(dtype), u_drive.to(dtype), z_next.to(dtype))
+        z = z_next
+
+    ref_name = "CasADi+IPOPT" if not args.no_casadi else names[0]
+    ref_cost = np.array(costs[ref_name])
+    rows = []
+    for n in names:
+        t = np.array(times[n]) * 1e6
+        c = np.array(costs[n])
+        gap = (c - ref_cost) / np.abs(ref_cost)
+        it = [i.get("iterations") for i in infos[n] if "iterations" in i]
+        rows.append({
+            "solver": n,
+            "median_us": float(np.median(t)), "mean_us": float(t.mean()),
+            "p90_us": float(np.percentile(t, 90)),
+            "mean_iterations": float(np.mean(it)) if it else None,
+            "max_iterations": float(np.max(it)) if it else None,
+            "mean_cost": float(c.mean()),
+            "mean_rel_gap_vs_ipopt": float(gap.mean()),
+            "median_rel_gap_vs_ipopt": float(np.median(gap)),
+            "max_rel_gap_vs_ipopt": float(gap.max()),
+            "min_rel_gap_vs_ipopt": float(gap.min()),
+            "steps_gap_above_1e-4": int((gap > 1e-4).sum()),
+        })
+    by = {r["solver"]: r for r in rows}
+    ratios = {}
+    for mp in [n for n in names if n.startswith("MPC")] + ([ref_name] if not args.no_casadi
+                                                           else []):
+        for pp in [n for n in names if n.startswith("MPPI")]:
+            ratios[f"{mp} / {pp}"] = by[mp]["median_us"] / by[pp]["median_us"]
+
+    gap_head = "gap vs IPOPT" if not args.no_casadi else f"gap vs {ref_name}"
+    head = ["solver", "median [µs]", "mean [µs]", "p90 [µs]", "mean it.", "mean cost",
+            f"mean {gap_head}", f"max {gap_head}", "steps > 1e-4"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        mi = "" if r["mean_iterations"] is None else f"{r['mean_iterations']:.1f}"
+        lines.append("| " + " | ".join([
+            r["solver"], f"{r['median_us']:,.0f}", f"{r['mean_us']:,.0f}", f"{r['p90_us']:,.0f}",
+            mi, f"{r['mean_cost']:.6g}", f"{r['mean_rel_gap_vs_ipopt']:.2e}",
+            f"{r['max_rel_gap_vs_ipopt']:.2e}", str(r["steps_gap_above_1e-4"])]) + " |")
+    table = "\n".join(lines)
+    print(f"B = 1, H = {H}, D = 2, {args.steps} closed-loop steps, torch.set_num_threads(1), "
+          f"{args.dtype}, identifier {'frozen' if args.frozen else 'adaptive'}\n")
+    print(table)
+    print("\nTime ratios (median per control step):")
+    for k, v in ratios.items():
+        print(f"  {k}: {v:.1f}x")
+    if casadi_err is not None:
+        print(f"\nCasADi vs torch identifier: max |f_hat difference| = {casadi_err:.2e} deg/rad")
+
+    out = {
+        "benchmark": "mpc_step",
+        "device": "cpu",
+        "device_name": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "threads": 1,
+        "default_threads": default_threads,
+        "settings": {"B": 1, "H": H, "D": 2, "Q": Q, "R": R, "Q_H": QH, "dtype": args.dtype,
+                     "steps": args.steps, "identifier": "frozen" if args.frozen else "adaptive",
+                     "reference": "horizontal_oval (first steps + 1 points)",
+                     "adam_iterations": args.adam_iterations, "seed": args.seed,
+                     "limits": {"max_increment": limits.max_increment,
+                                "motor_min": limits.motor_min, "motor_max": limits.motor_max},
+                     "cost_scored_in": "float64, same torch QuadraticCost and identifier"},
+        "casadi_model_max_abs_error": casadi_err,
+        "rows": rows,
+        "time_ratios": ratios,
+        "per_step": {"cost": costs, "us": {n: [t * 1e6 for t in times[n]] for n in names}},
+        "table_markdown": table,
+    }
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except (ImportError, FileNotFoundError, ValueError, RuntimeError) as err:
+        print(f"error: {type(err).__name__}: {err}", file=sys.stderr)
+        sys.exit(1)

@@ -1,0 +1,437 @@
+"""Tests of the gradient-based MPC baseline (SPEC §7).
+
+Reference optima: the closed-form least-squares solution and the LQR Riccati recursion on a
+linear plant, SciPy's L-BFGS-B (box bounds) and SLSQP (motor-range constraints) with exact
+torch gradients on the RBF identifier problem of the paper (Q = 0.2, R = 0.6, Q_H = 17, H = 20).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import scipy.optimize as so
+import torch
+from torch import nn
+
+from i2ris_torch.config import ControlLimits, MPCConfig
+from i2ris_torch.control.cost import QuadraticCost
+from i2ris_torch.control.mpc import (
+    GradientMPC,
+    batched_lbfgs,
+    inverse_reparametrize_controls,
+    reparametrize_controls,
+)
+
+H = 20
+Q, R, QH = 0.2, 0.6, 17.0
+F64 = torch.float64
+
+
+class LinearPlant(nn.Module):
+    """``x_next = x + g·u`` per DoF (deg/rad); ``g`` is a learnable parameter on purpose, to
+    check that the controller never writes ``.grad`` to a model's parameters."""
+
+    def __init__(self, gain=(20.0, 18.0)) -> None:
+        super().__init__()
+        self.gain = nn.Parameter(torch.tensor(gain, dtype=F64))
+
+    def forward(self, x, u):
+        return x + self.gain.to(x.dtype) * u
+
+
+def paper_cost() -> QuadraticCost:
+    return QuadraticCost(Q, R, QH)
+
+
+@pytest.fixture(scope="module")
+def identifier():
+    from i2ris_torch.models.rbf import RBFIdentifier
+
+    try:
+        return RBFIdentifier.pretrained().double()
+    except FileNotFoundError:
+        pytest.skip("identifier asset missing")
+
+
+def _closed_form(g: float, x0: float, r: np.ndarray) -> np.ndarray:
+    """argmin sum_k w_k (x0 + g (L u)_k - r_k)^2 + R |u|^2 with w = (Q, ..., Q, Q + Q_H)."""
+    L = np.tril(np.ones((H, H)))
+    w = np.full(H, Q)
+    w[-1] += QH
+    A = g * L
+    return np.linalg.solve(A.T @ (w[:, None] * A) + R * np.eye(H), A.T @ (w * (r - x0)))
+
+
+def _riccati(g: float) -> tuple[float, float]:
+    """LQR for x+ = x + g u, stage Q x_{k+1}^2 + R u_k^2, terminal Q_H x_H^2: (K_0, P_0)."""
+    P = Q + QH  # weight on x_H
+    K = 0.0
+    for k in range(H - 1, -1, -1):
+        K = g * P / (R + g * g * P)
+        P_next = P * R / (R + g * g * P)  # cost-to-go of x_k without its own stage weight
+        P = P_next + (Q if k > 0 else 0.0)
+    return K, P
+
+
+def _scipy_reference(mpc, x, targets, U0, theta=None, constrained=False):
+    """SciPy optimum of one episode (B = 1) with exact torch gradients, float64."""
+    a = mpc.limits.max_increment
+
+    def fun(flat):
+        U = torch.tensor(flat.reshape(1, H, -1), dtype=F64, requires_grad=True)
+        J = mpc.evaluate(x, U, targets)[0].sum()
+        (g,) = torch.autograd.grad(J, U)
+        return J.item(), g.numpy().ravel()
+
+    n = U0.numel()
+    if not constrained:
+        res = so.minimize(fun, U0.numpy().ravel(), jac=True, method="L-BFGS-B",
+                          bounds=[(-a, a)] * n,
+                          options=dict(ftol=1e-15, gtol=1e-11, maxiter=20000, maxfun=50000))
+    else:
+        D = U0.shape[-1]
+        # motor_min <= theta + cumsum(u) <= motor_max as linear inequalities per DoF.
+        L = np.kron(np.tril(np.ones((H, H))), np.eye(D))
+        th = np.tile(theta.numpy().ravel(), H)
+        lim = mpc.limits
+        cons = [{"type": "ineq", "fun": lambda u: lim.motor_max - th - L @ u, "jac": lambda u: -L},
+                {"type": "ineq", "fun": lambda u: th + L @ u - lim.motor_min, "jac": lambda u: L}]
+        res = so.minimize(fun, U0.numpy().ravel(), jac=True, method="SLSQP",
+                          bounds=[(-a, a)] * n, constraints=cons,
+                          options=dict(ftol=1e-14, maxiter=2000))
+    U = torch.tensor(res.x.reshape(1, H, -1), dtype=F64)
+    return U, mpc.evaluate(x, U, targets)[0].item()
+
+
+# --------------------------------------------------------------------------------------------
+# Closed forms on a linear plant
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("preview", [False, True])
+def test_linear_quadratic_equals_closed_form(preview):
+    plant = LinearPlant()
+    mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
+    x = torch.tensor([[1.0, -2.0], [4.0, 0.5]], dtype=F64)
+    if preview:
+        k = torch.arange(1, H + 1, dtype=F64)
+        target = x.unsqueeze(1) + torch.stack([0.3 * torch.sin(0.2 * k), -0.2 * k / H], -1)
+    else:
+        target = x + torch.tensor([[0.5, -0.3], [-1.0, 0.8]], dtype=F64)
+    res = mpc(x, target)
+    targets = mpc.expand_target(x, target)
+    for b in range(2):
+        for d in range(2):
+            g = float(plant.gain[d].detach())
+            u_star = _closed_form(g, float(x[b, d]), targets[b, :, d].numpy())
+            assert np.abs(res.U[b, :, d].numpy() - u_star).max() <= 1e-5 * max(
+                1.0, np.abs(u_star).max()
+            )
+    # Cost of the closed-form sequences under the same cost function.
+    U_star = torch.stack([
+        torch.stack([torch.tensor(_closed_form(float(plant.gain[d].detach()), float(x[b, d]),
+                                               targets[b, :, d].numpy())) for d in range(2)], -1)
+        for b in range(2)
+    ])
+    J_star = mpc.evaluate(x, U_star, targets)[1]
+    torch.testing.assert_close(res.cost, J_star, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("cfg", [dict(per_dof=False), dict(optimizer="torch_lbfgs",
+                                                           max_iterations=500)])
+def test_other_solver_paths_reach_the_closed_form(cfg):
+    plant = LinearPlant()
+    mpc = GradientMPC(plant, MPCConfig(horizon=H, **cfg), paper_cost()).double()
+    x = torch.tensor([[1.0, -2.0], [4.0, 0.5]], dtype=F64)
+    target = x + torch.tensor([[0.5, -0.3], [-1.0, 0.8]], dtype=F64)
+    res = mpc(x, target)
+    targets = mpc.expand_target(x, target)
+    for b in range(2):
+        for d in range(2):
+            u_star = _closed_form(float(plant.gain[d].detach()), float(x[b, d]),
+                                  targets[b, :, d].numpy())
+            assert np.abs(res.U[b, :, d].numpy() - u_star).max() <= 1e-5
+
+
+def test_regulation_equals_lqr_riccati():
+    plant = LinearPlant()
+    mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
+    x = torch.tensor([[2.0, -3.0]], dtype=F64)
+    res = mpc(x, torch.zeros_like(x))
+    for d in range(2):
+        K, P = _riccati(float(plant.gain[d].detach()))
+        assert abs(res.u[0, d].item() - (-K * x[0, d].item())) <= 1e-6
+        assert res.cost[0, d].item() == pytest.approx(P * x[0, d].item() ** 2, rel=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# The RBF identifier problem: independent optimum from SciPy
+# --------------------------------------------------------------------------------------------
+
+
+def _rbf_problem(identifier, B=3, seed=0):
+    ident = copy.deepcopy(identifier)
+    ident.reset(B)
+    g = torch.Generator().manual_seed(seed)
+    x = 8.0 * torch.randn(B, 2, generator=g, dtype=F64)
+    target = x + 0.8 * torch.randn(B, 2, generator=g, dtype=F64)
+    return ident, x, target
+
+
+@pytest.mark.parametrize("start", ["zeros", "random", "shifted"])
+def test_rbf_lbfgs_matches_scipy_lbfgsb(identifier, start):
+    ident, x, target = _rbf_problem(identifier, B=1, seed=len(start))
+    B = x.shape[0]
+    mpc = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()
+    targets = mpc.expand_target(x, target)
+    g = torch.Generator().manual_seed(5)
+    if start == "zeros":
+        U0 = torch.zeros(B, H, 2, dtype=F64)
+    elif start == "random":
+        U0 = 0.03 * torch.randn(B, H, 2, generator=g, dtype=F64)
+    else:
+        # The previous step's solution toward another target, shifted (what warm start sees).
+        mpc.reset(B)
+        mpc(x, target + 0.5)
+        U0 = mpc.U.clone()
+    mpc.warm_start(U0)
+    res = mpc(x, target)
+    for b in range(B):
+        _, J_ref = _scipy_reference(
+            GradientMPC(_episode(ident, b), MPCConfig(horizon=H), paper_cost()).double(),
+            x[b : b + 1], targets[b : b + 1], U0[b : b + 1],
+        )
+        J = res.cost[b].sum().item()
+        assert abs(J - J_ref) <= 1e-4 * J_ref, (b, J, J_ref)
+    assert (res.iterations <= MPCConfig().max_iterations).all()
+
+
+def test_rbf_adam_reaches_the_optimum(identifier):
+    ident, x, target = _rbf_problem(identifier, B=1, seed=1)
+    lb = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()
+    ad = GradientMPC(ident, MPCConfig(horizon=H, optimizer="adam", max_iterations=1500,
+                                      learning_rate=0.01), paper_cost()).double()
+    J_lb = lb(x, target).cost.sum(-1)
+    J_ad = ad(x, target).cost.sum(-1)
+    torch.testing.assert_close(J_ad, J_lb, rtol=1e-4, atol=0.0)
+
+
+def _episode(ident, b):
+    """A B = 1 copy of a batched identifier holding episode b's weights."""
+    one = copy.deepcopy(ident)
+    one.weights = ident.weights[b : b + 1].clone()
+    one.covariance = ident.covariance[b : b + 1].clone()
+    return one
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+def test_batched_equals_per_episode(identifier, optimizer):
+    ident, x, target = _rbf_problem(identifier, B=4, seed=2)
+    g = torch.Generator().manual_seed(3)
+    # Give every episode its own weights (as after some adaptive updates).
+    ident.weights = ident.weights * (1.0 + 0.2 * torch.randn(ident.weights.shape, generator=g,
+                                                             dtype=F64))
+    cfg = MPCConfig(horizon=H, optimizer=optimizer, max_iterations=60)
+    batched = GradientMPC(ident, cfg, paper_cost()).double()(x, target)
+    for b in range(4):
+        one = GradientMPC(_episode(ident, b), cfg, paper_cost()).double()
+        r = one(x[b : b + 1], target[b : b + 1])
+        torch.testing.assert_close(batched.U[b : b + 1], r.U, rtol=0.0, atol=1e-12)
+        assert batched.iterations[b] == r.iterations[0]
+        torch.testing.assert_close(batched.cost[b : b + 1], r.cost, rtol=1e-12, atol=0.0)
+
+
+def test_hold_start_escapes_a_spurious_minimum_at_the_limit(identifier):
+    """Beyond |u| ~ 0.12 rad the identifier's u·f_hat(u) decreases, so u = +max_increment is a
+    KKT point even when the tip is 8° above its target; a warm start there keeps L-BFGS there.
+    """
+    ident = copy.deepcopy(identifier)
+    ident.reset(1)
+    x = torch.tensor([[18.0, 0.0]], dtype=F64)
+    target = torch.tensor([[10.0, 0.5]], dtype=F64)
+    stuck = torch.zeros(1, H, 2, dtype=F64)
+    stuck[..., 0] = 0.2
+    costs = {}
+    for hold in (False, True):
+        mpc = GradientMPC(ident, MPCConfig(horizon=H, hold_start=hold), paper_cost()).double()
+        mpc.warm_start(stuck)
+        costs[hold] = mpc(x, target).cost[0, 0].item()
+    cold = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    assert costs[False] > 100 * costs[True]
+    assert costs[True] == pytest.approx(cold.cost[0, 0].item(), rel=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# Limits
+# --------------------------------------------------------------------------------------------
+
+
+def test_increment_limit_holds_and_matches_lbfgsb():
+    plant = LinearPlant()
+    # Active limits converge slowly in P (module docstring): ~800 iterations to 1e-7 here.
+    mpc = GradientMPC(plant, MPCConfig(horizon=H, max_iterations=1000), paper_cost()).double()
+    a = mpc.limits.max_increment
+    x = torch.tensor([[0.0, 0.0]], dtype=F64)
+    target = torch.tensor([[30.0, -25.0]], dtype=F64)  # needs ~1.5 rad: several steps at |u| = a
+    res = mpc(x, target)
+    assert res.U.abs().max() <= a
+    assert (res.U.abs() > 0.99 * a).any()  # the limit is active
+    _, J_ref = _scipy_reference(mpc, x, mpc.expand_target(x, target),
+                                torch.zeros(1, H, 2, dtype=F64))
+    J = res.cost.sum().item()
+    assert J >= J_ref * (1 - 1e-9)
+    assert (J - J_ref) / J_ref <= 1e-4, (J, J_ref)
+
+
+def test_motor_range_holds_and_matches_slsqp():
+    plant = LinearPlant()
+    limits = ControlLimits(max_increment=0.2, motor_min=-3.5, motor_max=3.5)
+    mpc = GradientMPC(plant, MPCConfig(horizon=H, max_iterations=1000, limits=limits),
+                      paper_cost()).double()
+    x = torch.tensor([[40.0, -40.0]], dtype=F64)
+    theta = torch.tensor([[3.3, -3.4]], dtype=F64)
+    target = torch.tensor([[50.0, -48.0]], dtype=F64)  # beyond the motor range
+    res = mpc(x, target, theta=theta)
+    angle = theta.unsqueeze(1) + res.U.cumsum(1)
+    assert angle.max() <= limits.motor_max and angle.min() >= limits.motor_min
+    assert res.U.abs().max() <= limits.max_increment
+    U_ref, J_ref = _scipy_reference(mpc, x, mpc.expand_target(x, target),
+                                    torch.zeros(1, H, 2, dtype=F64), theta, constrained=True)
+    J = res.cost.sum().item()
+    assert abs(J - J_ref) <= 1e-4 * J_ref, (J, J_ref)
+
+
+def test_reparametrisation_round_trip_and_feasibility():
+    limits = ControlLimits()
+    g = torch.Generator().manual_seed(0)
+    V = 3.0 * torch.randn(5, H, 2, generator=g, dtype=F64)  # also beyond ±π/2 (periodic)
+    theta = torch.tensor([[3.4, -3.45], [0.0, 1.0], [-3.5, 3.5], [2.0, -2.0], [3.3, 3.3]],
+                         dtype=F64)
+    U = reparametrize_controls(V, limits, theta)
+    angle = theta.unsqueeze(1) + U.cumsum(1)
+    assert U.abs().max() <= limits.max_increment
+    assert angle.max() <= limits.motor_max + 1e-12 and angle.min() >= limits.motor_min - 1e-12
+    W = 1.5 * torch.tanh(V)  # the inverse is taken on |v| <= π/2
+    inner = reparametrize_controls(W, limits, theta)
+    back = inverse_reparametrize_controls(inner, limits, theta, margin=0.0)
+    torch.testing.assert_close(back, W, rtol=1e-9, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# Contract: determinism, no_grad, side effects, dtype/device, warm start, validation
+# --------------------------------------------------------------------------------------------
+
+
+def test_deterministic(identifier):
+    ident, x, target = _rbf_problem(identifier, B=2, seed=4)
+    a = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    b = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    assert torch.equal(a.U, b.U) and torch.equal(a.cost, b.cost)
+    assert torch.equal(a.iterations, b.iterations)
+
+
+@pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
+def test_works_without_grad_and_leaves_model_untouched(mode):
+    plant = LinearPlant()
+    mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
+    x = torch.tensor([[1.0, -2.0]], dtype=F64)
+    target = x + 0.5
+    ref = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    ctx = torch.no_grad() if mode == "no_grad" else torch.inference_mode()
+    with ctx:
+        res = mpc(x, target)
+    torch.testing.assert_close(res.U, ref.U, rtol=0.0, atol=1e-14)
+    assert plant.gain.grad is None
+    for t in (res.u, res.U, res.cost, res.predicted, res.grad_norm):
+        assert not t.requires_grad and t.grad_fn is None
+    # The warm start written under the context is usable outside it.
+    assert torch.isfinite(mpc(x, target).cost).all()
+    assert plant.gain.grad is None
+
+
+def test_identifier_state_unchanged(identifier):
+    ident, x, target = _rbf_problem(identifier, B=2)
+    before = {k: v.clone() for k, v in ident.state_dict().items()}
+    GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    for k, v in ident.state_dict().items():
+        assert torch.equal(v, before[k]), k
+
+
+def test_dtype_and_device(identifier, device, dtype):
+    ident64, x64, target64 = _rbf_problem(identifier, B=2, seed=6)
+    J64 = GradientMPC(ident64, MPCConfig(horizon=H), paper_cost()).double()(x64, target64).cost
+    ident = copy.deepcopy(ident64).to(device=device, dtype=dtype)
+    mpc = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).to(device=device, dtype=dtype)
+    res = mpc(x64.to(device, dtype), target64.to(device, dtype))
+    for t in (res.u, res.U, res.cost, res.predicted):
+        assert t.dtype == dtype and t.device.type == device.type
+    assert res.iterations.shape == (2,) and res.grad_norm.shape == (2,)
+    # Cost of the float32 solution evaluated in float64, against the float64 optimum.
+    J = mpc.double().evaluate(x64.to(device), res.U.double(), mpc.expand_target(
+        x64, target64).to(device))[1].cpu()
+    rtol = 1e-9 if dtype == torch.float64 else 1e-3
+    torch.testing.assert_close(J, J64, rtol=rtol, atol=1e-7)
+
+
+def test_warm_start_is_the_shifted_solution():
+    mpc = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()
+    mpc.reset(1)
+    x = torch.tensor([[1.0, -2.0]], dtype=F64)
+    res = mpc(x, x + 0.5)
+    torch.testing.assert_close(mpc.U, torch.cat([res.U[:, 1:], res.U[:, -1:]], 1))
+    assert res.U.shape == (1, H, 2) and torch.equal(res.u, res.U[:, 0])
+    # Re-solving the problem the model predicts for the next step starts near its optimum.
+    again = mpc(res.predicted[:, 0], x + 0.5)
+    assert again.iterations.item() < res.iterations.item()
+
+
+def test_joint_cost_is_broadcast_over_dofs():
+    class JointCost(nn.Module):
+        def forward(self, states, controls, targets):
+            return paper_cost()(states, controls, targets).sum(-1)  # (B,)
+
+    x = torch.tensor([[1.0, -2.0]], dtype=F64)
+    per_dof = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()(x, x + 0.5)
+    joint = GradientMPC(LinearPlant(), MPCConfig(horizon=H), JointCost()).double()(x, x + 0.5)
+    assert joint.cost.shape == (1, 2)
+    torch.testing.assert_close(joint.cost[:, 0], per_dof.cost.sum(-1), rtol=1e-9, atol=0.0)
+
+
+def test_validation_errors():
+    mpc = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()
+    x = torch.zeros(2, 2, dtype=F64)
+    with pytest.raises(ValueError, match="x must have shape"):
+        mpc(torch.zeros(2, dtype=F64), torch.zeros(2, dtype=F64))
+    with pytest.raises(ValueError, match="target"):
+        mpc(x, torch.zeros(2, 3, dtype=F64))
+    mpc.reset(3)
+    with pytest.raises(ValueError, match="reset"):
+        mpc(x, x)
+    with pytest.raises(ValueError, match="MPCConfig"):
+        GradientMPC(LinearPlant(), {"horizon": H})
+    with pytest.raises(ValueError, match="U must have shape"):
+        mpc.warm_start(torch.zeros(2, H + 1, 2))
+
+
+def test_batched_lbfgs_on_independent_quadratics():
+    """Rows with very different conditioning each reach their own minimiser."""
+    g = torch.Generator().manual_seed(0)
+    B, n = 3, 8
+    A = torch.randn(B, n, n, generator=g, dtype=F64)
+    scales = torch.tensor([1.0, 1e2, 1e4], dtype=F64)
+    Hm = A @ A.transpose(1, 2) / n + torch.diag_embed(
+        torch.logspace(0, 1, n, dtype=F64).expand(B, n)) * scales.view(B, 1, 1)
+    c = torch.randn(B, n, generator=g, dtype=F64)
+
+    def fun(X):
+        Hx = (Hm @ X.unsqueeze(-1)).squeeze(-1)
+        return 0.5 * (X * Hx).sum(-1) - (c * X).sum(-1), Hx - c
+
+    res = batched_lbfgs(fun, torch.zeros(B, n, dtype=F64), max_iterations=200,
+                        tolerance_grad=1e-10, tolerance_change=0.0)
+    x_star = torch.linalg.solve(Hm, c)
+    torch.testing.assert_close(res.x, x_star, rtol=1e-7, atol=1e-9)
+    assert math.isfinite(res.value.sum().item()) and (res.iterations > 0).all()
