@@ -37,14 +37,19 @@ mppi:
 mpc:
   horizon: 20
   optimizer: lbfgs
+  compile: true               # same numbers as eager (to rounding), ~5x faster per step
 
 experiment:
   num_points: 200             # T = 200
   repeats: 5                  # each reference tracked 5 times
   seed: 0
   start: reference
-  timing_episodes: 5
-  timing_threads: 1           # the paper's table times one episode on one CPU
+  # The paper's table times one episode on one CPU thread. One timed episode per reference
+  # and controller, its first 60 steps: MPC takes ~0.1 s per step on these settings, and
+  # timing all 25 episodes in full would take longer than the whole experiment.
+  timing_episodes: 1
+  timing_steps: 60
+  timing_threads: 1
   controllers:
     # The paper's MPPI feeds back the measured state.
     - {name: MPPI, type: mppi, feedback: measurement, target: hold}

@@ -40,6 +40,7 @@ mppi:
 mpc:
   horizon: 10                 # same horizon, cost and model as the MPPI: a fair comparison
   optimizer: lbfgs
+  compile: true               # same numbers as eager (to rounding), several times faster
 
 estimator:
   process_noise_min: 0.001
@@ -52,7 +53,8 @@ experiment:
   repeats: 5
   seed: 0
   start: reference
-  timing_episodes: 5
+  timing_episodes: 1           # one timed episode (B = 1, one thread) per reference,
+  timing_steps: 60             # its first 60 steps: MPC is slow to time in full
   timing_threads: 1
   controllers:
     # Starts from the state estimate of SPEC §9 and sees the next H reference points.

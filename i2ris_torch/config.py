@@ -425,6 +425,9 @@ class ExperimentConfig(_Validated):
     # step as the paper does (SPEC §8); 0 skips the timing runs.
     timing_episodes: int = _num(5, ge=0)
     timing_threads: int = _num(1, ge=1)
+    # Control steps per timing episode (its first ones); 0 = the whole episode. Times per
+    # step do not depend on the episode length, and a slow baseline then fits a short run.
+    timing_steps: int = _num(0, ge=0)
     controllers: tuple[ControllerSpec, ...] = field(default_factory=_default_controllers)
     tensorboard: bool = True
     figures: bool = True

@@ -232,6 +232,26 @@ def _generators(seed: int, device: torch.device) -> dict[str, torch.Generator]:
     }
 
 
+@dataclass
+class _Parts:
+    """A controller with its model (and estimator), built once per controller spec and reused
+    for every episode batch, so that compiled graphs are built once per batch shape."""
+
+    identifier: nn.Module
+    controller: Controller
+    estimator: TipAngleEstimator | None
+    adaptive: bool
+
+
+def _build_parts(spec: ControllerSpec, cfg: RunConfig, setup: _Setup) -> _Parts:
+    ident = copy.deepcopy(setup.identifier)
+    ctrl = build_controller(spec, cfg, ident).to(setup.device)
+    estimator = None
+    if spec.feedback == "estimate" or spec.identifier_input == "estimate":
+        estimator = TipAngleEstimator(ident, cfg.estimator).to(setup.device)
+    return _Parts(ident, ctrl, estimator, spec.model != "frozen")
+
+
 def _loop(
     spec: ControllerSpec,
     cfg: RunConfig,
@@ -240,26 +260,20 @@ def _loop(
     theta0: torch.Tensor,
     seed: int,
     on_step: Callable[[int], None] | None,
+    parts: _Parts | None = None,
 ) -> SimResult:
     """One batched closed loop of controller ``spec`` over ``reference (B, T, D)``."""
-    B = reference.shape[0]
-    ident = copy.deepcopy(setup.identifier)
-    if spec.model == "frozen":
+    parts = parts if parts is not None else _build_parts(spec, cfg, setup)
+    if not parts.adaptive:
         # Non-adaptive: the identifier frozen at its prior weights (never updated).
-        ident.reset(B)
-        adaptive = None
-    else:
-        adaptive = ident
-    ctrl = build_controller(spec, cfg, ident).to(setup.device)
-    estimator = None
-    if spec.feedback == "estimate" or spec.identifier_input == "estimate":
-        estimator = TipAngleEstimator(ident, cfg.estimator).to(setup.device)
+        parts.identifier.reset(reference.shape[0], generator=_generators(seed, setup.device)[
+            "identifier_generator"])
     return simulate(
         setup.plant,
-        ctrl,
+        parts.controller,
         reference,
-        identifier=adaptive,
-        estimator=estimator,
+        identifier=parts.identifier if parts.adaptive else None,
+        estimator=parts.estimator,
         target=spec.target,
         feedback=spec.feedback,
         identifier_input=spec.identifier_input,
@@ -310,27 +324,26 @@ def _rows_for(
 
 
 def _time_episodes(
-    spec: ControllerSpec, cfg: RunConfig, setup: _Setup, seed: int
+    spec: ControllerSpec, cfg: RunConfig, setup: _Setup, seed: int, parts: _Parts
 ) -> dict[tuple[str, int], float]:
-    """Median ms per control step of single episodes (B = 1) on ``timing_threads`` threads."""
+    """Median ms per control step of single episodes (B = 1), as the paper times them.
+
+    The caller sets the thread count (``timing_threads``) once for all timing runs.
+    """
     exp = cfg.experiment
     out: dict[tuple[str, int], float] = {}
-    if exp.timing_episodes == 0:
-        return out
-    threads = torch.get_num_threads()
-    torch.set_num_threads(exp.timing_threads)
-    try:
-        for i, (name, pts) in enumerate(setup.references.items()):
-            ref = torch.as_tensor(pts, dtype=setup.dtype, device=setup.device).unsqueeze(0)
-            for rep in range(min(exp.timing_episodes, exp.repeats)):
-                sim = _loop(
-                    spec, cfg, setup, ref, setup.theta0[name], seed + 7919 * (1 + i + rep), None
-                )
-                # Skip the first steps: they include one-time compilation and warm-up.
-                times = sim.solve_time[min(5, sim.solve_time.numel() - 1):]
-                out[(name, rep)] = timing_summary(times.numpy())["median_ms"]
-    finally:
-        torch.set_num_threads(threads)
+    for i, (name, pts) in enumerate(setup.references.items()):
+        ref = torch.as_tensor(pts, dtype=setup.dtype, device=setup.device).unsqueeze(0)
+        if exp.timing_steps > 0:
+            ref = ref[:, : exp.timing_steps + 1]
+        for rep in range(min(exp.timing_episodes, exp.repeats)):
+            sim = _loop(
+                spec, cfg, setup, ref, setup.theta0[name], seed + 7919 * (1 + i + rep), None,
+                parts,
+            )
+            # Skip the first steps: they include one-time compilation and warm-up.
+            times = sim.solve_time[min(5, sim.solve_time.numel() - 1):]
+            out[(name, rep)] = timing_summary(times.numpy())["median_ms"]
     return out
 
 
@@ -438,6 +451,7 @@ def run_experiment(
         ).to(setup.device)  # (B, T, D)
         theta0 = torch.cat([setup.theta0[n] for n, _ in layout])  # (B, D)
         tick = (lambda _k: progress(1)) if progress is not None else None
+        todo: list[tuple[ControllerSpec, _Parts, list[dict[str, Any]]]] = []
         for spec in exp.controllers:
             kept = _complete_rows(previous, spec.name, layout, exp)
             if kept is not None:
@@ -446,21 +460,34 @@ def run_experiment(
                 if progress is not None:
                     progress(reference.shape[1] - 1)
                 continue
-            sim = _loop(spec, cfg, setup, reference, theta0, exp.seed, tick)
+            parts = _build_parts(spec, cfg, setup)
+            sim = _loop(spec, cfg, setup, reference, theta0, exp.seed, tick, parts)
             steps = sim.solve_time.numel()
             batched_us = float(sim.solve_time[min(5, steps - 1):].median()) * 1e6 / len(layout)
             rows = _rows_for(spec, sim, layout, exp.seed, batched_us)
-            # Write the finished batch before the (long) timing runs, so an interruption
-            # there keeps these episodes; the timing fills ms_per_step and is rewritten.
+            # results.csv grows as each controller's batch finishes.
             result.rows.extend(rows)
             result.sims[spec.name] = sim
             _write_csv(csv_path, result.rows)
-            timing = _time_episodes(spec, cfg, setup, exp.seed)
-            for row in rows:
-                row["ms_per_step"] = timing.get((row["reference"], row["repeat"]), float("nan"))
-            _write_csv(csv_path, result.rows)
             _log_episodes(logger, spec, sim, layout, reference)
             logger.flush()
+            todo.append((spec, parts, rows))
+        # Timing runs last and on timing_threads threads, set once: switching the thread
+        # count back and forth slows small ops down for the rest of the process (PITFALLS).
+        if exp.timing_episodes > 0 and todo:
+            threads = torch.get_num_threads()
+            if threads != exp.timing_threads:
+                torch.set_num_threads(exp.timing_threads)
+            try:
+                for spec, parts, rows in todo:
+                    timing = _time_episodes(spec, cfg, setup, exp.seed, parts)
+                    for row in rows:
+                        key = (row["reference"], row["repeat"])
+                        row["ms_per_step"] = timing.get(key, float("nan"))
+                    _write_csv(csv_path, result.rows)
+            finally:
+                if torch.get_num_threads() != threads:
+                    torch.set_num_threads(threads)
     except KeyboardInterrupt:
         result.interrupted = True
     finally:

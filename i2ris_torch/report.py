@@ -15,10 +15,14 @@ __all__ = ["results_markdown", "fig4", "summary_rows"]
 DOFS = ("pitch", "yaw")
 
 
-def _select(rows: Sequence[Mapping[str, Any]], ctrl: str, ref: str) -> list[Mapping[str, Any]]:
+def _select(
+    rows: Sequence[Mapping[str, Any]], ctrl: str, ref: str | None
+) -> list[Mapping[str, Any]]:
+    """Rows of one controller on reference ``ref`` (all references when ``None``), in a fixed
+    (reference, repeat) order so that two controllers' lists pair up."""
     return sorted(
-        (r for r in rows if r["controller"] == ctrl and r["reference"] == ref),
-        key=lambda r: r["repeat"],
+        (r for r in rows if r["controller"] == ctrl and (ref is None or r["reference"] == ref)),
+        key=lambda r: (r["reference"], r["repeat"]),
     )
 
 
@@ -99,7 +103,9 @@ def results_markdown(
             "|---|---|---|---|---|---|---|---|",
         ]
         refs = list(dict.fromkeys(r["reference"] for r in rows))
-        for ref in refs:
+        # Last row: every episode of every reference pooled (the time test needs it when
+        # only one episode per reference is timed).
+        for ref in [*refs, None]:
             b = _select(rows, ref_name, ref)
             for m in mppis:
                 a = _select(rows, m, ref)
@@ -112,7 +118,7 @@ def results_markdown(
                 pp = paired_test([r["rmse_pitch"] for r in a], [r["rmse_pitch"] for r in b])
                 py = paired_test([r["rmse_yaw"] for r in a], [r["rmse_yaw"] for r in b])
                 lines.append(
-                    f"| {ref} | {m} | {ratio:.1f}× | {_p(pt.t_pvalue)} | "
+                    f"| {ref or '**all references**'} | {m} | {ratio:.1f}× | {_p(pt.t_pvalue)} | "
                     f"{_p(pp.t_pvalue)} / {_p(pp.w_pvalue)} | {_p(py.t_pvalue)} / "
                     f"{_p(py.w_pvalue)} | {pp.mean_difference:+.3f} | {py.mean_difference:+.3f} |"
                 )
