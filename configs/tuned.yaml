@@ -43,7 +43,10 @@ mpc:
   compile: true               # same numbers as eager (to rounding), several times faster
 
 estimator:
-  process_noise_min: 0.001
+  # A larger floor on the estimator's process noise lets the estimate follow the identifier's
+  # correlated model error sooner (measured worst ratio 1.157 -> 1.126 on seed 0,
+  # 1.188 -> 1.169 on seed 1; 3e-3 lies between).
+  process_noise_min: 0.01
   innovation_decay: 0.95
   noise_law_coeff: 0.02       # the plant's noise law: variance 0.02 |x| ...
   camera_noise_var: 0.01      # ... plus the camera noise
