@@ -41,13 +41,12 @@ from .control.base import Controller
 from .control.cost import QuadraticCost
 from .estimation.state import TipAngleEstimator
 from .logging import Logger, NullLogger, TensorBoardLogger
-from .metrics import mean_std, paired_test, timing_summary
+from .metrics import mean_std, timing_summary
 from .sim import SimResult, simulate
 from .trajectories import resolve_references
 
 __all__ = [
     "RunInterrupted",
-    "EpisodeRow",
     "ExperimentResult",
     "build_plant",
     "build_identifier",
@@ -92,13 +91,6 @@ class RunInterrupted(Exception):
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = run_dir
         super().__init__(f"run interrupted; partial results kept in {run_dir}")
-
-
-@dataclass
-class EpisodeRow:
-    """One episode's results (a row of results.csv)."""
-
-    values: dict[str, Any]
 
 
 @dataclass
@@ -661,12 +653,3 @@ def _final_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
             out[f"hparam/{ctrl}/ratio_{dof}"] = mean_std([r[f"ratio_{dof}"] for r in sel]).mean
         out[f"hparam/{ctrl}/ms_per_step"] = mean_std([r["ms_per_step"] for r in sel]).mean
     return out
-
-
-def compare(rows: Sequence[dict[str, Any]], a: str, b: str, reference: str, key: str):
-    """Paired test of controller ``a`` vs ``b`` on one reference's repeats for column ``key``."""
-    ra = sorted((r for r in rows if r["controller"] == a and r["reference"] == reference),
-                key=lambda r: r["repeat"])
-    rb = sorted((r for r in rows if r["controller"] == b and r["reference"] == reference),
-                key=lambda r: r["repeat"])
-    return paired_test([r[key] for r in ra], [r[key] for r in rb])

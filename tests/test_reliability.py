@@ -497,8 +497,8 @@ def test_sigint_keeps_finished_episodes_and_exits_130(tmp_path):
 
 
 def test_results_csv_written_after_each_batch_before_timing(tmp_path, monkeypatch):
-    """Rows of a finished batch reach results.csv before that controller's (long) timing
-    runs and before the next controller starts."""
+    """Rows of a finished batch reach results.csv before the next controller starts and
+    before the (long) timing runs."""
     import i2ris_torch.experiment as experiment
 
     seen: list[tuple[str, int]] = []
@@ -519,9 +519,14 @@ def test_results_csv_written_after_each_batch_before_timing(tmp_path, monkeypatc
 
     monkeypatch.setattr(experiment, "_time_episodes", timing)
     monkeypatch.setattr(experiment, "_loop", loop)
-    cfg = load_config(SMOKE, FAST + ["experiment.references=[star]", "experiment.repeats=1"])
+    cfg = load_config(SMOKE, FAST + ["experiment.references=[star]", "experiment.repeats=1",
+                                     "experiment.timing_episodes=1"])
     run_experiment(cfg, run_dir)
-    assert seen == [("loop MPPI", 0), ("timing MPPI", 1), ("loop MPC", 1), ("timing MPC", 2)]
+    # Each controller's batch starts after the previous batch's rows were written; the
+    # timing runs come last (one thread, set once) and find every batch already written.
+    assert seen[:2] == [("loop MPPI", 0), ("loop MPC", 1)]
+    timings = [entry for entry in seen if entry[0].startswith("timing")]
+    assert timings == [("timing MPPI", 2), ("timing MPC", 2)]
 
 
 # ------------------------------------------------------------------------------------------

@@ -74,6 +74,14 @@ class Controller(nn.Module, ABC):
     def reset(self, batch_size: int) -> None:
         """Forget the warm start; prepare for ``batch_size`` episodes."""
 
+    @staticmethod
+    def _check_reset(batch_size: int, num_dofs: int) -> None:
+        """Validate the arguments of :meth:`reset` (shared by the subclasses)."""
+        if batch_size < 1 or num_dofs < 1:
+            raise ValueError(
+                f"batch_size and num_dofs must be >= 1, got {batch_size}, {num_dofs}"
+            )
+
     @abstractmethod
     def _solve(
         self, x: Tensor, targets: Tensor, generator: torch.Generator | None, theta: Tensor | None

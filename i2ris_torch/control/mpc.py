@@ -427,10 +427,7 @@ class GradientMPC(Controller):
             batch_size: B.
             num_dofs: D (2: pitch, yaw).
         """
-        if batch_size < 1 or num_dofs < 1:
-            raise ValueError(
-                f"batch_size and num_dofs must be >= 1, got {batch_size}, {num_dofs}"
-            )
+        self._check_reset(batch_size, num_dofs)
         self.U = self.U.new_zeros(batch_size, self.horizon, num_dofs)
 
     def warm_start(self, U: Tensor) -> None:
