@@ -1,4 +1,4 @@
-"""Shape glossary, the dynamics protocol and the result dataclasses shared by all components.
+"""Shape glossary, the component protocols and the records they exchange.
 
 Key symbols (used in every docstring and inline shape comment)::
 
@@ -8,7 +8,15 @@ Key symbols (used in every docstring and inline shape comment)::
     T  reference points
 
 Units: tip angles ``x`` in degrees, motor angles ``theta`` and increments ``u`` in radians
-(SPEC §1). ``u`` is the motor increment applied in one control step.
+(``docs/method.md`` §1). ``u`` is the motor increment applied in one control step.
+
+The closed loop (:func:`i2ris_torch.sim.simulate`) talks to its parts only through the
+protocols below, so a user's own robot, model or controller plugs in without subclassing:
+
+- :class:`Dynamics` ``model(x, u) -> x_next`` — what controllers and the estimator roll out;
+- :class:`Plant` ``reset(...) -> PlantStep``, ``step(u) -> PlantStep`` — the simulated robot;
+- :class:`Identifier` — dynamics whose per-episode state is reset and updated online;
+- :class:`Controller` ``reset(batch_size)``, ``controller(x, target, ...) -> ControlResult``.
 """
 
 from __future__ import annotations
@@ -16,9 +24,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import torch
 from torch import Tensor
 
-__all__ = ["Dynamics", "ControlResult", "KalmanStep"]
+__all__ = [
+    "DOF_NAMES",
+    "Dynamics",
+    "Plant",
+    "Identifier",
+    "Controller",
+    "PlantStep",
+    "ControlResult",
+    "KalmanStep",
+]
+
+#: Names of the robot's DoFs, in the order of the last dimension ``D`` everywhere.
+DOF_NAMES: tuple[str, ...] = ("pitch", "yaw")
 
 
 @runtime_checkable
@@ -35,34 +56,41 @@ class Dynamics(Protocol):
 
 
 @dataclass(frozen=True)
-class ControlResult:
-    """What a controller returns for one control step.
+class PlantStep:
+    """What a plant reports after ``reset`` or ``step``; everything the loop may read.
 
     Attributes:
-        u: ``(B, D)`` motor increment to apply now [rad].
-        U: ``(B, H, D)`` the optimised control sequence (``U[:, 0] == u``).
-        cost: ``(B, D)`` cost of the returned sequence under the controller's model, per DoF
-            (DoFs are decoupled, SPEC §1).
-        predicted: ``(B, H, D)`` states predicted by the model under ``U``.
-        sample_costs: ``(B, M, D)`` per-sample costs (MPPI), else ``None``.
-        weights: ``(B, M, D)`` softmin weights (MPPI), else ``None``.
-        ess: ``(B, D)`` effective sample size ``1 / sum rho^2`` (MPPI), else ``None``.
-        temperature: ``(B, D)`` temperature used (MPPI), else ``None``.
-        iterations: ``(B,)`` optimiser iterations used (MPC), else ``None``.
-        grad_norm: ``(B,)`` final gradient norm (MPC), else ``None``.
+        measurement: ``(B, D)`` camera measurement of the tip angle [deg] (NaN: missing).
+        theta: ``(B, D)`` motor angle after the step [rad].
+        state: ``(B, D)`` true tip angle after the step [deg].
+        model_output: ``(B, D)`` the noise-free model output ``x_model`` [deg].
+        noise_variance: ``(B, D)`` variance ``Q_k`` of the process noise injected this step
+            [deg^2] (the noise floor is ``sqrt(mean_k Q_k)``, ``docs/method.md`` §2).
     """
 
-    u: Tensor
-    U: Tensor
-    cost: Tensor
-    predicted: Tensor
-    sample_costs: Tensor | None = None
-    weights: Tensor | None = None
-    ess: Tensor | None = None
-    temperature: Tensor | None = None
-    iterations: Tensor | None = None
-    grad_norm: Tensor | None = None
-    extras: dict[str, Tensor] = field(default_factory=dict)
+    measurement: Tensor
+    theta: Tensor
+    state: Tensor
+    model_output: Tensor
+    noise_variance: Tensor
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A simulated (or real) robot: ``reset`` then ``step`` per control step."""
+
+    def reset(
+        self,
+        batch_size: int,
+        theta0: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> PlantStep:
+        """Start ``batch_size`` episodes at motor angles ``theta0 (B, D)`` (zeros if None)."""
+        ...
+
+    def step(self, u: Tensor) -> PlantStep:
+        """Apply motor increments ``u (B, D)`` [rad]; return what the step produced."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -84,3 +112,75 @@ class KalmanStep:
     gain_norm: Tensor
     skipped: Tensor
     prediction_error: Tensor
+
+
+@runtime_checkable
+class Identifier(Protocol):
+    """Dynamics with per-episode state learnt online (the RBF identifier, paper §III).
+
+    ``reset`` gives each of ``B`` episodes its own state; ``update`` learns from one observed
+    transition ``x -u-> x_next`` per episode; calling it is the dynamics protocol.
+    """
+
+    def __call__(self, x: Tensor, u: Tensor) -> Tensor: ...
+
+    def reset(self, batch_size: int = 1, generator: torch.Generator | None = None) -> None:
+        """Per-episode state for ``batch_size`` episodes."""
+        ...
+
+    def update(self, x: Tensor, u: Tensor, x_next: Tensor) -> KalmanStep:
+        """One online update from ``(B, D)`` transitions (NaN in ``x_next``: missing)."""
+        ...
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """What a controller returns for one control step.
+
+    Attributes:
+        u: ``(B, D)`` motor increment to apply now [rad].
+        U: ``(B, H, D)`` the optimised control sequence (``U[:, 0] == u``).
+        cost: ``(B, D)`` cost of the returned sequence under the controller's model, per DoF
+            (the DoFs are decoupled, ``docs/method.md`` §1).
+        predicted: ``(B, H, D)`` states predicted by the model under ``U``.
+        sample_costs: ``(B, M, D)`` per-sample costs (MPPI), else ``None``.
+        weights: ``(B, M, D)`` softmin weights (MPPI), else ``None``.
+        ess: ``(B, D)`` effective sample size ``1 / sum rho^2`` (MPPI), else ``None``.
+        temperature: ``(B, D)`` temperature used (MPPI), else ``None``.
+        iterations: ``(B,)`` optimiser iterations used (MPC), else ``None``.
+        grad_norm: ``(B,)`` final gradient norm (MPC), else ``None``.
+        extras: further named diagnostics of a controller.
+    """
+
+    u: Tensor
+    U: Tensor
+    cost: Tensor
+    predicted: Tensor
+    sample_costs: Tensor | None = None
+    weights: Tensor | None = None
+    ess: Tensor | None = None
+    temperature: Tensor | None = None
+    iterations: Tensor | None = None
+    grad_norm: Tensor | None = None
+    extras: dict[str, Tensor] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A feedback controller over a horizon ``H``: ``reset`` per batch, a call per step."""
+
+    horizon: int
+
+    def reset(self, batch_size: int) -> None:
+        """Forget the warm start; prepare for ``batch_size`` episodes."""
+        ...
+
+    def __call__(
+        self,
+        x: Tensor,
+        target: Tensor,
+        generator: torch.Generator | None = None,
+        theta: Tensor | None = None,
+    ) -> ControlResult:
+        """``x (B, D)``, ``target (B, D)`` or ``(B, H, D)`` -> :class:`ControlResult`."""
+        ...
