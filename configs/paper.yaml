@@ -1,5 +1,5 @@
-# Honest reproduction of the paper (SPEC §8): the paper's parameters and presets everywhere,
-# in the units SPEC §1-§5 fix (x in deg, u = motor increment in rad). Whatever these numbers
+# Honest reproduction of the paper (docs/method.md §8): the paper's parameters and presets everywhere,
+# in the units docs/method.md §1-§5 fix (x in deg, u = motor increment in rad). Whatever these numbers
 # give is reported, failures included (see README "What the paper's settings give").
 name: paper
 
@@ -8,10 +8,13 @@ gmr:
 
 plant:
   disturbance: output         # the paper's literal model: x_k comes from the GMM-GMR model
-  process_noise_coeff: 0.02   # Q_k = 0.02 |x| (variance, deg^2)
-  load_coeff: 0.03            # load 0.03 x sin(10 x), sine in radians (SPEC §3)
+  load_coeff: 0.03            # load 0.03 x sin(10 x), sine in radians (docs/method.md §2)
   load_frequency: 10.0
   load_unit: rad
+
+noise:                        # one noise model: plant, identifier's Kalman R and estimator
+  process_coeff: 0.02         # Q_k = 0.02 |x_model| (a variance, deg^2; paper Sec. III)
+  camera_var: 0.01            # camera noise variance r (deg^2)
 
 rbf:
   num_basis: 10               # N = 10
@@ -42,7 +45,7 @@ mpc:
 experiment:
   num_points: 200             # T = 200
   repeats: 5                  # each reference tracked 5 times
-  seed: 0
+  seeds: [0]
   start: reference
   # The paper's table times one episode on one CPU thread. One timed episode per reference
   # and controller, its first 60 steps: MPC takes ~0.1 s per step on these settings, and
@@ -53,7 +56,7 @@ experiment:
   controllers:
     # The paper's MPPI feeds back the measured state.
     - {name: MPPI, type: mppi, feedback: measurement, target: hold}
-    # Same MPPI starting from the state estimate of SPEC §9: what the estimate buys.
+    # Same MPPI starting from the state estimate of docs/method.md §7: what the estimate buys.
     - {name: MPPI+estimate, type: mppi, feedback: estimate, target: hold}
     # The paper's "conventional MPC": same cost, horizon and adaptive identifier.
     - {name: MPC, type: mpc, feedback: measurement, target: hold}

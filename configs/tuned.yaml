@@ -1,4 +1,4 @@
-# The toolkit's recommended settings (SPEC §8-9). Every choice below was measured against
+# The toolkit's recommended settings (docs/method.md §8–7). Every choice below was measured against
 # the paper preset on the five references (README "Tuning"); the quality targets of the
 # eval issue are stated on this config: best MPPI within 1.15x of the noise floor (mean over
 # repeats, every reference and DoF) and no worse than MPC on the same model.
@@ -9,18 +9,21 @@ gmr:
 
 plant:
   disturbance: output         # same disturbances as configs/paper.yaml
-  process_noise_coeff: 0.02
   load_coeff: 0.03
   load_unit: rad
 
+noise:                        # one noise model: plant, identifier's Kalman R and estimator
+  process_coeff: 0.02         # Q_k = 0.02 |x_model| (a variance, deg^2; paper Sec. III)
+  camera_var: 0.01            # camera noise variance r (deg^2)
+
 rbf:
   # 15 basis functions instead of 10: the 10-basis identifier under-fits the plant's slope
-  # range (SPEC §9); 15 gave the lowest ratio (20 and 25 were within 1-2%, 40 worse).
+  # range (docs/method.md §7); 15 gave the lowest ratio (20 and 25 were within 1-2%, 40 worse).
   num_basis: 15
   init: pretrained            # least squares on the bench data instead of w0 ~ N(0, I)
 
 kalman:
-  preset: default             # R from the noise law; the paper's R' chases noise (SPEC §5)
+  preset: default             # R from the noise law; the paper's R' chases noise (docs/method.md §4)
   measurement: increment      # z = dx, H = u phi: no division by u ~ 0
 
 cost:                         # the paper's weights
@@ -34,7 +37,7 @@ mppi:
   noise_std: 0.01             # 0.005 under-explores (1.23x), 0.02 and up are coarser
   sampling: gaussian          # around the warm-started nominal; the random walk drifts
   adaptive_temperature: true  # lambda per step and DoF so that ESS = 10% of M (paper's
-  target_ess_fraction: 0.1    # lambda = 0.01 gives ESS = 1: best-of-M, PITFALLS)
+  target_ess_fraction: 0.1    # lambda = 0.01 gives ESS = 1: best-of-M, docs/method.md §11)
   compile: true
 
 mpc:
@@ -48,19 +51,17 @@ estimator:
   # 1.188 -> 1.169 on seed 1; 3e-3 lies between).
   process_noise_min: 0.01
   innovation_decay: 0.95
-  noise_law_coeff: 0.02       # the plant's noise law: variance 0.02 |x| ...
-  camera_noise_var: 0.01      # ... plus the camera noise
 
 experiment:
   num_points: 200
   repeats: 5
-  seed: 0
+  seeds: [0]
   start: reference
   timing_episodes: 1           # one timed episode (B = 1, one thread) per reference,
   timing_steps: 60             # its first 60 steps: MPC is slow to time in full
   timing_threads: 1
   controllers:
-    # Starts from the state estimate of SPEC §9 and sees the next H reference points.
+    # Starts from the state estimate of docs/method.md §7 and sees the next H reference points.
     - {name: MPPI, type: mppi, feedback: estimate, target: preview}
     # The same problem (model, cost, horizon, estimate, preview) solved by L-BFGS.
     - {name: MPC, type: mpc, feedback: estimate, target: preview}

@@ -1,4 +1,4 @@
-"""Latency of the RBF identifier's Kalman weight update (SPEC §5) and of its forward pass.
+"""Latency of the RBF identifier's Kalman weight update (docs/method.md §4) and of its forward pass.
 
     python eval/bench_kalman.py [--repeats 200] [--threads 1] [--compile]
                                 [--out eval/results/bench_kalman.json]

@@ -1,4 +1,4 @@
-"""Latency and optimality of one gradient-MPC control step (SPEC §7) against MPPI and IPOPT.
+"""Latency and optimality of one gradient-MPC control step (docs/method.md §6) vs MPPI, IPOPT.
 
     python eval/bench_mpc.py [--steps 50] [--dtype float32] [--frozen] [--no-casadi]
                              [--no-compile] [--adam-iterations 500]
@@ -73,7 +73,8 @@ class TorchSolver:
 
 class CasadiSolver:
     """IPOPT on the identifier written in CasADi: ``x+ = x + (phi(x, u)^T w) u`` per DoF with
-    ``phi_i = exp(-||[(x - mu_x)/sd_x, (u - mu_u)/sd_u] - c_i||^2 / (2 s_i^2))`` (SPEC §4),
+    ``phi_i = exp(-||[(x - mu_x)/sd_x, (u - mu_u)/sd_u] - c_i||^2 / (2 s_i^2))``
+    (docs/method.md §3),
     parameters ``[x0 (D), x_d (H·D), w (D·N), theta (D)]``, bounds ``|u| <= max_increment`` and
     ``motor_min <= theta + cumsum(u) <= motor_max``."""
 
@@ -167,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
 
-    from i2ris_torch.config import MPCConfig, MPPIConfig
+    from i2ris_torch.config import ControlLimits, MPCConfig, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC
     from i2ris_torch.control.mppi import MPPI
@@ -184,14 +185,16 @@ def main(argv: list[str] | None = None) -> int:
     ident = RBFIdentifier.pretrained().to(dtype)
     ident.reset(1)
     ident64 = copy.deepcopy(ident).double()  # the scorer: same weights, float64
-    scorer = GradientMPC(ident64, MPCConfig(horizon=H), cost).double()
-    limits = MPCConfig().limits
+    limits = ControlLimits()  # the run's RunConfig.limits default, shared by every solver
+    scorer = GradientMPC(ident64, MPCConfig(horizon=H), cost, limits=limits).double()
 
     def mpc(**kw: Any) -> Callable[[], GradientMPC]:
-        return lambda: GradientMPC(ident, MPCConfig(horizon=H, **kw), cost).to(dtype)
+        return lambda: GradientMPC(ident, MPCConfig(horizon=H, **kw), cost,
+                                   limits=limits).to(dtype)
 
     def mppi(compile_: bool) -> Callable[[], MPPI]:
-        return lambda: MPPI(ident, MPPIConfig(horizon=H, compile=compile_), cost).to(dtype)
+        return lambda: MPPI(ident, MPPIConfig(horizon=H, compile=compile_), cost,
+                            limits=limits).to(dtype)
 
     solvers: list[Any] = [TorchSolver("MPC L-BFGS (eager)", mpc(), dtype)]
     if not args.no_compile:

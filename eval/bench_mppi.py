@@ -1,4 +1,4 @@
-"""Latency of one MPPI control step (SPEC §6) against ``pytorch_mppi.MPPI``.
+"""Latency of one MPPI control step (docs/method.md §5) against ``pytorch_mppi.MPPI``.
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--out eval/results/bench_mppi.json]
@@ -81,13 +81,14 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
 
 def _ours(batch: int, samples: int, horizon: int, device: torch.device, compile_: bool,
           mode: str, args: argparse.Namespace) -> dict[str, Any]:
-    from i2ris_torch.config import MPPIConfig
+    from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mppi import MPPI
 
     cfg = MPPIConfig(num_samples=samples, horizon=horizon, temperature=LAMBDA,
                      noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode)
-    ctrl = MPPI(_identifier(batch, device), cfg, QuadraticCost(Q, R, QH)).to(device)
+    ctrl = MPPI(_identifier(batch, device), cfg, QuadraticCost(Q, R, QH),
+                limits=ControlLimits(max_increment=MAX_INC)).to(device)
     x, target = _inputs(batch, device)
     g = torch.Generator(device=device).manual_seed(0)
     t0 = time.perf_counter()

@@ -1,8 +1,11 @@
 """i2ris_torch: GPU-ready sampling-based control of the I2RIS eye-surgery snake robot.
 
-Every component is an ``nn.Module``; see SPEC.md for what is computed and DESIGN.md for the
-layout. Public names are importable from the package itself and resolved lazily so that
-``import i2ris_torch`` stays cheap.
+Every component is an ``nn.Module``; ``docs/method.md`` says what is computed and
+``docs/design.md`` how the package is laid out. Components, configs and protocols are
+importable from the package itself and resolved lazily so that ``import i2ris_torch`` stays
+cheap; the experiment harness (:mod:`i2ris_torch.experiment`, :mod:`i2ris_torch.factory`,
+:mod:`i2ris_torch.results`, :mod:`i2ris_torch.tuning`) and the bench-data tools
+(:mod:`i2ris_torch.data`) stay in their submodules.
 """
 
 from __future__ import annotations
@@ -22,31 +25,42 @@ from .config import (
     KalmanConfig,
     MPCConfig,
     MPPIConfig,
+    NoiseConfig,
     PlantConfig,
     RBFConfig,
     RunConfig,
     load_config,
 )
-from .types import ControlResult, Dynamics, KalmanStep
+from .types import (
+    DOF_NAMES,
+    Controller,
+    ControlResult,
+    Dynamics,
+    Identifier,
+    KalmanStep,
+    Plant,
+    PlantStep,
+)
 
 __version__ = "0.1.0"
 
 _LAZY = {
     "GaussianMixtureRegression": "i2ris_torch.models.gmr",
     "I2RISPlant": "i2ris_torch.models.plant",
+    "RBFModel": "i2ris_torch.models.rbf",
     "RBFIdentifier": "i2ris_torch.models.rbf",
     "kalman_update": "i2ris_torch.estimation.kalman",
     "TipAngleEstimator": "i2ris_torch.estimation.state",
-    "Controller": "i2ris_torch.control.base",
+    "ControllerBase": "i2ris_torch.control.base",
     "QuadraticCost": "i2ris_torch.control.cost",
     "MPPI": "i2ris_torch.control.mppi",
     "GradientMPC": "i2ris_torch.control.mpc",
-    "generate_bench_data": "i2ris_torch.data",
-    "load_bench_data": "i2ris_torch.data",
     "reference_trajectory": "i2ris_torch.trajectories",
     "REFERENCE_NAMES": "i2ris_torch.trajectories",
+    "SUITE_NAMES": "i2ris_torch.trajectories",
+    "reference_stats": "i2ris_torch.trajectories",
     "simulate": "i2ris_torch.sim",
-    "run_experiment": "i2ris_torch.experiment",
+    "SimResult": "i2ris_torch.sim",
 }
 
 __all__ = sorted(
@@ -55,17 +69,23 @@ __all__ = sorted(
         "ConfigError",
         "ControlLimits",
         "ControlResult",
+        "Controller",
         "ControllerSpec",
         "CostConfig",
+        "DOF_NAMES",
         "Dynamics",
         "EstimatorConfig",
         "ExperimentConfig",
         "GMRConfig",
+        "Identifier",
         "KalmanConfig",
         "KalmanStep",
         "MPCConfig",
         "MPPIConfig",
+        "NoiseConfig",
+        "Plant",
         "PlantConfig",
+        "PlantStep",
         "RBFConfig",
         "RunConfig",
         "load_config",
@@ -75,6 +95,7 @@ __all__ = sorted(
 
 
 def __getattr__(name: str) -> Any:
+    """Import a component's module on first use."""
     if name in _LAZY:
         value = getattr(importlib.import_module(_LAZY[name]), name)
         globals()[name] = value
@@ -83,4 +104,5 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
+    """The public names."""
     return __all__

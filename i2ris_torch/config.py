@@ -27,6 +27,7 @@ import yaml
 __all__ = [
     "ConfigError",
     "ControlLimits",
+    "NoiseConfig",
     "DoFBenchConfig",
     "BenchDataConfig",
     "GMRConfig",
@@ -62,58 +63,99 @@ class ConfigError(ValueError):
         super().__init__(where + message)
 
 
-def _num(default: float | int, **bounds: float) -> Any:
+def _num(default: float | int | None, **bounds: float) -> Any:
     """A numeric field with bounds (``gt``, ``ge``, ``lt``, ``le``) kept in its metadata."""
     return field(default=default, metadata=bounds)
 
 
+_BOUND_OPS = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
+
+
+def _in_bounds(op: str, value: float, bound: float) -> bool:
+    return {"gt": value > bound, "ge": value >= bound, "lt": value < bound,
+            "le": value <= bound}[op]
+
+
+def _convert(key: str, value: Any, tp: Any, meta: Mapping[str, Any], coerce: bool) -> Any:
+    """The one type walker: check ``value`` against annotation ``tp`` and the field's bounds.
+
+    With ``coerce`` (values read from YAML) mappings become dataclasses, lists become tuples,
+    numeric strings become floats (PyYAML reads ``1e-9`` as a string) and integral floats
+    become ints; without it (dataclass construction) the value must already have the type.
+    Returns the converted value; raises :class:`ConfigError` naming ``key``.
+    """
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):  # type: ignore[arg-type]
+            return value
+        if coerce and isinstance(value, Mapping):
+            return _build(tp, value, key)  # type: ignore[arg-type]
+        expected = "a mapping" if coerce else f"a {tp.__name__}"  # type: ignore[union-attr]
+        raise ConfigError(f"expected {expected}, got {value!r}", key=key)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _convert(key, value, inner[0], meta, coerce)
+    if origin is Literal:
+        if value not in args:
+            close = difflib.get_close_matches(str(value), [str(a) for a in args], n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"must be one of {list(args)}, got {value!r}{hint}", key=key)
+        return value
+    if origin in (tuple, Sequence, list) or tp in (tuple, list):
+        if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+            raise ConfigError(f"expected a list, got {value!r}", key=key)
+        elem = args[0] if args else Any
+        return tuple(_convert(f"{key}[{i}]", v, elem, {}, coerce) for i, v in enumerate(value))
+    if origin in (Mapping, dict) or tp is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"expected a mapping, got {value!r}", key=key)
+        return dict(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"expected true/false, got {value!r}", key=key)
+        return value
+    if tp in (int, float):
+        return _number(key, value, tp, meta, coerce)
+    if tp is str and not isinstance(value, str):
+        raise ConfigError(f"expected a string, got {value!r}", key=key)
+    return value
+
+
+def _number(key: str, value: Any, tp: type, meta: Mapping[str, Any], coerce: bool) -> Any:
+    kind = "an integer" if tp is int else "a number"
+    if coerce and tp is float and isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise ConfigError(f"expected a number, got {value!r}", key=key) from None
+    if coerce and tp is int and isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"expected {kind}, got {value!r}", key=key)
+    if tp is int and not isinstance(value, int):
+        raise ConfigError(f"expected an integer, got {value!r}", key=key)
+    if not math.isfinite(value):
+        raise ConfigError(f"must be finite, got {value!r}", key=key)
+    for op, bound in meta.items():
+        if op in _BOUND_OPS and not _in_bounds(op, value, bound):
+            raise ConfigError(f"must be {_BOUND_OPS[op]} {bound}, got {value!r}", key=key)
+    return float(value) if coerce and tp is float else value
+
+
 class _Validated:
-    """Mixin: check Literal choices, numeric types, finiteness and bounds in ``__post_init__``."""
+    """Mixin: every field checked by :func:`_convert` in ``__post_init__`` (ConfigError, a
+    ValueError, naming the field); subclasses add cross-field checks with :func:`_fail`."""
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
-            _check_value(f.name, value, hints[f.name], f.metadata)
+            _convert(f.name, getattr(self, f.name), hints[f.name], f.metadata, coerce=False)
 
 
-def _check_value(name: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> None:
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin is Literal:
-        if value not in args:
-            raise ValueError(f"{name} must be one of {list(args)}, got {value!r}")
-        return
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return
-        inner = [a for a in args if a is not type(None)]
-        _check_value(name, value, inner[0], meta)
-        return
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{name} must be a bool, got {value!r}")
-        return
-    if tp in (int, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{name} must be a number, got {value!r}")
-        if tp is int and not isinstance(value, int):
-            raise ValueError(f"{name} must be an integer, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {value!r}")
-        for op, bound in meta.items():
-            ok = {
-                "gt": value > bound,
-                "ge": value >= bound,
-                "lt": value < bound,
-                "le": value <= bound,
-            }.get(op, True)
-            if not ok:
-                sym = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}[op]
-                raise ValueError(f"{name} must be {sym} {bound}, got {value!r}")
-        return
-    if tp is str and not isinstance(value, str):
-        raise ValueError(f"{name} must be a string, got {value!r}")
+def _fail(key: str, message: str) -> typing.NoReturn:
+    raise ConfigError(message, key=key)
 
 
 # --------------------------------------------------------------------------------------------
@@ -123,8 +165,9 @@ def _check_value(name: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Non
 
 @dataclass(frozen=True)
 class ControlLimits(_Validated):
-    """Actuator limits every controller keeps (SPEC §1): ``|u| <= max_increment`` and, when the
-    motor angle is given, ``motor_min <= theta + cumsum(u) <= motor_max``."""
+    """Actuator limits (``docs/method.md`` §1), one set per run: every controller keeps
+    ``|u| <= max_increment`` and, when the motor angle is given, ``motor_min <= theta +
+    cumsum(u) <= motor_max``; the plant clips its motor angle to the same range."""
 
     max_increment: float = _num(0.2, gt=0.0)
     motor_min: float = -3.5
@@ -133,14 +176,25 @@ class ControlLimits(_Validated):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.motor_min >= self.motor_max:
-            raise ValueError(
-                f"motor_min must be < motor_max, got {self.motor_min} >= {self.motor_max}"
-            )
+            _fail("motor_min", f"must be < motor_max, got {self.motor_min} >= {self.motor_max}")
+
+
+@dataclass(frozen=True)
+class NoiseConfig(_Validated):
+    """The one noise model (``docs/method.md`` §2), shared by the plant, the identifier's
+    Kalman measurement variance and the tip-angle estimator.
+
+    Process noise ``W_k ~ N(0, process_coeff·|x_model|)`` [deg^2] (the paper's ``Q_k``), camera
+    noise ``V_k ~ N(0, camera_var)`` [deg^2].
+    """
+
+    process_coeff: float = _num(0.02, ge=0.0)
+    camera_var: float = _num(0.01, ge=0.0)
 
 
 @dataclass(frozen=True)
 class DoFBenchConfig(_Validated):
-    """Hysteresis generator parameters for one DoF (SPEC §2).
+    """Hysteresis generator parameters for one DoF (docs/method.md §2).
 
     Two generalised play (backlash) operators act on the motor angle ``phi = theta -
     motor_offset_rad``; their outputs are mixed ``p = (1 - w) p1 + w p2`` and pass through the
@@ -172,13 +226,13 @@ def _default_yaw_bench() -> DoFBenchConfig:
 
 @dataclass(frozen=True)
 class BenchDataConfig(_Validated):
-    """Synthetic free-motion bench data (SPEC §2).
+    """Synthetic free-motion bench data (docs/method.md §2).
 
     One sweep per (amplitude, waveform, frequency), in that nesting order:
     ``q = q_max exp(-decay f t) (w(2 pi f t) + bias) + offset_rad`` with ``w`` = sin or a
     continuous (triangular) sawtooth of rise fraction ``sawtooth_width``, sampled at
     ``rate_hz`` for ``cycles`` periods. Sweeps are joined by ramps at ``bridge_speed_rad_s``
-    wherever one would not start where the previous ended (PITFALLS: no jumps).
+    wherever one would not start where the previous ended (docs/method.md §11: no jumps).
     """
 
     seed: int = _num(0, ge=0)
@@ -196,25 +250,39 @@ class BenchDataConfig(_Validated):
     motor_range_rad: float = _num(3.5, gt=0.0)
     pitch: DoFBenchConfig = field(default_factory=DoFBenchConfig)
     yaw: DoFBenchConfig = field(default_factory=_default_yaw_bench)
+    # Cross-coupling and excitation (docs/method.md §10). ``coupling`` C mixes the per-motor
+    # play outputs p (rad) before the envelopes: q_d = sum_j C[d][j] p_j, x_d = S_d tanh(g_d
+    # q_d / S_d) + offset_d, so pitch's slope from the yaw motor near the centre is
+    # g_pitch C[0][1]. The identity (default) leaves every DoF on its own motor.
+    coupling: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 0.0), (0.0, 1.0))
+    # ``shared``: both motors run the one sweep chain (yaw mirrored; the encoders are fully
+    # correlated, so a coupling cannot be identified). ``independent``: pitch motor alone
+    # (yaw at rest), then yaw alone (pitch at rest), then both at once with yaw's frequencies
+    # times ``joint_frequency_ratio`` and its phase shifted by ``joint_phase_cycles``.
+    excitation: Literal["shared", "independent"] = "shared"
+    joint_frequency_ratio: float = _num(1.618, gt=0.0)
+    joint_phase_cycles: float = 0.25
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        c = self.coupling
+        if len(c) != 2 or any(len(row) != 2 for row in c):
+            _fail("coupling", f"must be a 2x2 matrix [[pp, py], [yp, yy]], got {c!r}")
         for name in ("amplitudes_rad", "frequencies_hz"):
             values = getattr(self, name)
             if len(values) == 0 or any(
                 isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
                 or not math.isfinite(v) for v in values
             ):
-                raise ValueError(f"{name} must be a non-empty list of positive numbers, "
-                                 f"got {values!r}")
+                _fail(name, f"must be a non-empty list of positive numbers, got {values!r}")
         if len(self.waveforms) == 0 or any(w not in ("sine", "sawtooth") for w in self.waveforms):
-            raise ValueError(f"waveforms must be a non-empty list of 'sine'/'sawtooth', "
-                             f"got {self.waveforms!r}")
+            _fail("waveforms", f"must be a non-empty list of 'sine'/'sawtooth', got "
+                               f"{self.waveforms!r}")
 
 
 @dataclass(frozen=True)
 class GMRConfig(_Validated):
-    """GMM–GMR plant model fit (SPEC §3)."""
+    """GMM–GMR plant model fit (docs/method.md §2)."""
 
     num_components: int = _num(15, ge=1)
     reg_covar: float = _num(1e-6, gt=0.0)
@@ -225,37 +293,36 @@ class GMRConfig(_Validated):
 
 @dataclass(frozen=True)
 class PlantConfig(_Validated):
-    """Simulated plant around the GMR mean (SPEC §3).
+    """Simulated plant around the GMR mean (docs/method.md §2).
 
     ``disturbance="output"``: ``x[k] = m(theta[k]) + load(m(theta[k])) + W[k]`` (the paper).
     ``disturbance="increment"``: ``x[k+1] = x[k] + m(theta[k+1]) - m(theta[k]) + L[k] + W[k]``
     with ``L[k] = load(m(theta[k+1])) - load(m(theta[k]))`` for ``increment_load="difference"``
     (noise integrates, the load stays a bend-dependent distortion) or ``L[k] = load(x[k])``
     for ``increment_load="state"`` (the load pushes every step and accumulates).
-    ``load(x) = load_coeff x sin(load_frequency x [rad or deg])``, ``W ~ N(0, coeff |m|)``.
+    ``load(x) = load_coeff x sin(load_frequency x [rad or deg])``; the noise ``W`` and the camera
+    noise come from :class:`NoiseConfig`, the motor range from :class:`ControlLimits`.
     """
 
     disturbance: Literal["output", "increment"] = "output"
-    process_noise_coeff: float = _num(0.02, ge=0.0)  # Q_k = coeff * |x_model| [deg^2]
     load_coeff: float = _num(0.03, ge=0.0)
     load_frequency: float = _num(10.0, ge=0.0)
     load_unit: Literal["rad", "deg"] = "rad"
     increment_load: Literal["difference", "state"] = "difference"
-    measurement_noise_var: float = _num(0.01, ge=0.0)  # r_meas [deg^2]
-    motor_min: float = -3.5
-    motor_max: float = 3.5
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.motor_min >= self.motor_max:
-            raise ValueError(
-                f"motor_min must be < motor_max, got {self.motor_min} >= {self.motor_max}"
-            )
+    # ``gmr``: the paper's static per-DoF GMR x | theta (I2RISPlant). ``gmr_hysteresis``: a
+    # GMR of x given the play-operator states of the motors, with cross-coupling where the
+    # data show it (HysteresisPlant, docs/method.md §10).
+    model: Literal["gmr", "gmr_hysteresis"] = "gmr"
+    # Bench data the plant (and a refitted identifier) is fitted on: ``default`` the shipped
+    # bench_data.csv, ``realistic`` the shipped bench_data_realistic.csv (coupled, measured
+    # loop widths), ``config`` generated from the run's ``bench`` section. Shipped assets are
+    # used when their metadata matches (i2ris_torch/assets/, assets/hysteresis/<bench_data>/).
+    bench_data: Literal["default", "realistic", "config"] = "default"
 
 
 @dataclass(frozen=True)
 class RBFConfig(_Validated):
-    """RBF identifier structure and initialisation (SPEC §4).
+    """RBF identifier structure and initialisation (docs/method.md §3).
 
     ``init``: ``pretrained`` starts every episode from the least-squares weights fitted on the
     bench data; ``random`` draws the paper's ``w0 ~ N(0, I)`` per episode at ``reset``.
@@ -267,16 +334,24 @@ class RBFConfig(_Validated):
     ridge: float = _num(1e-3, ge=0.0)
     kmeans_seed: int = _num(0, ge=0)
     kmeans_n_init: int = _num(10, ge=1)
+    # ``coupled``: each DoF's basis is over both DoFs' standardised (x, u) (4-D) instead of its
+    # own pair (CoupledRBFModel, docs/method.md §10); the Kalman form H = u_d phi_d is kept.
+    coupled: bool = False
+    # Weight of the other DoFs' standardised (x, u) in a coupled basis distance (1: isotropic
+    # 4-D; smaller: each basis function varies more slowly across the other DoF, which keeps
+    # the own-DoF resolution of the N functions; 0.25 measured within 1% of the decoupled
+    # one-step error on an uncoupled plant, 1.0 was 8% worse).
+    coupled_cross_weight: float = _num(0.25, gt=0.0, le=1.0)
 
 
 @dataclass(frozen=True)
 class KalmanConfig(_Validated):
-    """Kalman ("EKF") update of the RBF weights (SPEC §5).
+    """Kalman ("EKF") update of the RBF weights (docs/method.md §4).
 
     ``preset`` fills whatever is left ``None``: ``paper`` is P0 = I, Q' = 0.07 I, R' = 0.1
     (R' in ratio units (deg/rad)^2, i.e. ``0.1 u^2`` deg^2 in the increment form);
     ``default`` is P0 = I, Q' = 1e-4 I and R from the noise in the measurement,
-    ``R = model_error_var + noise_law_coeff (|x| + |x_next|) + 2 camera_noise_var`` [deg^2] for
+    ``R = model_error_var + process_coeff (|x| + |x_next|) + 2 camera_var`` [deg^2] for
     the increment ``x_next - x`` (divided by ``u^2`` in the ratio form); ``model_error_var``
     ``None`` takes the value stored with the identifier at pretraining.
     An explicit ``p0``/``process_noise``/``measurement_noise`` (constant R, in the units of
@@ -289,14 +364,12 @@ class KalmanConfig(_Validated):
     process_noise: float | None = _num(None, ge=0.0)
     measurement_noise: float | None = _num(None, gt=0.0)
     u_eps: float = _num(1e-6, ge=0.0)
-    noise_law_coeff: float = _num(0.02, ge=0.0)  # plant process-noise variance coeff*|x| [deg^2]
-    camera_noise_var: float = _num(0.01, ge=0.0)  # r_meas [deg^2], PlantConfig default
     model_error_var: float | None = _num(None, ge=0.0)  # [deg^2]; None: from the asset
 
 
 @dataclass(frozen=True)
 class CostConfig(_Validated):
-    """Quadratic tracking cost (SPEC §6): Q stage, R control, Q_H terminal."""
+    """Quadratic tracking cost (docs/method.md §5): Q stage, R control, Q_H terminal."""
 
     state_weight: float = _num(0.2, ge=0.0)
     control_weight: float = _num(0.6, ge=0.0)
@@ -305,7 +378,7 @@ class CostConfig(_Validated):
 
 @dataclass(frozen=True)
 class MPPIConfig(_Validated):
-    """MPPI policy (SPEC §6). Defaults are the paper preset.
+    """MPPI policy (docs/method.md §5). Defaults are the paper preset.
 
     ``include_nominal`` makes sample 0 the warm-started nominal itself (zero noise), in both
     sampling modes; off in the paper preset (Algorithm 1 samples only the random walk).
@@ -327,12 +400,11 @@ class MPPIConfig(_Validated):
     compile_mode: Literal[
         "auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"
     ] = "auto"
-    limits: ControlLimits = field(default_factory=ControlLimits)
 
 
 @dataclass(frozen=True)
 class MPCConfig(_Validated):
-    """Gradient-based MPC baseline (SPEC §7).
+    """Gradient-based MPC baseline (docs/method.md §6).
 
     ``optimizer``: ``lbfgs`` is the batched L-BFGS of ``control/mpc.py`` (every problem its
     own memory, line search and stopping test); ``torch_lbfgs`` is ``torch.optim.LBFGS`` with a
@@ -344,7 +416,7 @@ class MPCConfig(_Validated):
     cap): a trust region that keeps the line search from jumping into another basin of the
     identifier's non-convex cost. ``max_iterations`` = 100 lets a warm-started step converge
     (measured: 33 iterations on average, at most 47, on a 50-step closed loop). ``per_dof``
-    optimises every (episode, DoF) as its own problem (the DoFs are decoupled, SPEC §1); a
+    optimises every (episode, DoF) as its own problem (the DoFs are decoupled, docs/method.md §1); a
     cost returning one joint ``(B,)`` value, or ``per_dof=False`` for a model that couples
     the DoFs, makes every episode one problem. ``compile`` runs the cost-and-gradient
     evaluation and the L-BFGS direction through ``torch.compile`` (same numbers to rounding;
@@ -364,18 +436,14 @@ class MPCConfig(_Validated):
     per_dof: bool = True
     compile: bool = False
     hold_start: bool = True
-    limits: ControlLimits = field(default_factory=ControlLimits)
 
 
 @dataclass(frozen=True)
 class EstimatorConfig(_Validated):
-    """Per-DoF scalar Kalman filter on the tip angle (SPEC §9)."""
+    """Per-DoF scalar Kalman filter on the tip angle (docs/method.md §7)."""
 
-    p0: float = _num(1.0, gt=0.0)
     process_noise_min: float = _num(1e-3, ge=0.0)
     innovation_decay: float = _num(0.95, ge=0.0, lt=1.0)
-    noise_law_coeff: float = _num(0.02, ge=0.0)  # measurement variance = coeff*|x| + camera
-    camera_noise_var: float = _num(0.01, ge=0.0)
 
 
 @dataclass(frozen=True)
@@ -404,7 +472,7 @@ def _default_controllers() -> tuple[ControllerSpec, ...]:
 
 @dataclass(frozen=True)
 class ExperimentConfig(_Validated):
-    """The tracking experiment (SPEC §8)."""
+    """The tracking experiment (docs/method.md §8)."""
 
     references: tuple[str, ...] = (
         "horizontal_oval",
@@ -415,14 +483,20 @@ class ExperimentConfig(_Validated):
     )
     num_points: int = _num(200, ge=2)
     repeats: int = _num(5, ge=1)
-    seed: int = _num(0, ge=0)
+    # Evaluation seeds: every seed runs references x repeats with its own random streams.
+    seeds: tuple[int, ...] = (0,)
+    # The tuning split (docs/method.md §9): settings are chosen on these references and
+    # seeds (eval/tune.py) and reported on `references` and `seeds`; tuning seeds must be
+    # disjoint from the evaluation seeds. Empty tuning references: the evaluation ones.
+    tuning_references: tuple[str, ...] = ()
+    tuning_seeds: tuple[int, ...] = (100, 101)
     start: Literal["reference", "zero"] = "reference"
     dropout_rate: float = _num(0.0, ge=0.0, lt=1.0)
     device: str = "cpu"
     dtype: Literal["float32", "float64"] = "float32"
     custom_references: Mapping[str, Any] = field(default_factory=dict)
     # Episodes per (reference, controller) rerun alone (B = 1, one thread) to time a control
-    # step as the paper does (SPEC §8); 0 skips the timing runs.
+    # step as the paper does (docs/method.md §8); 0 skips the timing runs.
     timing_episodes: int = _num(5, ge=0)
     timing_threads: int = _num(1, ge=1)
     # Control steps per timing episode (its first ones); 0 = the whole episode. Times per
@@ -432,6 +506,21 @@ class ExperimentConfig(_Validated):
     tensorboard: bool = True
     figures: bool = True
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("seeds", "tuning_seeds"):
+            values = getattr(self, name)
+            if any(v < 0 for v in values):
+                _fail(name, f"must be a list of integers >= 0, got {list(values)!r}")
+            if len(set(values)) != len(values):
+                _fail(name, f"must not repeat a seed, got {list(values)!r}")
+        if not self.seeds:
+            _fail("seeds", "must name at least one evaluation seed")
+        shared = sorted(set(self.seeds) & set(self.tuning_seeds))
+        if shared:
+            _fail("tuning_seeds", f"must be disjoint from the evaluation seeds; both hold "
+                                  f"{shared}")
+
 
 @dataclass(frozen=True)
 class RunConfig(_Validated):
@@ -440,6 +529,8 @@ class RunConfig(_Validated):
     name: str = "run"
     bench: BenchDataConfig = field(default_factory=BenchDataConfig)
     gmr: GMRConfig = field(default_factory=GMRConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    limits: ControlLimits = field(default_factory=ControlLimits)
     plant: PlantConfig = field(default_factory=PlantConfig)
     rbf: RBFConfig = field(default_factory=RBFConfig)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
@@ -475,90 +566,26 @@ _UniqueKeyLoader.add_constructor(
 )
 
 
-def _coerce(key: str, value: Any, tp: Any) -> Any:
-    """Convert a YAML value to the annotated type, raising ConfigError naming ``key``."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"expected a mapping, got {value!r}", key=key)
-        return _build(tp, value, key)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(key, value, inner[0])
-    if origin is Literal:
-        if value not in args:
-            close = difflib.get_close_matches(str(value), [str(a) for a in args], n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"must be one of {list(args)}, got {value!r}{hint}", key=key)
-        return value
-    if origin in (tuple, Sequence, list) or tp in (tuple, list):
-        if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
-            raise ConfigError(f"expected a list, got {value!r}", key=key)
-        elem = args[0] if args else Any
-        return tuple(_coerce(f"{key}[{i}]", v, elem) for i, v in enumerate(value))
-    if origin in (Mapping, dict) or tp in (dict,):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"expected a mapping, got {value!r}", key=key)
-        return dict(value)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"expected true/false, got {value!r}", key=key)
-        return value
-    if tp is float:
-        # PyYAML reads "1e-9" (no dot) as a string: accept numeric strings for floats.
-        if isinstance(value, bool):
-            raise ConfigError(f"expected a number, got {value!r}", key=key)
-        if isinstance(value, str):
-            try:
-                value = float(value)
-            except ValueError:
-                raise ConfigError(f"expected a number, got {value!r}", key=key) from None
-        if not isinstance(value, (int, float)):
-            raise ConfigError(f"expected a number, got {value!r}", key=key)
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"must be finite, got {value!r}", key=key)
-        return value
-    if tp is int:
-        if isinstance(value, bool):
-            raise ConfigError(f"expected an integer, got {value!r}", key=key)
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        if not isinstance(value, int):
-            raise ConfigError(f"expected an integer, got {value!r}", key=key)
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"expected a string, got {value!r}", key=key)
-        return value
-    return value
-
-
 def _build(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
     """Build dataclass ``cls`` from ``data``, reporting problems by full dotted key."""
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         dotted = f"{prefix}.{key}" if prefix else str(key)
-        if key not in names:
-            close = difflib.get_close_matches(str(key), names, n=1, cutoff=0.5)
+        if key not in fields:
+            close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.5)
             full = (prefix + "." if prefix else "") + close[0] if close else ""
             hint = f"; did you mean {full!r}?" if close else ""
             raise ConfigError(f"unknown key{hint}", key=dotted)
-        kwargs[key] = _coerce(dotted, value, hints[key])
+        kwargs[key] = _convert(dotted, value, hints[key], fields[key].metadata, coerce=True)
     try:
         obj = cls(**kwargs)
-    except ValueError as err:
-        if isinstance(err, ConfigError):
+    except ConfigError as err:
+        # Cross-field checks name their field; give it the full dotted prefix.
+        if err.key is None or not prefix or err.key.startswith(prefix + "."):
             raise
-        msg = str(err)
-        field_name = msg.split(" ", 1)[0]
-        key = f"{prefix}.{field_name}" if prefix else field_name
-        raise ConfigError(msg.split(" ", 1)[1] if " " in msg else msg, key=key) from None
+        raise ConfigError(err.detail, key=f"{prefix}.{err.key}") from None
     if cls is ControllerSpec:
         _check_controller(obj, prefix)
     if cls is ExperimentConfig:

@@ -1,53 +1,93 @@
 """Injected logging: library code returns metrics, a :class:`Logger` writes them.
 
-Tags are namespaced ``<section>/<controller>/<reference>/...`` so that TensorBoard groups
-them by section (``track``, ``metrics``, ``figures``).
+The TensorBoard tag layout lives here and only here. Tags are namespaced
+``<section>/<controller>/<reference>/...`` so that TensorBoard groups them by section:
+
+- ``track/<controller>/<reference>/rep<r>/<dof>/{reference,state,measured,commanded}`` per
+  control step (the tracking curves of paper Fig. 4);
+- ``metrics/<controller>/<reference>/{solve_ms,ess,identifier_abs_error}`` per step, averaged
+  over the repeats;
+- ``figures/fig4`` and the run's hyperparameters with ``hparam/<controller>/...`` metrics.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import dataclasses
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-__all__ = ["Logger", "NullLogger", "TensorBoardLogger"]
+from .types import DOF_NAMES
+
+if TYPE_CHECKING:
+    import torch
+
+    from .config import RunConfig
+    from .sim import SimResult
+
+__all__ = [
+    "Logger",
+    "NullLogger",
+    "TensorBoardLogger",
+    "log_episodes",
+    "run_hparams",
+    "final_metrics",
+]
 
 
 class Logger(Protocol):
     """What the experiment needs from a logger."""
 
-    def scalar(self, tag: str, value: float, step: int) -> None: ...
+    def scalar(self, tag: str, value: float, step: int) -> None:
+        """One scalar at ``step``."""
+        ...
 
-    def scalars(self, tag_values: Mapping[str, Any], step: int) -> None: ...
+    def scalars(self, tag_values: Mapping[str, Any], step: int) -> None:
+        """Several tagged scalars at ``step``."""
+        ...
 
-    def figure(self, tag: str, figure: Any, step: int = 0) -> None: ...
+    def figure(self, tag: str, figure: Any, step: int = 0) -> None:
+        """A matplotlib figure."""
+        ...
 
-    def hparams(self, hparams: Mapping[str, Any], metrics: Mapping[str, float]) -> None: ...
+    def hparams(self, hparams: Mapping[str, Any], metrics: Mapping[str, float]) -> None:
+        """The run's hyperparameters and final metrics."""
+        ...
 
-    def flush(self) -> None: ...
+    def flush(self) -> None:
+        """Write what is buffered."""
+        ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release the writer."""
+        ...
 
 
 class NullLogger:
     """Discards everything."""
 
     def scalar(self, tag: str, value: float, step: int) -> None:
+        """One scalar at ``step``."""
         return None
 
     def scalars(self, tag_values: Mapping[str, Any], step: int) -> None:
+        """Several tagged scalars at ``step``."""
         return None
 
     def figure(self, tag: str, figure: Any, step: int = 0) -> None:
+        """A matplotlib figure."""
         return None
 
     def hparams(self, hparams: Mapping[str, Any], metrics: Mapping[str, float]) -> None:
+        """The run's hyperparameters and final metrics."""
         return None
 
     def flush(self) -> None:
+        """Write what is buffered."""
         return None
 
     def close(self) -> None:
+        """Release the writer."""
         return None
 
 
@@ -67,23 +107,113 @@ class TensorBoardLogger:
         self._writer = SummaryWriter(log_dir=str(self.log_dir))
 
     def scalar(self, tag: str, value: float, step: int) -> None:
+        """One scalar at ``step``."""
         self._writer.add_scalar(tag, float(value), global_step=step)
 
     def scalars(self, tag_values: Mapping[str, Any], step: int) -> None:
+        """Several tagged scalars at ``step``."""
         for tag, value in tag_values.items():
             self._writer.add_scalar(tag, float(value), global_step=step)
 
     def figure(self, tag: str, figure: Any, step: int = 0) -> None:
+        """A matplotlib figure."""
         self._writer.add_figure(tag, figure, global_step=step, close=False)
 
     def hparams(self, hparams: Mapping[str, Any], metrics: Mapping[str, float]) -> None:
+        """The run's hyperparameters and final metrics."""
         clean = {k: _hparam_value(v) for k, v in hparams.items()}
         # Write hparams into this run's own folder (run_name=".") rather than a timestamped
         # subfolder, so the event files stay in one place.
         self._writer.add_hparams(clean, {k: float(v) for k, v in metrics.items()}, run_name=".")
 
     def flush(self) -> None:
+        """Write what is buffered."""
         self._writer.flush()
 
     def close(self) -> None:
+        """Release the writer."""
         self._writer.close()
+
+
+def log_episodes(
+    logger: Logger,
+    name: str,
+    sim: SimResult,
+    layout: Sequence[tuple[str, int]],
+    reference: torch.Tensor,
+) -> None:
+    """Tracking curves and per-step metrics of one controller's batch of episodes.
+
+    Args:
+        logger: where the scalars go.
+        name: the controller's name.
+        sim: its closed-loop records.
+        layout: ``(reference, repeat)`` of every episode of the batch.
+        reference: ``(B, T, D)`` the references the batch tracked [deg].
+    """
+    import torch
+
+    state, meas, theta = sim.state.cpu(), sim.measurement.cpu(), sim.theta.cpu()
+    ref = reference.cpu()
+    for b, (ref_name, rep) in enumerate(layout):
+        base = f"track/{name}/{ref_name}/rep{rep}"
+        for k in range(state.shape[1]):
+            vals: dict[str, Any] = {}
+            for d, dof in enumerate(DOF_NAMES):
+                vals[f"{base}/{dof}/reference"] = ref[b, k + 1, d]
+                vals[f"{base}/{dof}/state"] = state[b, k, d]
+                m = meas[b, k, d]
+                if torch.isfinite(m):
+                    vals[f"{base}/{dof}/measured"] = m
+                vals[f"{base}/{dof}/commanded"] = theta[b, k, d]
+            logger.scalars(vals, k + 1)
+    ess = sim.ess.cpu()
+    ierr = sim.identifier_error.cpu().abs()
+    for ref_name in sorted({n for n, _ in layout}):
+        idx = [b for b, (n, _) in enumerate(layout) if n == ref_name]
+        for k in range(state.shape[1]):
+            vals = {f"metrics/{name}/{ref_name}/solve_ms": float(sim.solve_time[k]) * 1e3}
+            e = ess[idx, k]
+            if torch.isfinite(e).any():
+                vals[f"metrics/{name}/{ref_name}/ess"] = _nan_mean(e)
+            ie = ierr[idx, k]
+            if torch.isfinite(ie).any():
+                vals[f"metrics/{name}/{ref_name}/identifier_abs_error"] = _nan_mean(ie)
+            logger.scalars(vals, k + 1)
+
+
+def _nan_mean(t: torch.Tensor) -> float:
+    import torch
+
+    v = t[torch.isfinite(t)]
+    return float(v.mean()) if v.numel() else float("nan")
+
+
+def run_hparams(cfg: RunConfig) -> dict[str, Any]:
+    """The run's scalar settings as flat dotted keys (TensorBoard's hparams table)."""
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, obj: Any) -> None:
+        if dataclasses.is_dataclass(obj):
+            for f in dataclasses.fields(obj):
+                walk(f"{prefix}{f.name}.", getattr(obj, f.name))
+        elif isinstance(obj, (bool, int, float, str)):
+            flat[prefix[:-1]] = obj
+
+    for section in ("mppi", "mpc", "kalman", "rbf", "plant", "noise", "limits", "cost"):
+        walk(f"{section}.", getattr(cfg, section))
+    flat["experiment.controllers"] = ",".join(s.name for s in cfg.experiment.controllers)
+    return flat
+
+
+def final_metrics(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """``hparam/<controller>/ratio_<dof>`` and ``.../ms_per_step`` means over all episodes."""
+    from .metrics import mean_std
+
+    out: dict[str, float] = {}
+    for ctrl in sorted({r["controller"] for r in rows}):
+        sel = [r for r in rows if r["controller"] == ctrl]
+        for dof in DOF_NAMES:
+            out[f"hparam/{ctrl}/ratio_{dof}"] = mean_std([r[f"ratio_{dof}"] for r in sel]).mean
+        out[f"hparam/{ctrl}/ms_per_step"] = mean_std([r["ms_per_step"] for r in sel]).mean
+    return out

@@ -1,4 +1,5 @@
-"""Tracking metrics, the noise floor, timing statistics and significance tests (SPEC §3, §8)."""
+"""Tracking metrics, the noise floor, timing statistics and significance tests
+(``docs/method.md`` §2, §8)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import Tensor
+
+from .noise import noise_floor
 
 __all__ = [
     "rmse",
@@ -37,15 +40,6 @@ def rmse(error: Tensor, dim: int = -2) -> Tensor:
     return torch.sqrt(sq.sum(dim) / count.clamp_min(1)).masked_fill(count == 0, float("nan"))
 
 
-def noise_floor(noise_variance: Tensor, dim: int = -2) -> Tensor:
-    """``sqrt(mean_k Q_k)`` per episode and DoF (SPEC §3): no controller beats it.
-
-    Args:
-        noise_variance: ``(B, T, D)`` injected process-noise variances [deg^2].
-    """
-    return noise_variance.mean(dim).sqrt()
-
-
 @dataclass(frozen=True)
 class MeanStd:
     """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
@@ -55,6 +49,7 @@ class MeanStd:
     n: int
 
     def format(self, digits: int = 3) -> str:
+        """``mean ± std`` with ``digits`` decimals (``n/a`` when the mean is not finite)."""
         if not math.isfinite(self.mean):
             return "n/a"
         return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
@@ -84,7 +79,7 @@ class PairedTest:
     w_pvalue: float
 
 
-def paired_test(a: Sequence[float], b: Sequence[float]) -> PairedTest:
+def paired_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> PairedTest:
     """Paired tests of ``a`` vs ``b`` (same episodes, same order)."""
     from scipy import stats
 

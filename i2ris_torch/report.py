@@ -1,4 +1,4 @@
-"""Table I (Markdown) and Fig. 4 (pitch–yaw plane) from a run's episode rows (SPEC §8)."""
+"""Table I (Markdown) and Fig. 4 (pitch–yaw plane) from a run's episode rows (docs/method.md §8)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ import numpy as np
 
 from .config import RunConfig
 from .metrics import mean_std, paired_test
+from .types import DOF_NAMES
 
 __all__ = ["results_markdown", "fig4", "summary_rows"]
 
-DOFS = ("pitch", "yaw")
+DOFS = DOF_NAMES
 
 
 def _select(
@@ -69,7 +70,10 @@ def results_markdown(
         return "\n".join(lines) + "\n"
     exp = cfg.experiment
     lines += [
-        f"{exp.repeats} repeats per reference, T = {exp.num_points}, seed {exp.seed}, "
+        f"{exp.repeats} repeats per reference and seed, T = {exp.num_points}, evaluation "
+        f"seeds {list(exp.seeds)} (settings are tuned on seeds {list(exp.tuning_seeds)} and "
+        f"references {list(exp.tuning_references) or 'the evaluation ones'}; "
+        "docs/method.md §9), "
         f"dtype {exp.dtype}, device {exp.device}. RMSE of the true tip angle after each step "
         "against the point it aimed at (mean ± std over repeats); ratio = RMSE / noise floor "
         "sqrt(mean Q_k). Time per control step: one episode (B = 1) on "

@@ -1,10 +1,14 @@
-"""Batched closed loop (SPEC §8): controller -> plant -> measurement -> estimate ->
-identifier update -> next target, for B episodes at once.
+"""Batched closed loop (``docs/method.md`` §8): controller -> plant -> measurement -> estimate
+-> identifier update -> next target, for B episodes at once.
+
+The loop talks to its parts only through the protocols of :mod:`i2ris_torch.types`: it reads
+nothing off the plant but the :class:`~i2ris_torch.types.PlantStep` records it returns.
 
 At step k the controller starts from the fed-back state (the last measurement, or the
-estimate of SPEC §9) and aims at reference point ``r[k+1]`` (held over the horizon, paper)
-or at ``r[k+1 : k+1+H]`` (preview, padded with the last point). The tracking error is the
-true tip angle after the step minus the point it aimed at, ``e[k] = x[k+1] - r[k+1]``.
+estimate of ``docs/method.md`` §7) and aims at reference point ``r[k+1]`` (held over the
+horizon, paper) or at ``r[k+1 : k+1+H]`` (preview, padded with the last point). The tracking
+error is the true tip angle after the step minus the point it aimed at,
+``e[k] = x[k+1] - r[k+1]``.
 """
 
 from __future__ import annotations
@@ -15,11 +19,12 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from .control.base import Controller
 from .estimation.state import TipAngleEstimator
-from .metrics import noise_floor, rmse
+from .metrics import rmse
+from .noise import noise_floor
+from .types import Controller, Identifier, Plant
 
 __all__ = ["SimResult", "simulate", "preview_targets"]
 
@@ -76,7 +81,7 @@ class SimResult:
 
     @property
     def noise_floor(self) -> Tensor:
-        """``(B, D)`` ``sqrt(mean_k Q_k)`` (SPEC §3)."""
+        """``(B, D)`` ``sqrt(mean_k Q_k)`` (``docs/method.md`` §2)."""
         return noise_floor(self.noise_variance)
 
 
@@ -94,11 +99,11 @@ def _sync(device: torch.device) -> None:
 
 @torch.no_grad()
 def simulate(
-    plant: nn.Module,
+    plant: Plant,
     controller: Controller,
     reference: Tensor,
     *,
-    identifier: nn.Module | None = None,
+    identifier: Identifier | None = None,
     estimator: TipAngleEstimator | None = None,
     target: Literal["hold", "preview"] = "hold",
     feedback: Literal["measurement", "estimate"] | None = None,
@@ -114,18 +119,18 @@ def simulate(
     """Run B closed-loop episodes at once.
 
     Args:
-        plant: the simulated robot (``reset``, ``step``, ``theta``, ``state``,
-            ``noise_variance``).
-        controller: any :class:`~i2ris_torch.control.base.Controller`; its model is whatever
-            it was built with (the adaptive ``identifier`` or a frozen copy).
+        plant: the simulated robot (:class:`~i2ris_torch.types.Plant`).
+        controller: any :class:`~i2ris_torch.types.Controller`; its model is whatever it was
+            built with (the adaptive ``identifier`` or the fitted model alone).
         reference: ``(B, T, D)`` reference points [deg].
-        identifier: updated online after every step when given (``reset`` + ``update``).
-        estimator: tip-angle estimate of SPEC §9, run alongside when given.
+        identifier: reset for the batch and updated online after every step when given
+            (:class:`~i2ris_torch.types.Identifier`); ``None`` for a non-adaptive loop.
+        estimator: tip-angle estimate of ``docs/method.md`` §7, run alongside when given.
         feedback: what the controller starts from: the last valid measurement or the
             estimate; ``None`` means the estimate when an estimator is given.
         target: ``hold`` (next point over the horizon) or ``preview`` (next H points).
         identifier_input: signal the identifier learns from: the raw measurement or the
-            estimate (errors-in-variables lever of SPEC §9; needs ``estimator``).
+            estimate (errors-in-variables lever of ``docs/method.md`` §7; needs ``estimator``).
         theta0: ``(B, D)`` initial motor angles (zeros when ``None``).
         dropout_rate: probability that a measurement is missing (NaN).
         on_step: called with the step index after every step (progress, interruption).
@@ -146,15 +151,20 @@ def simulate(
     B, T, D = reference.shape
     device = reference.device
     dtype = reference.dtype
-    z = plant.reset(batch_size=B, theta0=theta0, generator=plant_generator).to(dtype)
-    start_state = plant.state.clone()
+    ps = plant.reset(batch_size=B, theta0=theta0, generator=plant_generator)
+    z = ps.measurement.to(dtype)
+    start_state = ps.state.clone()
+    theta = ps.theta.to(dtype)
     controller.reset(B)
     if identifier is not None:
         identifier.reset(B, generator=identifier_generator)
     if estimator is not None:
         estimator.reset(z)
     last_valid = z.clone()
-    update_in = estimator.x.clone() if identifier_input == "estimate" else z.clone()
+    # The validation above makes `estimator` non-None wherever its estimate is used.
+    learn_estimate = identifier_input == "estimate" and estimator is not None
+    feed_estimate = feedback == "estimate" and estimator is not None
+    update_in = estimator.x.clone() if learn_estimate and estimator is not None else z.clone()
 
     S = T - 1
     names = (
@@ -168,16 +178,17 @@ def simulate(
     horizon = controller.horizon
 
     for k in range(S):
-        fb = estimator.x if feedback == "estimate" else last_valid
+        fb = estimator.x if feed_estimate and estimator is not None else last_valid
         tgt = preview_targets(reference, k, horizon) if target == "preview" else reference[:, k + 1]
-        theta = plant.theta.to(dtype)
         _sync(device)
         t0 = time.perf_counter()
         res = controller(fb, tgt, generator=control_generator, theta=theta)
         _sync(device)
         solve_time[k] = time.perf_counter() - t0
         u = res.u.detach()
-        z_next = plant.step(u).to(dtype)
+        ps = plant.step(u)
+        z_next = ps.measurement.to(dtype)
+        theta = ps.theta.to(dtype)
         if dropout_rate > 0.0:
             drop = torch.rand(B, D, generator=dropout_generator, device=device) < dropout_rate
             z_next = z_next.masked_fill(drop, float("nan"))
@@ -189,25 +200,25 @@ def simulate(
         if estimator is not None:
             estimator.step(u, z_next)
         if identifier is not None:
-            nxt = estimator.x if identifier_input == "estimate" else z_next
+            nxt = estimator.x if learn_estimate and estimator is not None else z_next
             # A missing measurement leaves no transition to learn from this step.
             nxt = nxt.masked_fill(missing, float("nan"))
             step = identifier.update(update_in, u, nxt)
             skipped += step.skipped.long()
             rec["identifier_error"][:, k] = step.prediction_error.to(dtype)
         last_valid = torch.where(missing, last_valid, z_next)
-        if identifier_input == "estimate":
+        if learn_estimate and estimator is not None:
             update_in = estimator.x.clone()
         else:
             update_in = z_next.clone()
 
-        rec["state"][:, k] = plant.state.to(dtype)
+        rec["state"][:, k] = ps.state.to(dtype)
         rec["measurement"][:, k] = z_next
         rec["feedback"][:, k] = fb
         rec["target"][:, k] = reference[:, k + 1]
         rec["control"][:, k] = u
-        rec["theta"][:, k] = plant.theta.to(dtype)
-        rec["noise_variance"][:, k] = plant.noise_variance.to(dtype)
+        rec["theta"][:, k] = theta
+        rec["noise_variance"][:, k] = ps.noise_variance.to(dtype)
         if res.ess is not None:
             rec["ess"][:, k] = res.ess.to(dtype)
         if on_step is not None:

@@ -52,7 +52,9 @@ class Dynamics(Protocol):
     the extra sample dimension.
     """
 
-    def __call__(self, x: Tensor, u: Tensor) -> Tensor: ...
+    def __call__(self, x: Tensor, u: Tensor) -> Tensor:
+        """``x (..., D)`` [deg], ``u (..., D)`` [rad] -> ``x_next (..., D)`` [deg]."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -122,7 +124,9 @@ class Identifier(Protocol):
     transition ``x -u-> x_next`` per episode; calling it is the dynamics protocol.
     """
 
-    def __call__(self, x: Tensor, u: Tensor) -> Tensor: ...
+    def __call__(self, x: Tensor, u: Tensor) -> Tensor:
+        """Predicted next state with each episode's current state of learning."""
+        ...
 
     def reset(self, batch_size: int = 1, generator: torch.Generator | None = None) -> None:
         """Per-episode state for ``batch_size`` episodes."""

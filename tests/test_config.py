@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import yaml
 
 from i2ris_torch.config import (
     ConfigError,
@@ -62,14 +63,20 @@ def test_unknown_top_level_section(tmp_path):
         ("mppi.noise_std=-0.1", "mppi.noise_std"),
         ("gmr.num_components=0", "gmr.num_components"),
         ("rbf.num_basis=0", "rbf.num_basis"),
-        ("plant.process_noise_coeff=-1", "plant.process_noise_coeff"),
+        ("noise.process_coeff=-1", "noise.process_coeff"),
+        ("noise.camera_var=-0.1", "noise.camera_var"),
         ("mppi.temperature=.nan", "mppi.temperature"),
         ("mppi.temperature=.inf", "mppi.temperature"),
         ("mppi.temperature=abc", "mppi.temperature"),
         ("mppi.num_samples=2.5", "mppi.num_samples"),
         ("mppi.compile=3", "mppi.compile"),
         ("mppi.sampling=gausian", "mppi.sampling"),
-        ("mppi.limits.max_increment=0", "mppi.limits.max_increment"),
+        ("limits.max_increment=0", "limits.max_increment"),
+        ("experiment.seeds=[-1]", "experiment.seeds"),
+        ("experiment.seeds=[]", "experiment.seeds"),
+        ("experiment.seeds=[1, 1]", "experiment.seeds"),
+        ("experiment.tuning_seeds=[0]", "experiment.tuning_seeds"),
+        ("experiment.seeds=[1.5]", "experiment.seeds[0]"),
         ("experiment.repeats=0", "experiment.repeats"),
     ],
 )
@@ -118,8 +125,26 @@ def test_section_not_mapping():
 
 
 def test_cross_field_check():
-    err = _error(None, ["plant.motor_min=4"])
-    assert err.key == "plant.motor_min"
+    err = _error(None, ["limits.motor_min=4"])
+    assert err.key == "limits.motor_min"
+    assert "must be < motor_max" in str(err)
+
+
+def test_removed_keys_point_to_their_new_home():
+    # The noise law and the motor range each live in one section now.
+    err = _error(None, ["plant.motor_min=-3"])
+    assert err.key == "plant.motor_min" and "unknown key" in str(err)
+    err = _error(None, ["estimator.noise_law_coef=0.02"])
+    assert err.key == "estimator.noise_law_coef"
+
+
+def test_constructor_and_loader_share_one_walker():
+    # The same rule gives the same message from a constructor and from YAML.
+    with pytest.raises(ConfigError) as direct:
+        MPPIConfig(noise_std=-1.0)
+    loaded = _error(None, ["mppi.noise_std=-1.0"])
+    assert direct.value.detail == loaded.detail == "must be > 0.0, got -1.0"
+    assert direct.value.key == "noise_std" and loaded.key == "mppi.noise_std"
 
 
 def test_controller_overrides_validated():
@@ -137,8 +162,10 @@ def test_override_syntax():
 
 
 def test_constructor_validates():
-    with pytest.raises(ValueError, match="num_samples"):
+    with pytest.raises(ValueError, match="num_samples: must be >= 1, got 0"):
         MPPIConfig(num_samples=0)
+    with pytest.raises(ValueError, match="sampling: must be one of"):
+        MPPIConfig(sampling="uniform")  # type: ignore[arg-type]
 
 
 def test_dump_round_trip(tmp_path):
@@ -151,4 +178,6 @@ def test_dump_round_trip(tmp_path):
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.name for p in CONFIGS])
 def test_every_shipped_config_loads(path):
     cfg = load_config(path)
-    assert isinstance(cfg, RunConfig)
+    # A shipped config must round-trip through YAML and name at least one controller.
+    assert from_dict(yaml.safe_load(dump_config(cfg))) == cfg
+    assert cfg.experiment.controllers and cfg.experiment.seeds

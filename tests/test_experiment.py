@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from i2ris_torch.config import load_config
-from i2ris_torch.experiment import CSV_COLUMNS, TIMING_COLUMNS, make_run_dir, run_experiment
+from i2ris_torch.experiment import make_run_dir, run_experiment
+from i2ris_torch.results import CSV_COLUMNS, TIMING_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
@@ -102,9 +103,14 @@ def test_determinism_same_seed_same_csv_other_seed_differs(tmp_path):
 
     a, b = table(cfg, "a"), table(cfg, "b")
     assert a == b
-    other = load_config(ROOT / "configs" / "smoke.yaml", over + ["experiment.seed=1"])
+    other = load_config(ROOT / "configs" / "smoke.yaml", over + ["experiment.seeds=[1]"])
     c = table(other, "c")
     assert [r["rmse_pitch"] for r in c] != [r["rmse_pitch"] for r in a]
+    # Two evaluation seeds in one run: each seed's rows equal that seed's run alone.
+    both = load_config(ROOT / "configs" / "smoke.yaml", over + ["experiment.seeds=[0, 1]"])
+    d = table(both, "d")
+    assert [r for r in d if r["seed"] == "0"] == a
+    assert [r for r in d if r["seed"] == "1"] == c
 
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:

@@ -55,7 +55,7 @@ def test_field_table_covers_the_issue_keys():
     keys = {k for k, _, _ in FIELDS}
     for key in ("mppi.num_samples", "mppi.horizon", "mppi.temperature", "mppi.noise_std",
                 "mpc.horizon", "gmr.num_components", "rbf.num_basis",
-                "plant.process_noise_coeff", "plant.measurement_noise_var",
+                "noise.process_coeff", "noise.camera_var", "limits.max_increment",
                 "kalman.process_noise", "experiment.dropout_rate"):
         assert key in keys, key
 

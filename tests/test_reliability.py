@@ -9,6 +9,7 @@ keep P symmetric PSD) and tests/test_plant.py (damaged plant assets) without rep
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib.util
 import math
 import shutil
@@ -20,7 +21,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from torch import nn
 
 from i2ris_torch.config import (
     ConfigError,
@@ -33,18 +33,19 @@ from i2ris_torch.config import (
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mppi import MPPI
 from i2ris_torch.estimation.state import TipAngleEstimator
-from i2ris_torch.experiment import (
+from i2ris_torch.experiment import run_experiment
+from i2ris_torch.models.plant import ASSET_DIR, METADATA_FILE, PLANT_FILE, I2RISPlant
+from i2ris_torch.models.rbf import RBFIdentifier
+from i2ris_torch.results import (
     CSV_COLUMNS,
     TIMING_COLUMNS,
     check_resume,
     make_run_dir,
     read_results_csv,
-    run_experiment,
 )
-from i2ris_torch.models.plant import ASSET_DIR, METADATA_FILE, PLANT_FILE, I2RISPlant
-from i2ris_torch.models.rbf import RBFIdentifier
 from i2ris_torch.sim import simulate
 from i2ris_torch.trajectories import reference_trajectory
+from i2ris_torch.types import PlantStep
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -104,15 +105,15 @@ BAD_CONFIGS = [
     ("sigma<=0", "mppi:\n  noise_std: -0.1\n", ["mppi.noise_std", "> 0"]),
     ("K<1", "gmr:\n  num_components: 0\n", ["gmr.num_components", ">= 1"]),
     ("N<1", "rbf:\n  num_basis: 0\n", ["rbf.num_basis", ">= 1"]),
-    ("negative-measurement-noise", "plant:\n  measurement_noise_var: -1\n",
-     ["plant.measurement_noise_var", ">= 0"]),
+    ("negative-measurement-noise", "noise:\n  camera_var: -1\n",
+     ["noise.camera_var", ">= 0"]),
     ("negative-process-noise", "kalman:\n  process_noise: -1e-4\n",
      ["kalman.process_noise", ">= 0"]),
     ("negative-camera-noise", "bench:\n  camera_noise_std_deg: -0.5\n",
      ["bench.camera_noise_std_deg", ">= 0"]),
     ("nan", "mppi:\n  temperature: .nan\n", ["mppi.temperature", "finite"]),
     ("nan-word", "mppi:\n  noise_std: nan\n", ["mppi.noise_std", "finite"]),
-    ("inf", "plant:\n  process_noise_coeff: .inf\n", ["plant.process_noise_coeff", "finite"]),
+    ("inf", "noise:\n  process_coeff: .inf\n", ["noise.process_coeff", "finite"]),
     ("minus-inf", "cost:\n  state_weight: -.inf\n", ["cost.state_weight", "finite"]),
     ("empty-file", "", ["empty"]),
     ("only-comments", "# nothing here\n", ["empty"]),
@@ -225,7 +226,7 @@ def test_dropout_counts_in_results_csv(dropout_run):
             assert math.isfinite(float(r[key])), (key, r)
     for name, sim in res.sims.items():
         assert torch.isfinite(sim.control).all(), name
-        assert sim.control.abs().max() <= cfg.mppi.limits.max_increment + 1e-6
+        assert sim.control.abs().max() <= cfg.limits.max_increment + 1e-6
         assert torch.equal(sim.dropped, torch.isnan(sim.measurement).sum(1)), name
     md = (res.run_dir / "results.md").read_text()
     assert "skipped identifier updates" in md
@@ -233,31 +234,27 @@ def test_dropout_counts_in_results_csv(dropout_run):
     assert any(line.startswith("| MPPI |") and f"| {total} |" in line for line in md.splitlines())
 
 
-class FaultyPlant(nn.Module):
-    """The shipped plant, with NaN / +inf / -inf measurements at given (step, episode, DoF)."""
+class FaultyPlant:
+    """The shipped plant, with NaN / +inf / -inf measurements at given (step, episode, DoF):
+    a plain wrapper that edits the :class:`PlantStep` it passes on."""
 
     def __init__(self, faults: dict[tuple[int, int, int], float]) -> None:
-        super().__init__()
         self.plant = I2RISPlant.pretrained(dtype=torch.float64)
         self.faults = faults
         self.k = 0
 
-    def reset(self, batch_size, theta0=None, generator=None):
+    def reset(self, batch_size, theta0=None, generator=None) -> PlantStep:
         self.k = 0
         return self.plant.reset(batch_size=batch_size, theta0=theta0, generator=generator)
 
-    def step(self, u):
-        z = self.plant.step(u.double()).clone()
+    def step(self, u) -> PlantStep:
+        s = self.plant.step(u.double())
+        z = s.measurement.clone()
         for (k, b, d), value in self.faults.items():
             if k == self.k:
                 z[b, d] = value
         self.k += 1
-        return z
-
-    def __getattr__(self, name):
-        if name in ("theta", "state", "noise_variance", "model_output"):
-            return getattr(self._modules["plant"], name)
-        return super().__getattr__(name)
+        return dataclasses.replace(s, measurement=z)
 
 
 FAULTS = {(1, 0, 0): float("nan"), (2, 0, 0): float("inf"), (2, 1, 1): -float("inf"),
@@ -496,37 +493,26 @@ def test_sigint_keeps_finished_episodes_and_exits_130(tmp_path):
     assert not list(run_dir.glob("*.tmp"))
 
 
-def test_results_csv_written_after_each_batch_before_timing(tmp_path, monkeypatch):
-    """Rows of a finished batch reach results.csv before the next controller starts and
-    before the (long) timing runs."""
-    import i2ris_torch.experiment as experiment
-
-    seen: list[tuple[str, int]] = []
-    real_time, real_loop = experiment._time_episodes, experiment._loop
+def test_results_csv_written_after_each_batch_before_timing(tmp_path):
+    """Rows of a finished batch reach results.csv before the next controller starts; the
+    (long) timing runs come last and fill in ms_per_step of rows already written."""
     run_dir = make_run_dir(tmp_path, "t")
+    seen: list[int] = []
 
-    def rows_now() -> int:
+    def rows_now(_steps: int) -> None:
         p = run_dir / "results.csv"
-        return len(_csv_rows(p)) if p.is_file() else 0
+        seen.append(len(_csv_rows(p)) if p.is_file() else 0)
 
-    def timing(spec, *args, **kwargs):
-        seen.append((f"timing {spec.name}", rows_now()))
-        return real_time(spec, *args, **kwargs)
-
-    def loop(spec, *args, **kwargs):
-        seen.append((f"loop {spec.name}", rows_now()))
-        return real_loop(spec, *args, **kwargs)
-
-    monkeypatch.setattr(experiment, "_time_episodes", timing)
-    monkeypatch.setattr(experiment, "_loop", loop)
     cfg = load_config(SMOKE, FAST + ["experiment.references=[star]", "experiment.repeats=1",
                                      "experiment.timing_episodes=1"])
-    run_experiment(cfg, run_dir)
-    # Each controller's batch starts after the previous batch's rows were written; the
-    # timing runs come last (one thread, set once) and find every batch already written.
-    assert seen[:2] == [("loop MPPI", 0), ("loop MPC", 1)]
-    timings = [entry for entry in seen if entry[0].startswith("timing")]
-    assert timings == [("timing MPPI", 2), ("timing MPC", 2)]
+    run_experiment(cfg, run_dir, progress=rows_now)
+    steps = cfg.experiment.num_points - 1
+    # One progress call per control step of each batch: the MPPI batch sees no rows yet,
+    # the MPC batch sees the MPPI row written.
+    assert seen == [0] * steps + [1] * steps
+    rows = _csv_rows(run_dir / "results.csv")
+    assert [r["controller"] for r in rows] == ["MPPI", "MPC"]
+    assert all(math.isfinite(float(r["ms_per_step"])) for r in rows)
 
 
 # ------------------------------------------------------------------------------------------

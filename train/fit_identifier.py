@@ -1,4 +1,4 @@
-"""Fit the RBF identifier (SPEC §4) on the shipped bench data and write its asset.
+"""Fit the RBF identifier (docs/method.md §3) on the shipped bench data and write its asset.
 
     python train/fit_identifier.py [--config configs/x.yaml] [--set rbf.num_basis=20]
                                    [--data CSV] [--out i2ris_torch/assets/identifier]
@@ -18,8 +18,9 @@ from pathlib import Path
 import torch
 
 from i2ris_torch.config import ConfigError, config_to_dict, load_config
-from i2ris_torch.data import DEFAULT_BENCH_CSV, DOF_NAMES, load_bench_data
-from i2ris_torch.models.rbf import RBFIdentifier
+from i2ris_torch.data import DEFAULT_BENCH_CSV, load_bench_data
+from i2ris_torch.models.rbf import RBFModel
+from i2ris_torch.types import DOF_NAMES
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "i2ris_torch" / "assets" / "identifier"
 
@@ -35,8 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, args.set)
         x, u, x_next = load_bench_data(args.data).transitions()
-        model = RBFIdentifier(x.shape[1], cfg.rbf.num_basis, cfg.kalman, cfg.rbf.init)
-        model = model.to(torch.float64)  # fit and store the asset at full precision
+        # Fit and store the asset at full precision.
+        model = RBFModel(x.shape[1], cfg.rbf.num_basis).to(torch.float64)
         model.fit_centers(x, u, seed=cfg.rbf.kmeans_seed, n_init=cfg.rbf.kmeans_n_init)
         summary = model.pretrain(x, u, x_next, ridge=cfg.rbf.ridge)
         meta = {

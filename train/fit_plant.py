@@ -1,4 +1,4 @@
-"""Fit the GMM-GMR plant (SPEC §3) on the shipped bench data and write i2ris_torch/assets/.
+"""Fit the GMM-GMR plant (docs/method.md §2) on the bench data; write i2ris_torch/assets/.
 
     python train/fit_plant.py [--config configs/x.yaml] [--set gmr.num_components=15]
                               [--data CSV] [--out DIR]

@@ -1,4 +1,4 @@
-"""Regenerate the shipped bench data set (SPEC §2) from a config.
+"""Regenerate the shipped bench data set (docs/method.md §2) from a config.
 
     python train/make_bench_data.py [--config configs/x.yaml] [--set bench.seed=1] [--out PATH]
 

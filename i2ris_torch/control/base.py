@@ -1,25 +1,46 @@
-"""Controller base class shared by MPPI and the gradient MPC.
+"""What every controller shares: validation, rollout, cost broadcasting, warm start, limits.
 
 A controller owns its model (any module satisfying :class:`~i2ris_torch.types.Dynamics`),
-its cost and its actuator limits; ``forward`` validates inputs at the public boundary and
-then calls the subclass hook :meth:`Controller._solve`.
+its cost and its actuator limits. :meth:`ControllerBase.forward` validates the inputs at the
+public boundary, calls the subclass hook :meth:`ControllerBase._solve` and, once the inputs
+are known to be finite, writes the new warm start. The pure functions below
+(:func:`rollout`, :func:`per_dof_cost`, :func:`shift_warm_start`, :func:`finite_flags`,
+:func:`project_controls`) are tensor-in, tensor-out, so they also run inside a compiled graph.
+
+Key symbols: ``B`` episodes, ``M`` samples, ``H`` horizon, ``D`` DoFs.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
 
 from ..config import ControlLimits
+from ..types import Controller as Controller  # the protocol; re-exported for older imports
 from ..types import ControlResult
 
-__all__ = ["Controller", "project_controls"]
+__all__ = [
+    "ControllerBase",
+    "GeneratorLike",
+    "Solution",
+    "finite_flags",
+    "per_dof_cost",
+    "project_controls",
+    "rollout",
+    "shift_warm_start",
+    "standard_normal",
+]
+
+#: One generator for the batch, one per episode, or the global generator (``None``).
+GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
 
 
 def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = None) -> Tensor:
-    """Project increments onto the actuator limits (SPEC §1).
+    """Project increments onto the actuator limits (``docs/method.md`` §1).
 
     Every increment is clipped to ``±max_increment``; when ``theta`` is given the motor
     angle ``theta + cumsum(u)`` is also kept inside ``[motor_min, motor_max]`` by clipping the
@@ -47,15 +68,131 @@ def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = No
     return torch.stack(out, dim=-2)
 
 
-class Controller(nn.Module, ABC):
+def rollout(dynamics: Callable[[Tensor, Tensor], Tensor], x: Tensor, U: Tensor) -> Tensor:
+    """Predicted states ``x_1 .. x_H`` under ``x_{k+1} = dynamics(x_k, u_k)``.
+
+    Args:
+        dynamics: ``dynamics(x, u) -> x_next`` for ``(B, ..., D)`` inputs.
+        x: ``(B, D)`` start, broadcast over the sample dims of ``U``.
+        U: ``(B, M, H, D)`` sample sequences or ``(B, H, D)`` one sequence per episode.
+
+    Returns:
+        states of the shape of ``U``: ``(B, M, H, D)`` or ``(B, H, D)``.
+    """
+    xk = x
+    if U.ndim > 3:  # (B, D) -> (B, 1, .., D) -> (B, M, .., D), a view
+        for _ in range(U.ndim - 3):
+            xk = xk.unsqueeze(1)
+        xk = xk.expand(*U.shape[:-2], x.shape[-1])
+    states = []
+    for k in range(U.shape[-2]):
+        nxt = dynamics(xk, U[..., k, :])
+        if k == 0 and nxt.shape != xk.shape:  # static under compile: no graph op
+            raise ValueError(
+                f"dynamics(x, u) must return shape {tuple(xk.shape)}, got {tuple(nxt.shape)}"
+            )
+        states.append(nxt)
+        xk = nxt
+    return torch.stack(states, dim=U.ndim - 2)
+
+
+def per_dof_cost(cost: Tensor, shape: Sequence[int]) -> Tensor:
+    """A cost broadcast to per DoF: ``(..., D)`` passes, a joint ``(...,)`` is repeated over D.
+
+    DoFs are decoupled (``docs/method.md`` §1), so costs are reported per DoF; a joint cost is
+    the same number on every DoF.
+
+    Args:
+        cost: what the cost module returned.
+        shape: the per-DoF shape ``(..., D)``, e.g. ``(B, M, D)`` or ``(B, D)``.
+
+    Returns:
+        ``(..., D)`` cost (a view when broadcast).
+    """
+    shape = tuple(shape)
+    if cost.shape == shape[:-1]:
+        return cost.unsqueeze(-1).expand(shape)
+    if cost.shape != shape:
+        raise ValueError(
+            f"cost must return shape {shape} (per DoF) or {shape[:-1]} (joint), "
+            f"got {tuple(cost.shape)}"
+        )
+    return cost
+
+
+def shift_warm_start(U: Tensor) -> Tensor:
+    """``(B, H, D)`` warm start for the next step: ``U`` shifted left, last control repeated.
+
+    Repeating the last control holds the final increment rate rather than stopping abruptly;
+    the tail is re-optimised (or resampled) at the next step anyway.
+    """
+    return torch.cat([U[:, 1:], U[:, -1:]], dim=1)
+
+
+def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tensor) -> Tensor:
+    """``N(0, 1)`` noise of ``shape = (B, ...)`` in ``like``'s dtype, on ``like``'s device.
+
+    One generator draws the whole batch in one call; ``B`` generators draw one episode each
+    (so that a batched run reproduces per-episode runs). A generator on another device than
+    ``like`` draws there and the noise is copied over. Drawn eagerly, outside any compiled
+    graph: generators do not compile, and compiled and eager steps then see the same noise.
+    """
+    if generator is None:
+        return torch.randn(shape, device=like.device, dtype=like.dtype)
+    if isinstance(generator, torch.Generator):
+        eps = torch.randn(shape, generator=generator, device=generator.device, dtype=like.dtype)
+        return eps.to(like.device)
+    if len(generator) != shape[0]:
+        raise ValueError(
+            f"generator must be one torch.Generator or B={shape[0]} generators, "
+            f"got {len(generator)}"
+        )
+    return torch.stack([
+        torch.randn(shape[1:], generator=g, device=g.device, dtype=like.dtype)
+        for g in generator
+    ]).to(like.device)
+
+
+def finite_flags(x: Tensor, target: Tensor) -> Tensor:
+    """``(2,)`` bool: ``x`` all finite, ``target`` all finite (one tensor, one host read)."""
+    return torch.stack([torch.isfinite(x).all(), torch.isfinite(target).all()])
+
+
+#: What :meth:`ControllerBase._solve` returns: ``(result, buffers, inputs_finite)`` with
+#: ``result`` the step's :class:`~i2ris_torch.types.ControlResult`, ``buffers`` the new
+#: controller state (``"U"``: the shifted warm start ``(B, H, D)``, ...) that
+#: :meth:`ControllerBase.forward` writes only once the inputs passed every check, and
+#: ``inputs_finite`` the ``(2,)`` flags of :func:`finite_flags` computed inside the step (for
+#: controllers with ``_finite_in_step``) or ``None``. A plain tuple: a NamedTuple costs half
+#: a microsecond more per step, which the smallest compiled problems notice.
+Solution = tuple[ControlResult, dict[str, Tensor], Tensor | None]
+
+
+class ControllerBase(nn.Module, ABC):
     """Base class: ``reset(batch_size)`` then ``forward(x, target, generator, theta)`` per step.
+
+    ``forward`` checks shapes, finiteness and the warm-start buffer, then calls the hook
+    ``_solve(x, target, generator, theta) -> Solution`` with ``target`` as given (``(B, D)``
+    held over the horizon, ``(B, H, D)`` preview). A subclass whose hot path is one compiled
+    graph sets ``_finite_in_step = True`` and returns :func:`finite_flags` from the graph:
+    the check then costs one host read for both tensors instead of two syncs up front
+    (``docs/method.md`` §11, per-op overhead); the error raised and the rule that nothing is
+    updated on bad input are the same either way.
 
     Args:
         dynamics: module with ``dynamics(x, u) -> x_next`` for ``(..., D)`` inputs.
-        cost: module with ``cost(states, controls, targets) -> (..., D)`` (or ``(...,)``).
+        cost: ``cost(states, controls, targets) -> (..., D)`` per DoF or ``(...,)`` joint.
         horizon: H.
         limits: actuator limits kept by every returned (and sampled) sequence.
+
+    Buffers:
+        U: ``(B, H, D)`` warm start of the next call (empty until :meth:`reset` or the first
+            call, which sizes it from ``x``).
     """
+
+    U: Tensor
+    #: True: ``_solve`` returns the finiteness flags computed in its graph.
+    _finite_in_step: ClassVar[bool] = False
 
     def __init__(
         self, dynamics: nn.Module, cost: nn.Module, horizon: int, limits: ControlLimits
@@ -65,52 +202,135 @@ class Controller(nn.Module, ABC):
             raise ValueError("dynamics must be callable as dynamics(x, u) -> x_next")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
+        if not isinstance(limits, ControlLimits):
+            raise ValueError(f"limits must be a ControlLimits, got {type(limits).__name__}")
         self.dynamics = dynamics
         self.cost = cost
         self.horizon = int(horizon)
         self.limits = limits
+        self.register_buffer("U", torch.zeros(0, self.horizon, 0))
 
-    @abstractmethod
-    def reset(self, batch_size: int) -> None:
-        """Forget the warm start; prepare for ``batch_size`` episodes."""
+    # ------------------------------------------------------------------------------------
+    # State
+    # ------------------------------------------------------------------------------------
 
-    @staticmethod
-    def _check_reset(batch_size: int, num_dofs: int) -> None:
-        """Validate the arguments of :meth:`reset` (shared by the subclasses)."""
+    def reset(self, batch_size: int, num_dofs: int = 2) -> None:
+        """Forget the warm start: zeros ``(batch_size, H, num_dofs)``.
+
+        Args:
+            batch_size: B.
+            num_dofs: D (2: pitch, yaw).
+        """
         if batch_size < 1 or num_dofs < 1:
             raise ValueError(
                 f"batch_size and num_dofs must be >= 1, got {batch_size}, {num_dofs}"
             )
+        self.U = self.U.new_zeros(batch_size, self.horizon, num_dofs)
 
-    @abstractmethod
-    def _solve(
-        self, x: Tensor, targets: Tensor, generator: torch.Generator | None, theta: Tensor | None
-    ) -> ControlResult:
-        """Hook: ``x (B, D)``, ``targets (B, H, D)`` -> ControlResult."""
+    def _nominal(self, x: Tensor) -> Tensor:
+        """The warm start ``U (B, H, D)`` in ``x``'s dtype and device.
+
+        An empty buffer (never reset, or reset for another batch only in name) is sized by
+        ``reset(B, D)``; a buffer of another shape is an error naming the fix.
+        """
+        B, D = x.shape
+        U = self.U
+        if U.shape != (B, self.horizon, D):
+            if U.numel() != 0 or U.shape[0] not in (0, B) or U.shape[-1] not in (0, D):
+                raise ValueError(
+                    f"x has shape {tuple(x.shape)} but the controller holds U of shape "
+                    f"{tuple(U.shape)}; call reset(batch_size={B}, num_dofs={D})"
+                )
+            self.reset(B, D)
+            U = self.U
+        if U.dtype != x.dtype or U.device != x.device:
+            U = U.to(x)
+        return U
+
+    # ------------------------------------------------------------------------------------
+    # Model and cost
+    # ------------------------------------------------------------------------------------
+
+    def rollout(self, x: Tensor, U: Tensor) -> Tensor:
+        """States ``(B, [M,] H, D)`` predicted by the model from ``x (B, D)`` under ``U``."""
+        return rollout(self.dynamics, x, U)
+
+    def evaluate(self, x: Tensor, U: Tensor, targets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Cost of given sequences under the controller's model and cost.
+
+        Args:
+            x: ``(B, D)`` start [deg].
+            U: ``(B, H, D)`` (or ``(B, M, H, D)``) increments [rad].
+            targets: ``(B, H, D)`` desired states [deg], broadcastable to the states.
+
+        Returns:
+            objective ``(B,)`` (the joint cost, or the sum of the per-DoF costs), per-DoF
+            cost ``(B, D)`` and states ``(B, H, D)`` (with ``M`` after ``B`` for samples).
+        """
+        states = rollout(self.dynamics, x, U)
+        raw = self.cost(states, U, targets)
+        cost = per_dof_cost(raw, states.shape[:-2] + states.shape[-1:])
+        objective = raw if raw.ndim == cost.ndim - 1 else cost.sum(-1)
+        return objective, cost, states
+
+    # ------------------------------------------------------------------------------------
+    # Public step
+    # ------------------------------------------------------------------------------------
 
     def expand_target(self, x: Tensor, target: Tensor) -> Tensor:
-        """``(B, D)`` target held over the horizon (paper) or a ``(B, H, D)`` preview."""
+        """``(B, D)`` target held over the horizon (the paper, ``docs/method.md`` §11) or a
+        ``(B, H, D)`` preview, as ``(B, H, D)`` (a view for a held target)."""
+        self._check_target(x, target)
         if target.ndim == 2:
-            if target.shape != x.shape:
-                raise ValueError(
-                    f"target must have shape {tuple(x.shape)} or (B, H={self.horizon}, D), "
-                    f"got {tuple(target.shape)}"
-                )
             return target.unsqueeze(1).expand(-1, self.horizon, -1)
+        return target
+
+    def _check_target(self, x: Tensor, target: Tensor) -> None:
+        B, D = x.shape
+        if target.shape == x.shape or target.shape == (B, self.horizon, D):
+            return
+        if target.ndim == 2:
+            raise ValueError(
+                f"target must have shape {tuple(x.shape)} or (B, H={self.horizon}, D), "
+                f"got {tuple(target.shape)}"
+            )
         if target.ndim == 3:
-            if target.shape != (x.shape[0], self.horizon, x.shape[1]):
-                raise ValueError(
-                    f"preview target must have shape {(x.shape[0], self.horizon, x.shape[1])},"
-                    f" got {tuple(target.shape)}"
-                )
-            return target
+            raise ValueError(
+                f"preview target must have shape {(B, self.horizon, D)}, "
+                f"got {tuple(target.shape)}"
+            )
         raise ValueError(f"target must be (B, D) or (B, H, D), got {tuple(target.shape)}")
+
+    def validate(self, x: Tensor, target: Tensor, theta: Tensor | None = None) -> None:
+        """Shape and dtype checks of :meth:`forward`'s inputs (finiteness is checked apart).
+
+        Raises:
+            ValueError: naming the argument, the expected and the given shape.
+        """
+        if x.ndim != 2:
+            raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
+        if not x.is_floating_point():
+            raise ValueError(f"x must be a floating-point tensor, got {x.dtype}")
+        shape, B, D = target.shape, *x.shape
+        if shape != (B, D) and shape != (B, self.horizon, D):
+            self._check_target(x, target)  # raises the message for this shape
+        if theta is not None and theta.shape != x.shape:
+            raise ValueError(f"theta must have shape {tuple(x.shape)}, got {tuple(theta.shape)}")
+
+    @staticmethod
+    def raise_if_not_finite(flags: Tensor) -> None:
+        """Raise for non-finite inputs given ``finite_flags(x, target)`` (one host read)."""
+        ok_x, ok_target = flags.tolist()
+        if not ok_x:
+            raise ValueError("x contains NaN or inf; pass a finite state estimate")
+        if not ok_target:
+            raise ValueError("target contains NaN or inf")
 
     def forward(
         self,
         x: Tensor,
         target: Tensor,
-        generator: torch.Generator | None = None,
+        generator: GeneratorLike = None,
         theta: Tensor | None = None,
     ) -> ControlResult:
         """One control step.
@@ -118,19 +338,30 @@ class Controller(nn.Module, ABC):
         Args:
             x: ``(B, D)`` current state (measurement or estimate) [deg].
             target: ``(B, D)`` held over the horizon, or ``(B, H, D)`` preview [deg].
-            generator: source of randomness (sampling controllers).
+            generator: source of randomness (sampling controllers): one generator, ``B``
+                generators (one per episode) or ``None``.
             theta: ``(B, D)`` current motor angles [rad]; when given, the motor range is kept.
 
         Returns:
-            :class:`ControlResult` with ``u (B, D)`` to apply.
+            :class:`~i2ris_torch.types.ControlResult` with ``u (B, D)`` to apply. Nothing is
+            updated when a check fails.
         """
-        if x.ndim != 2:
-            raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
-        if not torch.isfinite(x).all():
-            raise ValueError("x contains NaN or inf; pass a finite state estimate")
-        targets = self.expand_target(x, target)
-        if not torch.isfinite(targets).all():
-            raise ValueError("target contains NaN or inf")
-        if theta is not None and theta.shape != x.shape:
-            raise ValueError(f"theta must have shape {tuple(x.shape)}, got {tuple(theta.shape)}")
-        return self._solve(x, targets, generator, theta)
+        self.validate(x, target, theta)
+        in_step = self._finite_in_step
+        if not in_step:
+            self.raise_if_not_finite(finite_flags(x, target))
+        result, buffers, flags = self._solve(x, target, generator, theta)
+        if in_step:
+            if flags is None:
+                raise RuntimeError(f"{type(self).__name__}._solve returned no finiteness flags")
+            if not all(flags.tolist()):  # the one host read of the step
+                self.raise_if_not_finite(flags)
+        # Plain dict writes: nn.Module.__setattr__ costs microseconds per call.
+        self._buffers.update(buffers)
+        return result
+
+    @abstractmethod
+    def _solve(
+        self, x: Tensor, target: Tensor, generator: GeneratorLike, theta: Tensor | None
+    ) -> Solution:
+        """Hook: ``x (B, D)``, ``target (B, D)`` or ``(B, H, D)`` (validated) -> Solution."""

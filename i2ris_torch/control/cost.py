@@ -1,9 +1,9 @@
-"""Quadratic tracking cost of the paper (SPEC §6, paper Eq. for Phi and c).
+"""Quadratic tracking cost of the paper (``docs/method.md`` §5, paper Eq. for Phi and c).
 
 ``J = sum_{k=0}^{H-1} [Q (x_{k+1} - x_d)^2 + R u_k^2] + Q_H (x_H - x_d)^2`` per DoF, with x in
-degrees and u in radians. DoFs are decoupled (SPEC §1), so the cost is returned per DoF
-``(..., D)``; a user's cost may instead return a joint ``(...,)`` cost and the controllers
-broadcast it over the DoFs.
+degrees and u in radians. DoFs are decoupled (``docs/method.md`` §1), so the cost is returned
+per DoF ``(..., D)``; a user's cost may instead return a joint ``(...,)`` cost and the
+controllers broadcast it over the DoFs (:func:`~i2ris_torch.control.base.per_dof_cost`).
 """
 
 from __future__ import annotations
@@ -26,6 +26,10 @@ class QuadraticCost(nn.Module):
         control_weight: R, weight on the motor increment [1/rad^2].
         terminal_weight: Q_H, weight on the final tracking error [1/deg^2].
     """
+
+    state_weight: Tensor
+    control_weight: Tensor
+    terminal_weight: Tensor
 
     def __init__(
         self,
@@ -50,6 +54,7 @@ class QuadraticCost(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: CostConfig) -> QuadraticCost:
+        """The cost with the weights of a :class:`~i2ris_torch.config.CostConfig`."""
         return cls(cfg.state_weight, cfg.control_weight, cfg.terminal_weight)
 
     def forward(self, states: Tensor, controls: Tensor, targets: Tensor) -> Tensor:
@@ -71,6 +76,7 @@ class QuadraticCost(nn.Module):
         return stage + qh * err[..., -1, :].square()
 
     def extra_repr(self) -> str:
+        """The three weights."""
         return (
             f"Q={self.state_weight.tolist()}, R={self.control_weight.tolist()}, "
             f"Q_H={self.terminal_weight.tolist()}"

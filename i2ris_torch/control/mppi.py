@@ -1,4 +1,4 @@
-"""Batched MPPI policy (SPEC §6, paper Algorithm 1 made standard).
+"""Batched MPPI policy (``docs/method.md`` §5, paper Algorithm 1 made standard).
 
 Key symbols: ``B`` episodes, ``M`` samples, ``H`` horizon, ``D`` DoFs.
 
@@ -10,42 +10,51 @@ One control step, for every episode and DoF at once (no Python loop over samples
 2. sample ``M`` sequences: the paper's random walk from the previously applied control
    ``u_0 = u_prev + sigma eps_0``, ``u_k = u_{k-1} + sigma eps_k``, or Gaussian around the
    warm-started nominal ``U + sigma eps``; optionally sample 0 is the nominal itself;
-3. project every sample onto the actuator limits *before* the rollout (SPEC §1);
+3. project every sample onto the actuator limits *before* the rollout (``docs/method.md`` §1);
 4. roll out ``x_{k+1} = dynamics(x_k, u_k)`` for all ``(B, M)`` at once (one loop over ``H``);
-5. cost per sample and DoF ``(B, M, D)``; DoFs are decoupled (SPEC §1), so the softmin
-   weights are computed per DoF (PITFALLS: per-DoF weights beat one joint weighting);
+5. cost per sample and DoF ``(B, M, D)``; DoFs are decoupled, so the softmin weights are
+   computed per DoF (per-DoF weights beat one joint weighting, ``docs/method.md`` §11);
 6. ``rho = softmax(-(J - min J) / lambda)`` per ``(B, D)`` (never ``exp(-J / lambda)`` raw,
-   which underflows to 0/0 at the paper's lambda); non-finite costs get weight 0; the
-   temperature is fixed or found by bisection so that ``ESS / M`` holds a target;
+   which underflows to 0/0 at the paper's lambda, ``docs/method.md`` §11); non-finite costs
+   get weight 0; the temperature is fixed or found by bisection so that ``ESS / M`` holds a
+   target;
 7. ``U = sum_i rho_i u^i`` (re-projected), apply ``U[:, 0]``, roll the model out once more
    under ``U`` to report its predicted states and cost, and shift ``U`` left for next step.
 
 Steps 2-7 are one pure function of tensors, :func:`mppi_step`, which ``torch.compile``
-compiles into one graph per input shape (``compile=True``), with a one-time fallback to the
-eager function and a warning where compilation fails.
+compiles into one graph per input shape (``compile=True``, :mod:`.compiled`), with a
+one-time fallback to the eager function and a warning where compilation fails.
 """
 
 from __future__ import annotations
 
-import functools
 import math
-import types
-import warnings
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
 
 from ..config import ControlLimits, MPPIConfig
 from ..types import ControlResult
-from .base import Controller, project_controls
+from .base import (
+    ControllerBase,
+    GeneratorLike,
+    Solution,
+    finite_flags,
+    per_dof_cost,
+    project_controls,
+    rollout,
+    shift_warm_start,
+    standard_normal,
+)
+from .compiled import CompiledFunction, canonical_strides
 from .cost import QuadraticCost
 
 __all__ = ["MPPI", "mppi_step", "softmin_weights", "adaptive_temperature"]
 
 # Adaptive temperature search interval, relative to the largest finite cost spread per
-# (B, D): at 1e-6 x spread the softmin is best-of-M, at 1e3 x spread it is uniform (SPEC §6).
+# (B, D): at 1e-6 x spread the softmin is best-of-M, at 1e3 x spread it is uniform
+# (docs/method.md §5).
 _LOG_REL_TEMP_MIN = math.log(1e-6)
 _LOG_REL_TEMP_MAX = math.log(1e3)
 
@@ -53,9 +62,9 @@ _LOG_REL_TEMP_MAX = math.log(1e3)
 def softmin_weights(costs: Tensor, temperature: Tensor | float) -> tuple[Tensor, Tensor, Tensor]:
     """Softmin weights over the sample dimension, safe for any temperature and cost scale.
 
-    ``rho = softmax(-(J - min J) / lambda)`` over ``M`` per ``(B, D)`` (SPEC §6). Non-finite
-    costs get weight exactly 0. Where every sample of a ``(B, D)`` column is non-finite the
-    weights are all 0 and ``valid`` is False there.
+    ``rho = softmax(-(J - min J) / lambda)`` over ``M`` per ``(B, D)`` (``docs/method.md``
+    §5). Non-finite costs get weight exactly 0. Where every sample of a ``(B, D)`` column is
+    non-finite the weights are all 0 and ``valid`` is False there.
 
     Args:
         costs: ``(B, M, D)`` sample costs.
@@ -99,6 +108,7 @@ def _weights_from_spread(delta: Tensor, temperature: Tensor | float, valid: Tens
 
 
 def _ess(weights: Tensor, valid: Tensor) -> Tensor:
+    """``1 / sum rho^2`` per ``(B, D)``, 0 where the column has no finite cost."""
     ess = weights.square().sum(dim=1, keepdim=True).reciprocal()
     return torch.where(valid, ess, torch.zeros_like(ess)).squeeze(1)
 
@@ -108,9 +118,10 @@ def adaptive_temperature(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Temperature per ``(B, D)`` that holds ``ESS ~= target_ess_fraction * M_finite``.
 
-    Bisection in log space (SPEC §6) over ``lambda in [1e-6, 1e3] x spread``, where ``spread``
-    is the largest finite ``J - min J`` of the column, so the search is scale-free. ESS grows
-    monotonically with lambda; the upper end of the final bracket is returned, so
+    Bisection in log space (``docs/method.md`` §5) over ``lambda in [1e-6, 1e3] x spread``,
+    where ``spread`` is the largest finite ``J - min J`` of the column, so the search is
+    scale-free. ESS grows monotonically with lambda; the upper end of the final bracket is
+    returned, so
     ``ESS >= target`` up to the bracket width ``ln(1e9) / 2**iterations``. Fully vectorised:
     a fixed number of iterations, no data-dependent Python branching.
 
@@ -146,28 +157,6 @@ def adaptive_temperature(
     return weights, ess, (rel * spread).squeeze(1), valid.squeeze(1)
 
 
-def _per_dof(cost: Tensor, like: Tensor) -> Tensor:
-    """A joint ``(B, M)`` cost is broadcast over ``D``; a per-DoF ``(B, M, D)`` passes."""
-    if cost.shape == like.shape[:-1]:
-        return cost.unsqueeze(-1).expand(like.shape)
-    if cost.shape != like.shape:
-        raise ValueError(
-            f"cost must return shape {tuple(like.shape)} (per DoF) or "
-            f"{tuple(like.shape[:-1])} (joint), got {tuple(cost.shape)}"
-        )
-    return cost
-
-
-def _rollout(dynamics: Callable[[Tensor, Tensor], Tensor], x: Tensor, controls: Tensor) -> Tensor:
-    """States ``x_1 .. x_H`` ``(B, M, H, D)`` from ``x (B, D)`` under ``controls (B, M, H, D)``."""
-    xk = x.unsqueeze(1).expand(controls.shape[0], controls.shape[1], x.shape[-1])
-    states = []
-    for k in range(controls.shape[2]):
-        xk = dynamics(xk, controls[:, :, k])
-        states.append(xk)
-    return torch.stack(states, dim=2)
-
-
 def mppi_step(
     dynamics: Callable[[Tensor, Tensor], Tensor],
     cost: Callable[[Tensor, Tensor, Tensor], Tensor],
@@ -198,17 +187,18 @@ def mppi_step(
         U: ``(B, H, D)`` warm-started nominal sequence.
         u_prev: ``(B, D)`` previously applied control.
         theta: ``(B, D)`` motor angles or ``None``.
-        limits, sampling, noise_std, include_nominal, temperature, adaptive,
-        target_ess_fraction, iterations: see :class:`~i2ris_torch.config.MPPIConfig`.
+        limits: actuator limits.
+        sampling, noise_std, include_nominal, temperature, adaptive, target_ess_fraction,
+        iterations: see :class:`~i2ris_torch.config.MPPIConfig`.
 
     Returns:
         dict with ``u (B, D)`` (contiguous copy of ``U[:, 0]``), ``U (B, H, D)`` (new
         sequence), ``U_next (B, H, D)`` (shifted warm start), ``predicted (B, H, D)``,
         ``cost (B, D)``, ``samples (B, M, H, D)``, ``sample_costs / weights (B, M, D)``,
         ``ess / temperature (B, D)``, ``all_invalid (B, D)`` and ``inputs_finite (2,)``
-        (``x`` and ``targets`` finite; checked here so that the caller needs one host read).
+        (:func:`~.base.finite_flags` of ``x`` and ``targets``, read back once by the caller).
     """
-    inputs_finite = torch.stack([torch.isfinite(x).all(), torch.isfinite(targets).all()])
+    inputs_finite = finite_flags(x, targets)
     if targets.ndim == 2:
         targets = targets.unsqueeze(1).expand(-1, eps.shape[2], -1)
     if sampling == "random_walk":
@@ -218,10 +208,11 @@ def mppi_step(
         samples = U[:, None] + noise_std * eps
     if include_nominal:
         samples = torch.cat([U[:, None], samples[:, 1:]], dim=1)
-    samples = project_controls(samples, limits, theta)  # (B, M, H, D), feasible (SPEC §1)
+    samples = project_controls(samples, limits, theta)  # (B, M, H, D), feasible
 
-    states = _rollout(dynamics, x, samples)  # (B, M, H, D)
-    sample_costs = _per_dof(cost(states, samples, targets[:, None]), states[:, :, 0])
+    states = rollout(dynamics, x, samples)  # (B, M, H, D)
+    sample_costs = per_dof_cost(cost(states, samples, targets[:, None]), states.shape[:2]
+                                + states.shape[3:])
 
     if adaptive:
         weights, ess, temp, valid = adaptive_temperature(
@@ -237,17 +228,15 @@ def mppi_step(
     # Limits are convex so the mean is feasible in exact arithmetic; re-project for rounding.
     U_new = project_controls(U_new, limits, theta)
 
-    predicted = _rollout(dynamics, x, U_new[:, None])[:, 0]  # (B, H, D)
-    result_cost = _per_dof(
-        cost(predicted[:, None], U_new[:, None], targets[:, None]), predicted[:, None, 0]
+    predicted = rollout(dynamics, x, U_new[:, None])[:, 0]  # (B, H, D)
+    result_cost = per_dof_cost(
+        cost(predicted[:, None], U_new[:, None], targets[:, None]),
+        (predicted.shape[0], 1, predicted.shape[-1]),
     )[:, 0]
-    # Warm start: shift left by one, repeat the last control (holds the final increment
-    # rate rather than stopping abruptly; the tail is resampled anyway).
-    U_next = torch.cat([U_new[:, 1:], U_new[:, -1:]], dim=1)
     return {
         "u": U_new[:, 0].clone(),
         "U": U_new,
-        "U_next": U_next,
+        "U_next": shift_warm_start(U_new),
         "predicted": predicted,
         "cost": result_cost,
         "samples": samples,
@@ -260,64 +249,8 @@ def mppi_step(
     }
 
 
-def _bind_step(settings: dict[str, Any]) -> Callable[..., dict[str, Tensor]]:
-    """``mppi_step`` with its settings bound, as a function with its own code object.
-
-    Dynamo keeps its compiled graphs (and its recompile limit, 8 by default) per code
-    object, and a ``functools.partial`` is traced through one shared wrapper: with several
-    MPPI instances (shapes, settings, thread counts) the limit was hit and the step silently
-    ran eager. A fresh code object per instance keeps every instance's graphs apart.
-    """
-
-    def step(dynamics, cost, x, targets, eps, U, u_prev, theta):  # noqa: ANN001, ANN202
-        return mppi_step(dynamics, cost, x, targets, eps, U, u_prev, theta, **settings)
-
-    code = step.__code__.replace()  # a copy: distinct identity, same behaviour
-    return types.FunctionType(code, step.__globals__, "mppi_step", None, step.__closure__)
-
-
-def _compile_candidates(mode: str, device_type: str) -> list[dict[str, Any]]:
-    """``torch.compile`` keyword sets to try, best first (SPEC §6: compiled by default).
-
-    ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
-    buffers in C++ instead of ~100 Python calls, about 20-30 µs less per step at M = 20
-    (PITFALLS: the per-call overhead is what bounds small problems). If that fails to
-    build, plain inductor is tried before giving up on compilation.
-    """
-    if mode == "auto":
-        if device_type == "cpu":
-            return [{"options": {"cpp_wrapper": True}}, {}]
-        return [{}]
-    return [{"mode": mode}]
-
-
-def _canonical(t: Tensor) -> Tensor:
-    """Row-major strides, also on size-1 dims (a view, no copy, when already contiguous).
-
-    The compiled step is specialised on input strides (``dynamic=False``); a ``(1, D)``
-    tensor counts as contiguous whatever its first stride, and graph outputs fed back as
-    the next step's ``u_prev`` came with stride ``H·D`` there, which forced a recompile.
-    """
-    if not t.is_contiguous():
-        return t.contiguous()
-    shape = t.shape
-    if 1 not in shape:  # contiguous without size-1 dims: strides are already row-major
-        return t
-    expected, acc = [], 1
-    for size in reversed(shape):
-        expected.append(acc)
-        acc *= size
-    expected.reverse()
-    if t.stride() != tuple(expected):
-        t = t.as_strided(shape, expected)
-    return t
-
-
-GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
-
-
-class MPPI(Controller):
-    """Batched MPPI policy with per-DoF softmin weights (SPEC §6).
+class MPPI(ControllerBase):
+    """Batched MPPI policy with per-DoF softmin weights (``docs/method.md`` §5).
 
     Args:
         dynamics: any module with ``dynamics(x, u) -> x_next`` for ``(B, M, D)`` inputs,
@@ -327,6 +260,8 @@ class MPPI(Controller):
         cost: ``cost(states (B, M, H, D), controls (B, M, H, D), targets (B, 1, H, D))``
             returning ``(B, M, D)`` per DoF or a joint ``(B, M)`` (broadcast over ``D``);
             default :class:`QuadraticCost` with the paper weights.
+        limits: actuator limits kept by every sample and the result (default
+            :class:`~i2ris_torch.config.ControlLimits`; the run's ``RunConfig.limits``).
 
     Buffers:
         U: ``(B, H, D)`` warm-started nominal sequence (already shifted for the next step:
@@ -340,6 +275,8 @@ class MPPI(Controller):
     :class:`~i2ris_torch.types.ControlResult`; ``extras`` holds ``samples (B, M, H, D)``
     (the projected sample sequences) and ``all_invalid (B, D)`` (True where every sample
     cost was non-finite: the previous nominal is kept there, its weights and ESS are 0).
+    The finiteness of ``x`` and ``target`` is checked inside the step and read back once
+    (:class:`~.base.ControllerBase`); nothing is updated when it fails.
 
     ``generator`` may be one ``torch.Generator`` (one ``randn`` call for the whole batch;
     episodes get independent noise) or a sequence of ``B`` generators, one per episode, so
@@ -351,23 +288,25 @@ class MPPI(Controller):
     compilation fails, the eager step is used from then on, with one ``RuntimeWarning``.
     """
 
+    u_prev: Tensor
+    _finite_in_step = True
+
     def __init__(
         self,
         dynamics: nn.Module,
         cfg: MPPIConfig | None = None,
         cost: nn.Module | None = None,
+        *,
+        limits: ControlLimits | None = None,
     ) -> None:
         cfg = MPPIConfig() if cfg is None else cfg
-        super().__init__(
-            dynamics, QuadraticCost() if cost is None else cost, cfg.horizon, cfg.limits
-        )
+        limits = ControlLimits() if limits is None else limits
+        super().__init__(dynamics, QuadraticCost() if cost is None else cost, cfg.horizon, limits)
         self.cfg = cfg
         self.num_samples = cfg.num_samples
-        self.register_buffer("U", torch.zeros(0, cfg.horizon, 0))
         self.register_buffer("u_prev", torch.zeros(0, 0))
-        self._eager_step = functools.partial(
-            mppi_step,
-            limits=cfg.limits,
+        settings = dict(
+            limits=limits,
             sampling=cfg.sampling,
             noise_std=cfg.noise_std,
             include_nominal=cfg.include_nominal,
@@ -376,10 +315,8 @@ class MPPI(Controller):
             target_ess_fraction=cfg.target_ess_fraction,
             iterations=cfg.temperature_iterations,
         )
-        # Per device type: the compiled step and the index of the torch.compile settings
-        # in use (see _compile_candidates).
-        self._compiled: dict[str, tuple[int, Callable[..., dict[str, Tensor]]]] = {}
-        self._compile_failed = not cfg.compile
+        self._step = CompiledFunction(mppi_step, "MPPI", settings=settings,
+                                      mode=cfg.compile_mode, enabled=cfg.compile)
 
     def reset(self, batch_size: int, num_dofs: int = 2) -> None:
         """Zero the nominal sequence and the previous control for ``batch_size`` episodes.
@@ -388,154 +325,34 @@ class MPPI(Controller):
             batch_size: B.
             num_dofs: D (2: pitch, yaw).
         """
-        self._check_reset(batch_size, num_dofs)
-        like = self.U
-        self.U = like.new_zeros(batch_size, self.horizon, num_dofs)
-        self.u_prev = like.new_zeros(batch_size, num_dofs)
+        super().reset(batch_size, num_dofs)
+        self.u_prev = self.U.new_zeros(batch_size, num_dofs)
 
     @property
     def compiled(self) -> bool:
         """True unless compilation is off (``compile=False``) or has failed."""
-        return not self._compile_failed
-
-    # ----------------------------------------------------------------------------------
-    # Compiled / eager step
-    # ----------------------------------------------------------------------------------
-
-    def _compiled_for(self, device_type: str, start: int = 0) -> Callable[..., Any] | None:
-        entry = self._compiled.get(device_type)
-        if entry is not None and entry[0] >= start:
-            return entry[1]
-        candidates = _compile_candidates(self.cfg.compile_mode, device_type)
-        if start >= len(candidates):
-            return None
-        fn = torch.compile(
-            _bind_step(dict(self._eager_step.keywords)),
-            dynamic=False,
-            **candidates[start],
-        )
-        self._compiled[device_type] = (start, fn)
-        return fn
-
-    def _step(self, *args: Tensor | None) -> dict[str, Tensor]:
-        """Run the compiled step, falling back to the eager one (same numbers, SPEC §6)."""
-        if self._compile_failed:
-            return self._eager_step(self.dynamics, self.cost, *args)
-        device_type = args[0].device.type  # type: ignore[union-attr]
-        fn = self._compiled_for(device_type)
-        while fn is not None:
-            try:
-                out = fn(self.dynamics, self.cost, *args)
-            except Exception as err:  # noqa: BLE001 - decided by the eager rerun below
-                # A user error (bad dynamics or cost) raises again in eager and propagates
-                # with compilation left on; otherwise the compiler is at fault: try the
-                # next settings, then give up on compiling with one warning.
-                eager = self._eager_step(self.dynamics, self.cost, *args)
-                fn = self._compiled_for(device_type, self._compiled[device_type][0] + 1)
-                if fn is None:
-                    self._compile_failed = True
-                    self._compiled.clear()
-                    warnings.warn(
-                        f"MPPI: torch.compile failed ({type(err).__name__}: "
-                        f"{str(err)[:300]}); using the eager step from now on",
-                        RuntimeWarning,
-                        stacklevel=4,
-                    )
-                    return eager
-                continue
-            if self.cfg.compile_mode == "reduce-overhead":
-                # CUDA-graph outputs live in static memory that the next replay overwrites;
-                # U and the result must outlive it.
-                out = {k: v.clone() for k, v in out.items()}
-            return out
-        return self._eager_step(self.dynamics, self.cost, *args)
-
-    def _noise(self, shape: tuple[int, ...], generator: GeneratorLike, like: Tensor) -> Tensor:
-        """Standard normal ``(B, M, H, D)`` drawn outside the compiled graph."""
-        if generator is None:
-            return torch.randn(shape, device=like.device, dtype=like.dtype)
-        if isinstance(generator, torch.Generator):
-            eps = torch.randn(
-                shape, generator=generator, device=generator.device, dtype=like.dtype
-            )
-            return eps.to(like.device)
-        if len(generator) != shape[0]:
-            raise ValueError(
-                f"generator must be one torch.Generator or B={shape[0]} generators, "
-                f"got {len(generator)}"
-            )
-        return torch.stack([
-            torch.randn(shape[1:], generator=g, device=g.device, dtype=like.dtype)
-            for g in generator
-        ]).to(like.device)
-
-    # ----------------------------------------------------------------------------------
-    # Public step
-    # ----------------------------------------------------------------------------------
-
-    def forward(
-        self,
-        x: Tensor,
-        target: Tensor,
-        generator: GeneratorLike = None,
-        theta: Tensor | None = None,
-    ) -> ControlResult:
-        """One control step; validates like :meth:`Controller.forward`.
-
-        The shape checks are the base class's; the NaN/inf checks of ``x`` and ``target``
-        run inside the step and are read back once, instead of two host syncs up front
-        (each eager op costs microseconds, PITFALLS). Nothing is updated when they fail.
-
-        Args:
-            x: ``(B, D)`` current state (measurement or estimate) [deg].
-            target: ``(B, D)`` held over the horizon, or ``(B, H, D)`` preview [deg].
-            generator: one generator, ``B`` generators (one per episode) or ``None``.
-            theta: ``(B, D)`` current motor angles [rad]; when given, the motor range is kept.
-
-        Returns:
-            :class:`~i2ris_torch.types.ControlResult` with ``u (B, D)`` to apply.
-        """
-        if x.ndim != 2:
-            raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
-        B, D = x.shape
-        if target.shape != x.shape and target.shape != (B, self.horizon, D):
-            self.expand_target(x, target)  # raises the base class's message
-        if theta is not None and theta.shape != x.shape:
-            raise ValueError(f"theta must have shape {tuple(x.shape)}, got {tuple(theta.shape)}")
-        return self._solve(x, target, generator, theta)
+        return self._step.compiled
 
     def _solve(
-        self, x: Tensor, targets: Tensor, generator: GeneratorLike, theta: Tensor | None
-    ) -> ControlResult:
-        """``targets`` is ``(B, D)`` (held) or ``(B, H, D)`` (preview)."""
+        self, x: Tensor, target: Tensor, generator: GeneratorLike, theta: Tensor | None
+    ) -> Solution:
+        """``target`` is ``(B, D)`` (held) or ``(B, H, D)`` (preview), passed as is."""
         B, D = x.shape
-        U = self.U
-        if U.shape != (B, self.horizon, D):
-            if U.numel() != 0 or U.shape[0] not in (0, B) or U.shape[-1] not in (0, D):
-                raise ValueError(
-                    f"x has shape {tuple(x.shape)} but the controller holds U of shape "
-                    f"{tuple(U.shape)}; call reset(batch_size={B}, num_dofs={D})"
-                )
-            self.reset(B, D)
-            U = self.U
+        U = self._nominal(x)
         u_prev = self.u_prev
-        if U.dtype != x.dtype or U.device != x.device:
-            U, u_prev = U.to(x), u_prev.to(x)
-        eps = self._noise((B, self.num_samples, self.horizon, D), generator, x)
+        if u_prev.dtype != x.dtype or u_prev.device != x.device:
+            u_prev = u_prev.to(x)
+        eps = standard_normal((B, self.num_samples, self.horizon, D), generator, x)
         if theta is not None:
-            theta = _canonical(theta.detach().to(x))
+            theta = canonical_strides(theta.detach().to(x))
+        target = target.detach()
+        if target.dtype != x.dtype or target.device != x.device:  # .to() costs ~1 µs as a no-op
+            target = target.to(x)
         with torch.no_grad():
-            out = self._step(_canonical(x.detach()), _canonical(targets.detach().to(x)), eps,
-                             _canonical(U), _canonical(u_prev), theta)
-        ok_x, ok_target = out["inputs_finite"].tolist()
-        if not ok_x:
-            raise ValueError("x contains NaN or inf; pass a finite state estimate")
-        if not ok_target:
-            raise ValueError("target contains NaN or inf")
-        # Plain dict writes: nn.Module.__setattr__ costs microseconds per call.
-        self._buffers["U"] = out["U_next"]
-        self._buffers["u_prev"] = out["u"]
-        return ControlResult(
+            out = self._step(self.dynamics, self.cost, canonical_strides(x.detach()),
+                             canonical_strides(target), eps, canonical_strides(U),
+                             canonical_strides(u_prev), theta)
+        result = ControlResult(
             u=out["u"],
             U=out["U"],
             cost=out["cost"],
@@ -546,8 +363,10 @@ class MPPI(Controller):
             temperature=out["temperature"],
             extras={"samples": out["samples"], "all_invalid": out["all_invalid"]},
         )
+        return result, {"U": out["U_next"], "u_prev": out["u"]}, out["inputs_finite"]
 
     def extra_repr(self) -> str:
+        """Sample count, horizon, sampling, temperature, noise and compile settings."""
         c = self.cfg
         return (
             f"M={c.num_samples}, H={c.horizon}, sampling={c.sampling}, "

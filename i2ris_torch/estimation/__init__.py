@@ -1,0 +1,1 @@
+"""State estimation: the batched linear Kalman step and the tip-angle estimate."""

@@ -1,8 +1,8 @@
-"""Batched linear Kalman step with a scalar measurement (SPEC §5).
+"""Batched linear Kalman step with a scalar measurement (docs/method.md §4).
 
 One call runs, for every batch element independently,
 
-* predict (random walk, SPEC §5 / paper eq. ``P_{k+1|k} = P_k + Q'``): ``P <- P + Q``;
+* predict (random walk, docs/method.md §4 / paper eq. ``P_{k+1|k} = P_k + Q'``): ``P <- P + Q``;
 * measurement ``z = H^T w + v``, ``v ~ N(0, R)`` with a scalar ``z``:
   ``S = H^T P H + R``, ``K = P H / S``, ``w <- w + K (z - H^T w)``;
 * Joseph-form covariance ``P <- (I - K H^T) P (I - K H^T)^T + R K K^T``, then symmetrised.
@@ -13,7 +13,7 @@ done without Python branching (the gain is zeroed there), so the step never prod
 bad data and stays ``torch.compile``-friendly.
 
 The function is generic (it imports no model): the RBF identifier uses it with state dimension
-N = 10 (``w`` = RBF weights, ``H = u·phi``), the tip-angle estimator (SPEC §9) with N = 1.
+N = 10 (``w`` = RBF weights, ``H = u·phi``), the tip-angle estimator (docs/method.md §7) with N = 1.
 
 Key symbols: ``...`` arbitrary batch dims (e.g. ``(B, D)``), ``N`` state dimension.
 """

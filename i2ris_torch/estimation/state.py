@@ -1,5 +1,6 @@
-"""Tip-angle state estimate (SPEC §9): a per-DoF scalar Kalman filter on the persistent part
-of the tip angle, predicting with any dynamics module (typically the RBF identifier).
+"""Tip-angle state estimate (``docs/method.md`` §7): a per-DoF scalar Kalman filter on the
+persistent part of the tip angle, predicting with any dynamics module (typically the RBF
+identifier).
 
 Model, per episode and DoF::
 
@@ -18,7 +19,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ..config import EstimatorConfig
+from ..config import EstimatorConfig, NoiseConfig
+from ..noise import measurement_variance
+from ..types import Dynamics
 from .kalman import kalman_update
 
 __all__ = ["TipAngleEstimator"]
@@ -34,18 +37,26 @@ class TipAngleEstimator(nn.Module):
     Args:
         dynamics: ``dynamics(x, u) -> x_next`` for ``(B, D)`` inputs.
         cfg: :class:`~i2ris_torch.config.EstimatorConfig`.
+        noise: the plant's noise model (measurement variance ``c·|x| + r``).
     """
 
-    def __init__(self, dynamics: nn.Module, cfg: EstimatorConfig | None = None) -> None:
+    x: Tensor
+    P: Tensor
+    innovation_ms: Tensor
+    process_noise: Tensor
+
+    def __init__(self, dynamics: Dynamics, cfg: EstimatorConfig | None = None,
+                 noise: NoiseConfig | None = None) -> None:
         super().__init__()
         self.dynamics = dynamics
         self.cfg = cfg or EstimatorConfig()
+        self.noise = noise or NoiseConfig()
         for name in ("x", "P", "innovation_ms", "process_noise"):
             self.register_buffer(name, torch.zeros(1, 2))
 
     def measurement_variance(self, x: Tensor) -> Tensor:
         """Noise law at ``|x|`` plus the camera noise, ``(B, D)`` [deg^2]."""
-        return self.cfg.noise_law_coeff * x.abs() + self.cfg.camera_noise_var
+        return measurement_variance(x, self.noise)
 
     @torch.no_grad()
     def reset(self, z0: Tensor) -> Tensor:

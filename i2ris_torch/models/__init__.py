@@ -1,0 +1,1 @@
+"""Models: GMM-GMR, the simulated plant and the RBF identifier."""

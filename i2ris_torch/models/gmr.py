@@ -1,4 +1,4 @@
-"""Gaussian mixture regression as an ``nn.Module`` (SPEC §3).
+"""Gaussian mixture regression as an ``nn.Module`` (docs/method.md §2).
 
 A Gaussian mixture over the joint standardised vector ``s = [(in - mu_in)/sd_in,
 (out - mu_out)/sd_out]`` with ``K`` full-covariance components. Splitting each component into
@@ -125,9 +125,11 @@ class GaussianMixtureRegression(nn.Module):
         return int(self.means.shape[1]) - self.input_dim
 
     def get_extra_state(self) -> dict[str, int]:
+        """The input dimension, saved with the ``state_dict``."""
         return {"input_dim": self.input_dim}
 
     def set_extra_state(self, state: Mapping[str, Any]) -> None:
+        """Restore the input dimension from a ``state_dict``."""
         input_dim = state.get("input_dim") if isinstance(state, Mapping) else None
         if input_dim != self.input_dim:
             raise ValueError(
@@ -244,14 +246,13 @@ class GaussianMixtureRegression(nn.Module):
         )
         gmm.fit((data - mean) / std)
         order = np.argsort(gmm.means_[:, 0], kind="stable")  # sort by input: stable layout
-        t = {"dtype": dtype}
         return cls(
-            torch.as_tensor(gmm.weights_[order], **t),
-            torch.as_tensor(gmm.means_[order], **t),
-            torch.as_tensor(gmm.covariances_[order], **t),
+            torch.as_tensor(gmm.weights_[order], dtype=dtype),
+            torch.as_tensor(gmm.means_[order], dtype=dtype),
+            torch.as_tensor(gmm.covariances_[order], dtype=dtype),
             x_in.shape[1],
-            torch.as_tensor(mean, **t),
-            torch.as_tensor(std, **t),
+            torch.as_tensor(mean, dtype=dtype),
+            torch.as_tensor(std, dtype=dtype),
         )
 
     # ---------------------------------------------------------------- regression
@@ -325,4 +326,5 @@ class GaussianMixtureRegression(nn.Module):
         return self._moments(inputs, want_var=False)[2]
 
     def extra_repr(self) -> str:
+        """Sizes shown by ``repr``."""
         return f"K={self.num_components}, d_in={self.input_dim}, d_out={self.output_dim}"

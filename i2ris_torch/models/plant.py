@@ -1,9 +1,9 @@
-"""The simulated I2RIS: one GMR per DoF plus the disturbances of SPEC §3.
+"""The simulated I2RIS: one GMR per DoF plus the disturbances of ``docs/method.md`` §2.
 
-Per DoF (pitch, yaw; decoupled, SPEC §1), with ``m(theta) = E[x | theta]`` of that DoF's GMR,
-``load(x) = c x sin(a x)`` (``x`` converted to rad inside the sine for ``load_unit="rad"``,
-SPEC §3; the literal paper form for ``"deg"``) and ``W[k] ~ N(0, Q_k)``, ``Q_k = q |x_model|``
-(a *variance*, deg²):
+Per DoF (pitch, yaw; decoupled in the paper's model), with ``m(theta) = E[x | theta]`` of that
+DoF's GMR, ``load(x) = c x sin(a x)`` (``x`` converted to rad inside the sine for
+``load_unit="rad"``; the literal paper form for ``"deg"``, see ``docs/method.md`` §2) and
+``W[k] ~ N(0, Q_k)``, ``Q_k = q |x_model|`` (a *variance*, deg², :mod:`i2ris_torch.noise`):
 
 * ``output`` (the paper's model, default)::
 
@@ -19,8 +19,9 @@ SPEC §3; the literal paper form for ``"deg"``) and ``W[k] ~ N(0, Q_k)``, ``Q_k 
   - load(x_model)`` is a random walk of the ``W``; with ``"state"`` the load pushes every step
   (it is >= 0 for |x| < 18 deg, so the tip drifts unless the controller holds it).
 
-The measurement is ``z[k] = x[k] + V[k]``, ``V ~ N(0, measurement_noise_var)`` (H = I).
-The motor angle is ``theta[k+1] = clip(theta[k] + u[k], motor_min, motor_max)`` (SPEC §1).
+The measurement is ``z[k] = x[k] + V[k]``, ``V ~ N(0, r)`` (H = I), ``r = noise.camera_var``.
+The motor angle is ``theta[k+1] = clip(theta[k] + u[k], motor_min, motor_max)``
+(``docs/method.md`` §1). ``reset`` and ``step`` return a :class:`~i2ris_torch.types.PlantStep`.
 ``reset`` draws ``W[0]`` and ``V[0]`` in both forms, around ``m(theta0) + load(m(theta0))``.
 
 Shapes: ``B`` episodes, ``D`` = 2 DoFs, ``K`` mixture components. Units: theta, u in rad;
@@ -41,7 +42,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..config import GMRConfig, PlantConfig
+from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
+from ..noise import process_variance
+from ..types import DOF_NAMES, PlantStep
 from .gmr import GaussianMixtureRegression
 
 __all__ = ["I2RISPlant", "ASSET_DIR", "PLANT_FILE", "METADATA_FILE", "DOF_NAMES"]
@@ -49,7 +52,6 @@ __all__ = ["I2RISPlant", "ASSET_DIR", "PLANT_FILE", "METADATA_FILE", "DOF_NAMES"
 ASSET_DIR: Path = Path(__file__).resolve().parent.parent / "assets"
 PLANT_FILE = "plant.pt"
 METADATA_FILE = "plant.json"
-DOF_NAMES: tuple[str, ...] = ("pitch", "yaw")
 _FORMAT = "i2ris_torch.plant"
 _VERSION = 1
 _GMR_KEYS = ("weights", "means", "covariances", "data_mean", "data_std", "_extra_state")
@@ -60,13 +62,16 @@ def _sha256(path: Path) -> str:
 
 
 class I2RISPlant(nn.Module):
-    """Batched simulated I2RIS plant (SPEC §3).
+    """Batched simulated I2RIS plant (``docs/method.md`` §2); satisfies
+    :class:`~i2ris_torch.types.Plant`.
 
     Args:
         gmrs: ``D`` fitted :class:`GaussianMixtureRegression` (``d_in = d_out = 1``), one per
             DoF in the order pitch, yaw; or a plant state as saved by :meth:`save`
             (``{"gmrs": [state_dict, ...], ...}``).
-        cfg: disturbance and motor-range settings; default :class:`PlantConfig`.
+        cfg: disturbance settings; default :class:`PlantConfig`.
+        noise: the noise law and camera noise; default :class:`NoiseConfig`.
+        limits: the motor range ``[motor_min, motor_max]``; default :class:`ControlLimits`.
 
     Buffers after :meth:`reset` (all ``(B, D)``): ``theta`` motor angles [rad], ``state`` true
     tip angle x [deg], ``model_output`` noise-free GMR mean ``m(theta)`` [deg], ``load`` the
@@ -80,11 +85,15 @@ class I2RISPlant(nn.Module):
     load: Tensor
     noise_variance: Tensor
     measurement: Tensor
+    measurement_noise_var: Tensor
 
     def __init__(
         self,
         gmrs: Sequence[GaussianMixtureRegression] | Mapping[str, Any],
         cfg: PlantConfig | None = None,
+        *,
+        noise: NoiseConfig | None = None,
+        limits: ControlLimits | None = None,
     ) -> None:
         super().__init__()
         if isinstance(gmrs, Mapping):
@@ -101,6 +110,8 @@ class I2RISPlant(nn.Module):
         self.cfg = PlantConfig() if cfg is None else cfg
         if not isinstance(self.cfg, PlantConfig):
             raise ValueError(f"cfg must be a PlantConfig, got {type(self.cfg).__name__}")
+        self.noise = NoiseConfig() if noise is None else noise
+        self.limits = ControlLimits() if limits is None else limits
         self.gmrs = nn.ModuleList(gmrs)
         ref = gmrs[0].means
         self.gmrs.to(dtype=ref.dtype, device=ref.device)
@@ -109,7 +120,7 @@ class I2RISPlant(nn.Module):
             self.register_buffer(name, ref.new_zeros(0, d), persistent=False)
         self.register_buffer(
             "measurement_noise_var",
-            torch.tensor(self.cfg.measurement_noise_var, dtype=ref.dtype, device=ref.device),
+            torch.tensor(self.noise.camera_var, dtype=ref.dtype, device=ref.device),
             persistent=False,
         )
         self._generator: torch.Generator | None = None
@@ -123,8 +134,11 @@ class I2RISPlant(nn.Module):
         cfg: PlantConfig | None = None,
         data: Any = None,
         dtype: torch.dtype = torch.float64,
+        *,
+        noise: NoiseConfig | None = None,
+        limits: ControlLimits | None = None,
     ) -> I2RISPlant:
-        """Fit one GMR per DoF (SPEC §3) on bench data.
+        """Fit one GMR per DoF (``docs/method.md`` §2) on bench data.
 
         Args:
             gmr_cfg: mixture size and EM settings (default :class:`GMRConfig`: K = 15).
@@ -132,6 +146,7 @@ class I2RISPlant(nn.Module):
             data: a :class:`~i2ris_torch.data.BenchData`, or a pair ``(theta (T, D) [rad],
                 x (T, D) [deg])``; ``None`` reads the shipped ``bench_data.csv``.
             dtype: buffer dtype of the returned plant (float64 keeps the fit exact).
+            noise, limits: as in the constructor.
         """
         from ..data import BenchData, load_bench_data
 
@@ -160,7 +175,7 @@ class I2RISPlant(nn.Module):
             )
             for i in range(theta.shape[1])
         ]
-        return cls(gmrs, cfg)
+        return cls(gmrs, cfg, noise=noise, limits=limits)
 
     def plant_state(self) -> dict[str, Any]:
         """What :meth:`save` writes: format tag, DoF names and one GMR ``state_dict`` per DoF."""
@@ -195,8 +210,11 @@ class I2RISPlant(nn.Module):
         cfg: PlantConfig | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        *,
+        noise: NoiseConfig | None = None,
+        limits: ControlLimits | None = None,
     ) -> I2RISPlant:
-        """Load a plant saved by :meth:`save`.
+        """Load a plant saved by :meth:`save` (settings as in the constructor).
 
         Raises:
             ValueError: missing, truncated, corrupted or mismatched asset; the message names
@@ -224,7 +242,7 @@ class I2RISPlant(nn.Module):
                 f"{pt}: cannot read plant asset ({type(err).__name__}: {err})"
             ) from None
         gmrs = _gmrs_from_state(state, str(pt))
-        plant = cls(gmrs, cfg)
+        plant = cls(gmrs, cfg, noise=noise, limits=limits)
         dtype = torch.get_default_dtype() if dtype is None else dtype
         return plant.to(dtype=dtype, device=device)
 
@@ -234,12 +252,28 @@ class I2RISPlant(nn.Module):
         cfg: PlantConfig | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        *,
+        noise: NoiseConfig | None = None,
+        limits: ControlLimits | None = None,
     ) -> I2RISPlant:
         """The plant fitted by ``train/fit_plant.py`` on the shipped bench data (no network).
 
         ``dtype`` defaults to ``torch.get_default_dtype()``; the asset itself is float64.
         """
-        return cls.from_directory(ASSET_DIR, cfg=cfg, dtype=dtype, device=device)
+        return cls.from_directory(ASSET_DIR, cfg=cfg, dtype=dtype, device=device, noise=noise,
+                                  limits=limits)
+
+    @staticmethod
+    def asset_metadata(directory: str | Path = ASSET_DIR) -> dict[str, Any]:
+        """The ``plant.json`` metadata of a saved plant (empty when there is none)."""
+        js = Path(directory) / METADATA_FILE
+        if not js.is_file():
+            return {}
+        try:
+            meta = json.loads(js.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{js}: cannot read plant metadata: {err}") from None
+        return meta if isinstance(meta, dict) else {}
 
     # ---------------------------------------------------------------- model helpers
     @property
@@ -253,7 +287,12 @@ class I2RISPlant(nn.Module):
         return int(self.theta.shape[0])
 
     def _ref(self) -> Tensor:
-        return self.gmrs[0].means
+        return self._gmr(0).means
+
+    def _gmr(self, i: int) -> GaussianMixtureRegression:
+        g = self.gmrs[i]
+        assert isinstance(g, GaussianMixtureRegression)
+        return g
 
     def _check_dofs(self, name: str, value: Tensor) -> None:
         if not isinstance(value, Tensor) or not value.dtype.is_floating_point:
@@ -267,7 +306,8 @@ class I2RISPlant(nn.Module):
         """GMR mean ``m(theta)`` per DoF: ``(..., D)`` [rad] -> ``(..., D)`` [deg]
         (differentiable)."""
         self._check_dofs("theta", theta)
-        return torch.cat([g(theta[..., i : i + 1]) for i, g in enumerate(self.gmrs)], dim=-1)
+        return torch.cat([self._gmr(i)(theta[..., i : i + 1]) for i in range(self.num_dofs)],
+                         dim=-1)
 
     def forward(self, theta: Tensor) -> Tensor:
         """Same as :meth:`mean`."""
@@ -276,7 +316,7 @@ class I2RISPlant(nn.Module):
     def predict(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         """GMR mean and variance per DoF, ``(..., D) -> ((..., D), (..., D))``."""
         self._check_dofs("theta", theta)
-        out = [g.predict(theta[..., i : i + 1]) for i, g in enumerate(self.gmrs)]
+        out = [self._gmr(i).predict(theta[..., i : i + 1]) for i in range(self.num_dofs)]
         return torch.cat([m for m, _ in out], -1), torch.cat([v for _, v in out], -1)
 
     def slope(self, theta: Tensor) -> Tensor:
@@ -289,7 +329,7 @@ class I2RISPlant(nn.Module):
         return grad
 
     def load_term(self, x: Tensor) -> Tensor:
-        """Environmental load [deg] at tip angle ``x`` [deg] (SPEC §3), any shape."""
+        """Environmental load [deg] at tip angle ``x`` [deg] (``docs/method.md`` §2)."""
         c, a = self.cfg.load_coeff, self.cfg.load_frequency
         arg = a * x * (math.pi / 180.0) if self.cfg.load_unit == "rad" else a * x
         return c * x * torch.sin(arg)
@@ -320,8 +360,8 @@ class I2RISPlant(nn.Module):
         """
         self._check_dofs("x_target", x_target)
         target = x_target.to(torch.float64)
-        lo = torch.full_like(target, self.cfg.motor_min)
-        hi = torch.full_like(target, self.cfg.motor_max)
+        lo = torch.full_like(target, self.limits.motor_min)
+        hi = torch.full_like(target, self.limits.motor_max)
         fn = self.noise_free_output if include_load else self.mean
         below = fn(lo) >= target  # target at or below the lower end
         above = fn(hi) <= target
@@ -331,8 +371,8 @@ class I2RISPlant(nn.Module):
             lo = torch.where(low_side, mid, lo)
             hi = torch.where(low_side, hi, mid)
         theta = 0.5 * (lo + hi)
-        theta = torch.where(below, torch.full_like(theta, self.cfg.motor_min), theta)
-        theta = torch.where(above, torch.full_like(theta, self.cfg.motor_max), theta)
+        theta = torch.where(below, torch.full_like(theta, self.limits.motor_min), theta)
+        theta = torch.where(above, torch.full_like(theta, self.limits.motor_max), theta)
         return theta.to(x_target.dtype)
 
     @torch.no_grad()
@@ -340,7 +380,8 @@ class I2RISPlant(nn.Module):
         """Smallest finite-difference slope of ``m`` over the motor range, ``(D,)`` [deg/rad]
         (positive: the mean is increasing, so :meth:`motor_angle_for` is well posed)."""
         ref = self._ref()
-        grid = torch.linspace(self.cfg.motor_min, self.cfg.motor_max, num, dtype=torch.float64,
+        grid = torch.linspace(self.limits.motor_min, self.limits.motor_max, num,
+                              dtype=torch.float64,
                               device=ref.device)
         m = self.mean(grid[:, None].expand(num, self.num_dofs))
         return (torch.diff(m, dim=0) / torch.diff(grid)[:, None]).min(dim=0).values
@@ -353,11 +394,17 @@ class I2RISPlant(nn.Module):
                           device=generator.device)
         return eps.to(like.device)
 
-    def _measure(self, generator: torch.Generator | None) -> Tensor:
+    def _measure(self, generator: torch.Generator | None) -> PlantStep:
         v = self._randn(self.state, generator) * self.measurement_noise_var.to(
             self.state.dtype).sqrt()
         self.measurement = self.state + v
-        return self.measurement.clone()
+        return PlantStep(
+            measurement=self.measurement.clone(),
+            theta=self.theta,
+            state=self.state,
+            model_output=self.model_output,
+            noise_variance=self.noise_variance,
+        )
 
     @torch.no_grad()
     def reset(
@@ -365,8 +412,8 @@ class I2RISPlant(nn.Module):
         batch_size: int,
         theta0: Tensor | None = None,
         generator: torch.Generator | None = None,
-    ) -> Tensor:
-        """Start ``B`` episodes at motor angles ``theta0`` and return the first measurement.
+    ) -> PlantStep:
+        """Start ``B`` episodes at motor angles ``theta0``; report the first measurement.
 
         Args:
             batch_size: ``B``.
@@ -376,7 +423,7 @@ class I2RISPlant(nn.Module):
                 :meth:`step` calls unless one passes its own.
 
         Returns:
-            ``z[0]`` ``(B, D)`` [deg].
+            :class:`~i2ris_torch.types.PlantStep` with ``z[0]`` ``(B, D)`` [deg].
         """
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
@@ -394,26 +441,26 @@ class I2RISPlant(nn.Module):
             if not torch.isfinite(theta0).all():
                 raise ValueError("theta0 must be finite")
             theta = theta0.to(dtype=ref.dtype, device=ref.device).expand(batch_size, d).clone()
-        self.theta = theta.clamp(self.cfg.motor_min, self.cfg.motor_max)
+        self.theta = theta.clamp(self.limits.motor_min, self.limits.motor_max)
         self._generator = generator
         m = self.mean(self.theta)
         self.model_output = m
         self.load = self.load_term(m)
-        self.noise_variance = self.cfg.process_noise_coeff * m.abs()
+        self.noise_variance = process_variance(m, self.noise)
         w = self._randn(m, generator) * self.noise_variance.sqrt()
         self.state = m + self.load + w
         return self._measure(generator)
 
     @torch.no_grad()
-    def step(self, u: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Apply motor increments and return the new measurement.
+    def step(self, u: Tensor, generator: torch.Generator | None = None) -> PlantStep:
+        """Apply motor increments; report the new measurement and state.
 
         Args:
             u: ``(B, D)`` motor increments [rad]; ``theta <- clip(theta + u)``.
             generator: overrides the generator given to :meth:`reset` for this step.
 
         Returns:
-            ``z[k+1]`` ``(B, D)`` [deg].
+            :class:`~i2ris_torch.types.PlantStep` with ``z[k+1]`` ``(B, D)`` [deg].
         """
         if self.batch_size == 0:
             raise ValueError("call reset(batch_size, ...) before step(u)")
@@ -425,9 +472,9 @@ class I2RISPlant(nn.Module):
             raise ValueError("u must be finite")
         gen = self._generator if generator is None else generator
         u = u.to(dtype=self.theta.dtype, device=self.theta.device)
-        self.theta = (self.theta + u).clamp(self.cfg.motor_min, self.cfg.motor_max)
+        self.theta = (self.theta + u).clamp(self.limits.motor_min, self.limits.motor_max)
         m_old, m = self.model_output, self.mean(self.theta)
-        self.noise_variance = self.cfg.process_noise_coeff * m.abs()
+        self.noise_variance = process_variance(m, self.noise)
         w = self._randn(m, gen) * self.noise_variance.sqrt()
         if self.cfg.disturbance == "output":
             self.load = self.load_term(m)
@@ -442,10 +489,12 @@ class I2RISPlant(nn.Module):
         return self._measure(gen)
 
     def extra_repr(self) -> str:
-        c = self.cfg
+        """Settings shown by ``repr``."""
+        c, lim = self.cfg, self.limits
         return (f"D={self.num_dofs}, disturbance={c.disturbance!r}, "
-                f"noise_coeff={c.process_noise_coeff}, load={c.load_coeff}x sin({c.load_frequency}x"
-                f" [{c.load_unit}]), motor=[{c.motor_min}, {c.motor_max}]")
+                f"noise_coeff={self.noise.process_coeff}, load={c.load_coeff}x "
+                f"sin({c.load_frequency}x [{c.load_unit}]), "
+                f"motor=[{lim.motor_min}, {lim.motor_max}]")
 
 
 def _gmrs_from_state(state: Any, where: str) -> list[GaussianMixtureRegression]:
@@ -488,8 +537,8 @@ def plant_characteristics(
     from ..data import hysteresis_width
 
     ref = plant._ref()
-    grid = torch.linspace(plant.cfg.motor_min, plant.cfg.motor_max, 1401, dtype=torch.float64,
-                          device=ref.device)
+    grid = torch.linspace(plant.limits.motor_min, plant.limits.motor_max, 1401,
+                          dtype=torch.float64, device=ref.device)
     grid2 = grid[:, None].expand(-1, plant.num_dofs)
     m, var = plant.predict(grid2)
     slope = plant.slope(grid2)

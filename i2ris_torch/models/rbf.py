@@ -1,15 +1,23 @@
-"""RBF identifier of the increment dynamics with a batched Kalman weight update (SPEC §4–5).
+"""RBF identifier of the increment dynamics with a batched Kalman weight update
+(``docs/method.md`` §3–4).
 
-Per DoF d (the DoFs are decoupled, SPEC §1) the identifier learns ``f`` in
+Per DoF d (the DoFs are decoupled in the paper's model) the identifier learns ``f`` in
 ``x[k+1] = x[k] + f(x[k], u[k]) · u[k]`` (paper eq. for the process model) with N Gaussian
 basis functions over the standardised pair ``s = [(x - mu_x)/sd_x, (u - mu_u)/sd_u]``::
 
     phi_i = exp(-||s - c_i||^2 / (2 sigma_i^2)),   f_hat = phi^T w,   x_hat = x + f_hat · u.
 
-``phi`` is dimensionless, so the weights carry the unit of ``f`` (deg/rad). Every episode of a
-batch owns its weights ``w (B, D, N)`` and covariance ``P (B, D, N, N)`` (kept in float64), which
-:meth:`RBFIdentifier.update` adapts with the linear Kalman step of
-:func:`i2ris_torch.estimation.kalman.kalman_update` (``H = d f_hat / d w = phi``, SPEC §5).
+``phi`` is dimensionless, so the weights carry the unit of ``f`` (deg/rad).
+
+Two modules keep the fitted model apart from the online filter state:
+
+- :class:`RBFModel` — what is fitted on bench data (standardisation, centres, widths, prior
+  weights, noise statistics). Its ``forward`` uses the prior weights (or weights passed in)
+  and does not depend on any batch: it is the non-adaptive ("frozen") model.
+- :class:`RBFIdentifier` — an :class:`RBFModel` plus each episode's weights ``w (B, D, N)``
+  and covariance ``P (B, D, N, N)`` (kept in float64), which :meth:`RBFIdentifier.update`
+  adapts with the linear Kalman step of :func:`i2ris_torch.estimation.kalman.kalman_update`
+  (``H = d f_hat / d w = phi``, ``docs/method.md`` §4). It is the adaptive model.
 
 Key symbols: ``B`` episodes, ``M`` MPPI samples, ``D`` DoFs, ``N`` basis functions,
 ``T`` bench transitions. Units: ``x`` deg, ``u`` rad (increment), ``f`` deg/rad.
@@ -28,15 +36,16 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..config import KalmanConfig, RBFConfig
+from ..config import KalmanConfig, NoiseConfig, RBFConfig
 from ..estimation.kalman import kalman_update
+from ..noise import increment_variance
 from ..types import KalmanStep
 
-__all__ = ["RBFIdentifier", "PRESETS"]
+__all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS"]
 
-# SPEC §5 noise presets. ``paper``: the paper's P0 = I, Q' = 0.07 I, R' = 0.1 (R' in the ratio
-# measurement's units). ``default``: P0 = I, a small random-walk Q' and R from the noise law
-# (``measurement_noise`` None here means "from the noise law", see ``_measurement_variance``).
+# Noise presets of docs/method.md §4. ``paper``: the paper's P0 = I, Q' = 0.07 I, R' = 0.1
+# (R' in the ratio measurement's units). ``default``: P0 = I, a small random-walk Q' and R from
+# the noise law (``measurement_noise`` None here means "from the noise law", see ``update``).
 PRESETS: dict[str, dict[str, float | None]] = {
     "paper": {"p0": 1.0, "process_noise": 0.07, "measurement_noise": 0.1},
     "default": {"p0": 1.0, "process_noise": 1e-4, "measurement_noise": None},
@@ -55,24 +64,26 @@ def _as_tensor(a: Any, name: str) -> Tensor:
     return t
 
 
-def _refresh_after_load(module: RBFIdentifier, _incompatible_keys: Any) -> None:
+def _refresh_after_load(module: RBFModel, _incompatible_keys: Any) -> None:
     module._refresh()
 
 
-class RBFIdentifier(nn.Module):
-    """Per-DoF RBF model ``x_next = x + f_hat(x, u) · u`` with Kalman-adapted weights.
+def shipped_asset() -> Path:
+    """Path of the shipped identifier asset (``i2ris_torch/assets/identifier.pt``)."""
+    return Path(str(resources.files("i2ris_torch") / "assets" / f"{_ASSET}.pt"))
 
-    Build it with :meth:`from_data` (k-means centres + ridge pretraining on bench transitions)
-    or :meth:`pretrained` (the shipped asset); the bare constructor gives placeholder centres
-    and zero prior weights. Call :meth:`reset` before a batch of episodes; until then (or with
-    ``batch_size=1``) the single prior broadcasts over any batch.
+
+class RBFModel(nn.Module):
+    """The fitted per-DoF RBF model ``x_next = x + f_hat(x, u) · u`` (``docs/method.md`` §3).
+
+    Satisfies the dynamics protocol with the prior weights: it is the non-adaptive model, and
+    its output does not depend on any batch. Build it with :meth:`from_data` (k-means centres
+    + ridge pretraining on bench transitions) or :meth:`pretrained` (the shipped asset); the
+    bare constructor gives placeholder centres and zero prior weights.
 
     Args:
         num_dofs: D.
         num_basis: N basis functions per DoF.
-        kalman: noise settings of the weight update (SPEC §5); default preset if ``None``.
-        init: ``pretrained`` (each episode starts from the prior weights) or ``random``
-            (each episode draws the paper's ``w0 ~ N(0, I)`` at :meth:`reset`).
 
     Buffers:
         input_mean, input_std: ``(D, 2)`` standardisation of ``[x, u]``.
@@ -81,26 +92,27 @@ class RBFIdentifier(nn.Module):
         model_error_var: ``(D,)`` variance of the increment model's error on the bench data
             with the measurement noise removed [deg^2] (used by the ``default`` preset's R).
         residual_var: ``(D,)`` total increment residual variance on the bench data [deg^2].
-        weights: ``(B, D, N)`` per-episode weights. covariance: ``(B, D, N, N)`` (float64).
     """
 
-    def __init__(
-        self,
-        num_dofs: int = 2,
-        num_basis: int = 10,
-        kalman: KalmanConfig | None = None,
-        init: Literal["random", "pretrained"] = "pretrained",
-    ) -> None:
+    input_mean: Tensor
+    input_std: Tensor
+    centers: Tensor
+    widths: Tensor
+    prior_weights: Tensor
+    model_error_var: Tensor
+    residual_var: Tensor
+    _x_scale: Tensor
+    _x_shift: Tensor
+    _u_scale: Tensor
+    _u_shift: Tensor
+
+    def __init__(self, num_dofs: int = 2, num_basis: int = 10) -> None:
         super().__init__()
         if num_dofs < 1:
             raise ValueError(f"num_dofs must be >= 1, got {num_dofs}")
         if num_basis < 1:
             raise ValueError(f"num_basis must be >= 1, got {num_basis}")
-        if init not in ("random", "pretrained"):
-            raise ValueError(f"init must be 'random' or 'pretrained', got {init!r}")
         D, N = int(num_dofs), int(num_basis)
-        self.kalman = kalman if kalman is not None else KalmanConfig()
-        self.init = init
         self.register_buffer("input_mean", torch.zeros(D, 2))
         self.register_buffer("input_std", torch.ones(D, 2))
         # Placeholder layout (a row of centres along x); from_data/pretrained replace it.
@@ -111,11 +123,7 @@ class RBFIdentifier(nn.Module):
         self.register_buffer("prior_weights", torch.zeros(D, N))
         self.register_buffer("model_error_var", torch.zeros(D))
         self.register_buffer("residual_var", torch.zeros(D))
-        self.register_buffer("weights", torch.zeros(1, D, N))
-        self.register_buffer(
-            "covariance", self._p0() * torch.eye(N, dtype=torch.float64).expand(1, D, N, N).clone()
-        )
-        # Derived constants of the fused feature map (see _phi); not saved, rebuilt on load.
+        # Derived constants of the fused feature map (see _refresh); not saved, rebuilt on load.
         self.register_buffer("_x_scale", torch.ones(D, N), persistent=False)
         self.register_buffer("_x_shift", torch.zeros(D, N), persistent=False)
         self.register_buffer("_u_scale", torch.ones(D, N), persistent=False)
@@ -123,36 +131,19 @@ class RBFIdentifier(nn.Module):
         self._refresh()
         self.register_load_state_dict_post_hook(_refresh_after_load)
 
-    # ------------------------------------------------------------------------------------
-    # Properties and settings
-    # ------------------------------------------------------------------------------------
-
     @property
     def num_dofs(self) -> int:
+        """``D``."""
         return self.centers.shape[0]
 
     @property
     def num_basis(self) -> int:
+        """``N``."""
         return self.centers.shape[1]
 
-    @property
-    def batch_size(self) -> int:
-        """B of the per-episode state (1 before :meth:`reset`)."""
-        return self.weights.shape[0]
-
-    def _setting(self, name: str) -> float | None:
-        value = getattr(self.kalman, name)
-        return PRESETS[self.kalman.preset][name] if value is None else value
-
-    def _p0(self) -> float:
-        return float(self._setting("p0"))
-
     def extra_repr(self) -> str:
-        k = self.kalman
-        return (
-            f"num_dofs={self.num_dofs}, num_basis={self.num_basis}, init={self.init!r}, "
-            f"preset={k.preset!r}, measurement={k.measurement!r}"
-        )
+        """Structure shown by ``repr``."""
+        return f"num_dofs={self.num_dofs}, num_basis={self.num_basis}"
 
     @torch.no_grad()
     def _refresh(self) -> None:
@@ -170,22 +161,46 @@ class RBFIdentifier(nn.Module):
         self._u_shift.copy_(-(mean[:, 1:] / std[:, 1:] + self.centers[..., 1]) / denom)
 
     def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
-        # .to()/.float()/.cuda() move P but keep it in float64 (DESIGN: "the Kalman covariance
-        # may be kept in float64 internally"); the weights follow the module dtype.
-        cov = self.covariance
         out = super()._apply(fn, recurse)
-        self.covariance = cov.to(device=self.weights.device, dtype=self._cov_dtype())
         self._refresh()  # rebuild the folded constants at the new precision
         return out
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
-        # Per-episode state may have another batch size than this module: resize first.
-        for name in ("weights", "covariance"):
-            saved = state_dict.get(prefix + name)
-            current = getattr(self, name)
-            if saved is not None and saved.shape != current.shape:
-                setattr(self, name, current.new_empty(saved.shape))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+    # ------------------------------------------------------------------------------------
+    # Prediction (differentiable; the MPPI/MPC hot path)
+    # ------------------------------------------------------------------------------------
+
+    def features(self, x: Tensor, u: Tensor) -> Tensor:
+        """Basis values ``phi (..., D, N)`` for ``x, u (..., D)``: four fused ops plus the exp."""
+        dx = torch.addcmul(self._x_shift, x.unsqueeze(-1), self._x_scale)  # (..., D, N)
+        du = torch.addcmul(self._u_shift, u.unsqueeze(-1), self._u_scale)
+        return torch.exp(-torch.addcmul(dx * dx, du, du))
+
+    def f_hat(self, x: Tensor, u: Tensor, weights: Tensor | None = None) -> Tensor:
+        """The paper's ``f_hat(x, u) = phi(x, u)^T w`` [deg/rad].
+
+        Args:
+            x: ``(..., D)`` tip angles [deg].
+            u: motor increments [rad], broadcastable with ``x``.
+            weights: ``(D, N)`` or weights already viewed to broadcast against
+                ``(..., D, N)``; ``None`` uses ``prior_weights``.
+        """
+        w = self.prior_weights if weights is None else weights
+        return (self.features(x, u) * w).sum(-1)
+
+    def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        """Predicted next state ``x + f_hat(x, u) · u`` with the prior weights.
+
+        Args:
+            x: ``(..., D)`` tip angles [deg]. u: motor increments [rad], broadcastable.
+
+        Returns:
+            ``x_next`` with the broadcast shape of ``x`` and ``u`` [deg].
+        """
+        shape = torch.broadcast_shapes(x.shape, u.shape)
+        if len(shape) == 0 or shape[-1] != self.num_dofs:
+            raise ValueError(f"x and u must have shape (..., {self.num_dofs}), got "
+                             f"{tuple(shape)}")
+        return torch.addcmul(x, self.f_hat(x, u), u)
 
     # ------------------------------------------------------------------------------------
     # Fitting
@@ -198,21 +213,23 @@ class RBFIdentifier(nn.Module):
         u: Tensor | np.ndarray,
         x_next: Tensor | np.ndarray,
         cfg: RBFConfig | None = None,
-        kalman: KalmanConfig | None = None,
-    ) -> RBFIdentifier:
-        """Fit centres/widths and pretrained weights on bench transitions (SPEC §4).
+    ) -> RBFModel:
+        """Fit centres/widths and pretrained weights on bench transitions (``docs/method.md``
+        §3).
 
         Args:
             x: ``(T, D)`` measured tip angles [deg] (consecutive transitions of one continuous
                 recording: the noise estimate uses the lag-1 correlation of the residuals).
             u: ``(T, D)`` motor increments [rad].
             x_next: ``(T, D)`` measured next tip angles [deg].
-            cfg: structure (N, ridge, k-means seed, init mode).
-            kalman: noise settings of the online update.
+            cfg: structure (N, ridge, k-means seed); ``cfg.coupled`` returns a
+                :class:`CoupledRBFModel` (docs/method.md §10).
         """
         cfg = cfg if cfg is not None else RBFConfig()
+        if cfg.coupled and cls is RBFModel:
+            return CoupledRBFModel.from_data(x, u, x_next, cfg)
         xt = _as_tensor(x, "x")
-        model = cls(xt.shape[1], cfg.num_basis, kalman, cfg.init).to(torch.float64)
+        model = cls(xt.shape[1], cfg.num_basis).to(torch.float64)
         model.fit_centers(x, u, seed=cfg.kmeans_seed, n_init=cfg.kmeans_n_init)
         model.pretrain(x, u, x_next, ridge=cfg.ridge)
         return model.to(torch.get_default_dtype())
@@ -220,7 +237,7 @@ class RBFIdentifier(nn.Module):
     @torch.no_grad()
     def fit_centers(
         self, x: Tensor | np.ndarray, u: Tensor | np.ndarray, seed: int = 0, n_init: int = 10
-    ) -> RBFIdentifier:
+    ) -> RBFModel:
         """Standardise ``[x, u]``, place centres by k-means and set ``sigma = d_max/sqrt(2N)``.
 
         Args:
@@ -252,7 +269,7 @@ class RBFIdentifier(nn.Module):
             c = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
             d_max = torch.cdist(c, c).max() if N > 1 else torch.tensor(1.0, dtype=torch.float64)
             centers[d] = c
-            # Width rule of SPEC §4 (paper ref. [yang2018fast]): sigma = d_max / sqrt(2N).
+            # Width rule of docs/method.md §3 (paper ref. [yang2018fast]): sigma = d_max/sqrt(2N).
             widths[d] = float(d_max) / math.sqrt(2.0 * N)
         self.input_mean.copy_(mean)
         self.input_std.copy_(std)
@@ -269,9 +286,10 @@ class RBFIdentifier(nn.Module):
         x_next: Tensor | np.ndarray,
         ridge: float = 1e-3,
     ) -> dict[str, list[float]]:
-        """Ridge least squares of the increment model ``x_next - x ~ u · phi^T w`` (SPEC §4).
+        """Ridge least squares of the increment model ``x_next - x ~ u · phi^T w``
+        (``docs/method.md`` §3).
 
-        Sets ``prior_weights`` (and the current weights, broadcast), ``residual_var`` and
+        Sets ``prior_weights``, ``residual_var`` and
         ``model_error_var``. The measured increment carries the camera noise of both samples:
         its residual ``e_k`` has lag-1 autocovariance ``-sigma_v^2`` from the shared sample, so
         ``sigma_v^2 ≈ -cov(e_k, e_{k+1})`` and the model-error variance is
@@ -298,7 +316,7 @@ class RBFIdentifier(nn.Module):
         out: dict[str, list[float]] = {"rmse": [], "residual_var": [], "noise_var": [],
                                        "model_error_var": []}
         weights = torch.zeros(D, N, dtype=torch.float64)
-        phi_all = ref._phi(xt.nan_to_num(), ut.nan_to_num())  # (T, D, N)
+        phi_all = ref.features(xt.nan_to_num(), ut.nan_to_num())  # (T, D, N)
         for d in range(D):
             ok = torch.isfinite(xt[:, d]) & torch.isfinite(ut[:, d]) & torch.isfinite(xn[:, d])
             A = (ut[:, d : d + 1] * phi_all[:, d])[ok]  # (T, N)
@@ -323,8 +341,6 @@ class RBFIdentifier(nn.Module):
         self.prior_weights.copy_(weights.to(dt))
         self.residual_var.copy_(torch.tensor(out["residual_var"], dtype=dt))
         self.model_error_var.copy_(torch.tensor(out["model_error_var"], dtype=dt))
-        self.weights = self.prior_weights.unsqueeze(0).clone()
-        self.covariance = self._initial_covariance(1)
         return out
 
     # ------------------------------------------------------------------------------------
@@ -383,15 +399,14 @@ class RBFIdentifier(nn.Module):
     def load(
         cls,
         path: str | Path,
-        kalman: KalmanConfig | None = None,
-        rbf: RBFConfig | None = None,
+        num_basis: int | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
-    ) -> RBFIdentifier:
-        """Load an identifier written by :meth:`save` (``path`` with or without ``.pt``).
+    ) -> RBFModel:
+        """Load a model written by :meth:`save` (``path`` with or without ``.pt``).
 
         ``dtype`` defaults to ``torch.get_default_dtype()`` (the asset itself is float64);
-        ``rbf`` supplies the init mode (its ``num_basis`` must match the asset).
+        ``num_basis``, when given, must match the asset.
         """
         pt = Path(path).with_suffix(".pt")
         if not pt.is_file():
@@ -405,20 +420,270 @@ class RBFIdentifier(nn.Module):
         if missing:
             raise ValueError(f"{pt}: identifier asset lacks {missing}")
         cls._check_asset_tensors(pt, tensors, int(D), int(N))
-        rbf = rbf if rbf is not None else RBFConfig(num_basis=N)
-        if rbf.num_basis != N:
+        if num_basis is not None and num_basis != N:
             raise ValueError(
-                f"rbf.num_basis={rbf.num_basis} but the asset {pt} has N={N}; refit it with "
-                f"train/fit_identifier.py --set rbf.num_basis={rbf.num_basis} --out PATH"
+                f"rbf.num_basis={num_basis} but the asset {pt} has N={N}; refit it with "
+                f"train/fit_identifier.py --set rbf.num_basis={num_basis} --out PATH"
             )
-        model = cls(D, N, kalman, rbf.init).to(torch.float64)
+        model = cls(int(D), int(N)).to(torch.float64)
         with torch.no_grad():
             for k in cls._ASSET_BUFFERS:
                 getattr(model, k).copy_(tensors[k])
-            model.weights = model.prior_weights.unsqueeze(0).clone()
         model._refresh()
         dtype = torch.get_default_dtype() if dtype is None else dtype
         return model.to(dtype=dtype, device=device)
+
+    @classmethod
+    def pretrained(
+        cls,
+        num_basis: int | None = None,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ) -> RBFModel:
+        """The model fitted on the shipped bench data (``i2ris_torch/assets``, no network);
+        arguments as in :meth:`load`."""
+        return cls.load(shipped_asset(), num_basis=num_basis, dtype=dtype, device=device)
+
+    @staticmethod
+    def asset_metadata(path: str | Path | None = None) -> dict[str, Any]:
+        """The ``.json`` metadata written beside a saved model (the shipped one by default)."""
+        js = Path(shipped_asset() if path is None else path).with_suffix(".json")
+        if not js.is_file():
+            return {}
+        try:
+            meta = json.loads(js.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{js}: cannot read identifier metadata: {err}") from None
+        return meta if isinstance(meta, dict) else {}
+
+
+
+class CoupledRBFModel(RBFModel):
+    """The RBF model of a coupled robot (``rbf.coupled: true``, ``docs/method.md`` §10).
+
+    Same increment model and weights as :class:`RBFModel`, ``x_d[k+1] = x_d + phi_d^T w_d ·
+    u_d``, but every DoF's basis is over the standardised vector of *all* DoFs' tip angles
+    and increments, ``s = [(x_1..x_D, u_1..u_D) - mu] / sd`` (4-D for pitch and yaw), so
+    pitch's slope can depend on the yaw state and increment. The Kalman update keeps its form
+    (``H = u_d · phi_d``, :meth:`RBFIdentifier.update`). Per DoF the other DoFs' columns enter
+    the distance with ``rbf.coupled_cross_weight`` (k-means centres and widths per DoF in that
+    weighted space); the buffers keep the per-DoF layout of :class:`RBFModel` with ``2D``
+    input columns. Note that with this form DoF d moves only when its own motor does: a
+    cross increment (pitch following a yaw move at ``u_pitch = 0``) is not representable.
+
+    Args:
+        num_dofs: D.
+        num_basis: N basis functions per DoF.
+
+    Buffers:
+        input_mean, input_std: ``(D, 2D)``. centers: ``(D, N, 2D)``. widths, prior_weights:
+        ``(D, N)``. model_error_var, residual_var: ``(D,)`` (as in :class:`RBFModel`).
+    """
+
+    _scale: Tensor
+    _shift: Tensor
+
+    def __init__(self, num_dofs: int = 2, num_basis: int = 10) -> None:
+        nn.Module.__init__(self)
+        if num_dofs < 1:
+            raise ValueError(f"num_dofs must be >= 1, got {num_dofs}")
+        if num_basis < 1:
+            raise ValueError(f"num_basis must be >= 1, got {num_basis}")
+        D, N = int(num_dofs), int(num_basis)
+        k = 2 * D
+        self.register_buffer("input_mean", torch.zeros(D, k))
+        self.register_buffer("input_std", torch.ones(D, k))
+        centers = torch.zeros(D, N, k)
+        centers[..., 0] = torch.linspace(-2.0, 2.0, N) if N > 1 else 0.0
+        self.register_buffer("centers", centers)
+        self.register_buffer("widths", torch.ones(D, N))
+        self.register_buffer("prior_weights", torch.zeros(D, N))
+        self.register_buffer("model_error_var", torch.zeros(D))
+        self.register_buffer("residual_var", torch.zeros(D))
+        self.register_buffer("_scale", torch.ones(D, N, k), persistent=False)
+        self.register_buffer("_shift", torch.zeros(D, N, k), persistent=False)
+        self._refresh()
+        self.register_load_state_dict_post_hook(_refresh_after_load)
+
+    def extra_repr(self) -> str:
+        """Structure shown by ``repr``."""
+        return f"num_dofs={self.num_dofs}, num_basis={self.num_basis}, coupled=True"
+
+    @torch.no_grad()
+    def _refresh(self) -> None:
+        """Fold standardisation, centres and widths into ``d = s·a + b`` per input column."""
+        denom = math.sqrt(2.0) * self.widths.unsqueeze(-1)  # (D, N, 1)
+        mean, std = self.input_mean.unsqueeze(1), self.input_std.unsqueeze(1)  # (D, 1, 2D)
+        self._scale.copy_(1.0 / (denom * std))
+        self._shift.copy_(-(mean / std + self.centers) / denom)
+
+    def features(self, x: Tensor, u: Tensor) -> Tensor:
+        """Basis values ``phi (..., D, N)`` for ``x, u (..., D)`` over the joint ``(x, u)``."""
+        x, u = torch.broadcast_tensors(x, u)
+        z = torch.cat([x, u], dim=-1)[..., None, None, :]  # (..., 1, 1, 2D)
+        d = torch.addcmul(self._shift, z, self._scale)  # (..., D, N, 2D)
+        return torch.exp(-(d * d).sum(-1))
+
+    @classmethod
+    def from_data(
+        cls,
+        x: Tensor | np.ndarray,
+        u: Tensor | np.ndarray,
+        x_next: Tensor | np.ndarray,
+        cfg: RBFConfig | None = None,
+    ) -> CoupledRBFModel:
+        """Fit centres/widths (weighted by ``cfg.coupled_cross_weight``) and the pretrained
+        weights on bench transitions, as :meth:`RBFModel.from_data`.
+
+        Args:
+            x, u, x_next: ``(T, D)`` consecutive transitions [deg, rad, deg].
+            cfg: structure (N, ridge, k-means seed, cross weight); ``coupled`` is implied.
+        """
+        cfg = cfg if cfg is not None else RBFConfig(coupled=True)
+        xt = _as_tensor(x, "x")
+        model = cls(xt.shape[1], cfg.num_basis).to(torch.float64)
+        model.fit_centers(x, u, seed=cfg.kmeans_seed, n_init=cfg.kmeans_n_init,
+                          cross_weight=cfg.coupled_cross_weight)
+        model.pretrain(x, u, x_next, ridge=cfg.ridge)
+        return model.to(torch.get_default_dtype())
+
+    @torch.no_grad()
+    def fit_centers(
+        self, x: Tensor | np.ndarray, u: Tensor | np.ndarray, seed: int = 0, n_init: int = 10,
+        cross_weight: float = 0.25,
+    ) -> CoupledRBFModel:
+        """Per DoF d: standardise the joint ``[x, u]`` ``(T, 2D)``, multiply the other DoFs'
+        columns by ``cross_weight``, place N centres by k-means in that space and set
+        ``sigma = d_max/sqrt(2N)`` (``docs/method.md`` §3). The weight is folded into
+        ``input_std`` (``sd / weight``), so :meth:`features` needs nothing else.
+
+        Args:
+            x: ``(T, D)`` tip angles [deg]. u: ``(T, D)`` motor increments [rad].
+            seed: ``random_state`` of scikit-learn's ``KMeans``. n_init: its restarts.
+            cross_weight: in ``(0, 1]``; 1 is the isotropic joint basis.
+        """
+        from sklearn.cluster import KMeans
+
+        xt, ut = _as_tensor(x, "x"), _as_tensor(u, "u")
+        D, N = self.num_dofs, self.num_basis
+        if xt.shape != ut.shape or xt.shape[1] != D:
+            raise ValueError(
+                f"x and u must both have shape (T, {D}), got {tuple(xt.shape)} and "
+                f"{tuple(ut.shape)}"
+            )
+        if not 0.0 < cross_weight <= 1.0:
+            raise ValueError(f"cross_weight must be in (0, 1], got {cross_weight!r}")
+        z = torch.cat([xt, ut], dim=1)  # (T, 2D)
+        z = z[torch.isfinite(z).all(-1)]
+        if z.shape[0] < N:
+            raise ValueError(f"need at least {N} finite rows of (x, u), got {z.shape[0]}")
+        mean, std = z.mean(0), z.std(0).clamp_min(1e-12)
+        dt = self.centers.dtype
+        for d in range(D):
+            w = torch.full((2 * D,), float(cross_weight), dtype=torch.float64)
+            w[d] = w[D + d] = 1.0  # the DoF's own x and u
+            s = ((z - mean) / std * w).numpy()
+            km = KMeans(n_clusters=N, random_state=seed, n_init=n_init).fit(s)
+            c = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
+            d_max = torch.cdist(c, c).max() if N > 1 else torch.tensor(1.0, dtype=torch.float64)
+            self.input_mean[d] = mean.to(dt)
+            self.input_std[d] = (std / w).to(dt)
+            self.centers[d] = c.to(dt)
+            self.widths[d] = float(d_max) / math.sqrt(2.0 * N)
+        self._refresh()
+        return self
+
+    def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> tuple[Path, Path]:
+        """As :meth:`RBFModel.save`, with ``"coupled": true`` in the metadata."""
+        return super().save(path, {"coupled": True, **(metadata or {})})
+
+    @staticmethod
+    def _check_asset_tensors(pt: Path, tensors: dict[str, Any], D: int, N: int) -> None:
+        """As :meth:`RBFModel._check_asset_tensors` for the ``2D``-column layout."""
+        k = 2 * D
+        expected = {
+            "input_mean": (D, k), "input_std": (D, k), "centers": (D, N, k), "widths": (D, N),
+            "prior_weights": (D, N), "model_error_var": (D,), "residual_var": (D,),
+        }
+        for key, shape in expected.items():
+            t = tensors[key]
+            if not isinstance(t, Tensor) or not t.dtype.is_floating_point:
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} must be a floating "
+                                 f"tensor, got {type(t).__name__}")
+            if tuple(t.shape) != shape:
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} has shape "
+                                 f"{tuple(t.shape)}, expected {shape} (coupled, D={D}, N={N})")
+            if not torch.isfinite(t).all():
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} has non-finite values")
+        for key in ("input_std", "widths"):
+            if not (tensors[key] > 0).all():
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} must be positive")
+
+
+class RBFIdentifier(nn.Module):
+    """The adaptive identifier: an :class:`RBFModel` plus per-episode Kalman filter state.
+
+    Satisfies :class:`~i2ris_torch.types.Identifier`. Call :meth:`reset` before a batch of
+    episodes; until then (or with ``batch_size=1``) one set of weights broadcasts over any
+    batch. The fitted model is ``self.model``; the non-adaptive (frozen) dynamics is that
+    model itself, so "adaptive or frozen" is the choice of which of the two a controller
+    gets (:mod:`i2ris_torch.factory`).
+
+    Args:
+        model: the fitted :class:`RBFModel` (shared, not copied).
+        kalman: noise settings of the weight update (``docs/method.md`` §4); default preset
+            if ``None``.
+        init: ``pretrained`` (each episode starts from the prior weights) or ``random``
+            (each episode draws the paper's ``w0 ~ N(0, I)`` at :meth:`reset`).
+        noise: the plant's noise model, used by the ``default`` preset's R.
+
+    Buffers:
+        weights: ``(B, D, N)`` per-episode weights. covariance: ``(B, D, N, N)`` (float64).
+    """
+
+    weights: Tensor
+    covariance: Tensor
+
+    def __init__(
+        self,
+        model: RBFModel | None = None,
+        kalman: KalmanConfig | None = None,
+        init: Literal["random", "pretrained"] = "pretrained",
+        noise: NoiseConfig | None = None,
+    ) -> None:
+        super().__init__()
+        if init not in ("random", "pretrained"):
+            raise ValueError(f"init must be 'random' or 'pretrained', got {init!r}")
+        model = RBFModel() if model is None else model
+        if not isinstance(model, RBFModel):
+            raise ValueError(f"model must be an RBFModel, got {type(model).__name__}")
+        self.model = model
+        self.kalman = kalman if kalman is not None else KalmanConfig()
+        self.noise = noise if noise is not None else NoiseConfig()
+        self.init = init
+        D, N = model.num_dofs, model.num_basis
+        ref = model.prior_weights
+        self.register_buffer("weights", ref.detach().unsqueeze(0).clone())
+        eye = torch.eye(N, dtype=torch.float64, device=ref.device)
+        self.register_buffer("covariance", (self._p0() * eye).expand(1, D, N, N).clone())
+
+    # ------------------------------------------------------------------------------------
+    # Construction
+    # ------------------------------------------------------------------------------------
+
+    @classmethod
+    def from_data(
+        cls,
+        x: Tensor | np.ndarray,
+        u: Tensor | np.ndarray,
+        x_next: Tensor | np.ndarray,
+        cfg: RBFConfig | None = None,
+        kalman: KalmanConfig | None = None,
+        noise: NoiseConfig | None = None,
+    ) -> RBFIdentifier:
+        """An identifier on a model fitted with :meth:`RBFModel.from_data`."""
+        cfg = cfg if cfg is not None else RBFConfig()
+        return cls(RBFModel.from_data(x, u, x_next, cfg), kalman, cfg.init, noise)
 
     @classmethod
     def pretrained(
@@ -427,11 +692,60 @@ class RBFIdentifier(nn.Module):
         rbf: RBFConfig | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        noise: NoiseConfig | None = None,
     ) -> RBFIdentifier:
-        """The identifier fitted on the shipped bench data (``i2ris_torch/assets``, no
-        network); arguments as in :meth:`load`."""
-        asset = resources.files("i2ris_torch") / "assets" / f"{_ASSET}.pt"
-        return cls.load(Path(str(asset)), kalman=kalman, rbf=rbf, dtype=dtype, device=device)
+        """An identifier on the shipped model; ``rbf`` gives the init mode (its ``num_basis``
+        must match the asset)."""
+        model = RBFModel.pretrained(None if rbf is None else rbf.num_basis, dtype, device)
+        return cls(model, kalman, "pretrained" if rbf is None else rbf.init, noise)
+
+    # ------------------------------------------------------------------------------------
+    # Properties and settings
+    # ------------------------------------------------------------------------------------
+
+    @property
+    def num_dofs(self) -> int:
+        """``D``."""
+        return self.model.num_dofs
+
+    @property
+    def num_basis(self) -> int:
+        """``N``."""
+        return self.model.num_basis
+
+    @property
+    def batch_size(self) -> int:
+        """B of the per-episode state (1 before :meth:`reset`)."""
+        return self.weights.shape[0]
+
+    def _setting(self, name: str) -> float | None:
+        value = getattr(self.kalman, name)
+        return PRESETS[self.kalman.preset][name] if value is None else value
+
+    def _p0(self) -> float:
+        return float(self._setting("p0"))  # type: ignore[arg-type]
+
+    def extra_repr(self) -> str:
+        """Settings shown by ``repr``."""
+        k = self.kalman
+        return f"init={self.init!r}, preset={k.preset!r}, measurement={k.measurement!r}"
+
+    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
+        # .to()/.float()/.cuda() move P but keep it in float64 (the Kalman covariance may be
+        # kept in float64 internally, docs/design.md); the weights follow the module dtype.
+        cov = self.covariance
+        out = super()._apply(fn, recurse)
+        self.covariance = cov.to(device=self.weights.device, dtype=self._cov_dtype())
+        return out
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
+        # Per-episode state may have another batch size than this module: resize first.
+        for name in ("weights", "covariance"):
+            saved = state_dict.get(prefix + name)
+            current = getattr(self, name)
+            if saved is not None and saved.shape != current.shape:
+                setattr(self, name, current.new_empty(saved.shape))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     # ------------------------------------------------------------------------------------
     # Episodes
@@ -449,13 +763,13 @@ class RBFIdentifier(nn.Module):
     def reset(self, batch_size: int = 1, generator: torch.Generator | None = None) -> None:
         """Give each of ``batch_size`` episodes its own weights and ``P = p0·I``.
 
-        With ``init='pretrained'`` every episode copies ``prior_weights``; with
+        With ``init='pretrained'`` every episode copies the model's prior weights; with
         ``init='random'`` it draws the paper's ``w0 ~ N(0, I)`` from ``generator``.
         """
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         D, N = self.num_dofs, self.num_basis
-        ref = self.prior_weights
+        ref = self.model.prior_weights.to(self.weights.dtype)
         if self.init == "random":
             gdev = generator.device if generator is not None else ref.device
             w = torch.randn((batch_size, D, N), generator=generator, dtype=ref.dtype,
@@ -466,14 +780,8 @@ class RBFIdentifier(nn.Module):
         self.covariance = self._initial_covariance(batch_size)
 
     # ------------------------------------------------------------------------------------
-    # Prediction (differentiable; the MPPI/MPC hot path)
+    # Prediction with the episodes' weights (differentiable)
     # ------------------------------------------------------------------------------------
-
-    def _phi(self, x: Tensor, u: Tensor) -> Tensor:
-        """Basis values ``(..., D, N)`` for ``x, u (..., D)``: four fused ops plus the exp."""
-        dx = torch.addcmul(self._x_shift, x.unsqueeze(-1), self._x_scale)  # (..., D, N)
-        du = torch.addcmul(self._u_shift, u.unsqueeze(-1), self._u_scale)
-        return torch.exp(-torch.addcmul(dx * dx, du, du))
 
     def _episode_weights(self, shape: torch.Size) -> Tensor:
         """Weights viewed to broadcast against ``(B, ..., D, N)`` for inputs of ``shape``."""
@@ -496,7 +804,7 @@ class RBFIdentifier(nn.Module):
         return w.view(Bw, *([1] * (len(shape) - 2)), D, N)
 
     def f_hat(self, x: Tensor, u: Tensor) -> Tensor:
-        """The paper's ``f_hat(x, u) = phi(x, u)^T w`` [deg/rad].
+        """The paper's ``f_hat(x, u) = phi(x, u)^T w`` with each episode's weights [deg/rad].
 
         Args:
             x: ``(B, D)``, ``(B, M, D)`` or ``(B, M, ..., D)`` tip angles [deg].
@@ -506,15 +814,14 @@ class RBFIdentifier(nn.Module):
             f_hat with the broadcast shape of ``x`` and ``u``.
         """
         shape = torch.broadcast_shapes(x.shape, u.shape)
-        w = self._episode_weights(shape)
-        return (self._phi(x, u) * w).sum(-1)
+        return self.model.f_hat(x, u, self._episode_weights(shape))
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
-        """Predicted next state ``x + f_hat(x, u) · u`` (the dynamics protocol, SPEC §4).
+        """Predicted next state ``x + f_hat(x, u) · u`` (the dynamics protocol).
 
         Args:
             x: ``(B, D)``, ``(B, M, D)`` or ``(B, M, ..., D)`` tip angles [deg]; each episode's
-                weights broadcast over the middle dims (a single prior over everything).
+                weights broadcast over the middle dims (a single set over everything).
             u: motor increments [rad], broadcastable with ``x``.
 
         Returns:
@@ -527,21 +834,8 @@ class RBFIdentifier(nn.Module):
         return self(x, u)
 
     # ------------------------------------------------------------------------------------
-    # Kalman weight update (SPEC §5)
+    # Kalman weight update (docs/method.md §4)
     # ------------------------------------------------------------------------------------
-
-    def _increment_variance(self, x: Tensor, x_next: Tensor) -> Tensor:
-        """Noise variance of the measured increment ``x_next - x`` for the default preset.
-
-        Plant (SPEC §3): ``z_k = x_model_k + load + W_k + V_k`` with ``Var W_k = c·|x_model_k|``
-        and ``Var V_k = r_meas``; both samples of the difference carry independent ``W + V``,
-        so ``Var(z_{k+1} - z_k | model) = c(|x_k| + |x_{k+1}|) + 2 r_meas`` (the measured ``|x|``
-        stands in for ``|x_model|``), plus the variance of what the basis cannot represent
-        (``model_error_var``, estimated at pretraining). Shape ``(B, D)`` [deg^2].
-        """
-        k = self.kalman
-        mev = self.model_error_var if k.model_error_var is None else k.model_error_var
-        return (x.abs() + x_next.abs()) * k.noise_law_coeff + (mev + 2.0 * k.camera_noise_var)
 
     @torch.no_grad()
     def update(self, x: Tensor, u: Tensor, x_next: Tensor) -> KalmanStep:
@@ -575,22 +869,25 @@ class RBFIdentifier(nn.Module):
         # A NaN/inf in any input propagates into the sum; |t| < inf is isfinite in two kernels.
         finite = (x + u + x_next).abs() < math.inf
         mask = finite & (u.abs() >= k.u_eps)
-        phi = self._phi(torch.where(finite, x, 0.0), torch.where(finite, u, 0.0)).to(cdt)
+        phi = self.model.features(torch.where(finite, x, 0.0),
+                                  torch.where(finite, u, 0.0)).to(cdt)
         x, u, x_next = x.to(cdt), u.to(cdt), x_next.to(cdt)
         x0, u0, xn0 = (torch.where(finite, t, 0.0) for t in (x, u, x_next))
         w = self.weights.to(cdt)
         x_hat = torch.addcmul(x, (phi * w).sum(-1), u)  # NaN where an input is missing
         dx = xn0 - x0
 
-        # R in the units of the measurement form (SPEC §5); see KalmanConfig.
+        # R in the units of the measurement form (docs/method.md §4); see KalmanConfig.
+        r_form: Tensor | float
         if k.measurement_noise is not None:
-            r_form: Tensor | float = k.measurement_noise
+            r_form = k.measurement_noise
             inc_units = k.measurement == "increment"
         elif k.preset == "paper":
-            r_form = float(PRESETS["paper"]["measurement_noise"])  # R' in (deg/rad)^2
+            r_form = float(PRESETS["paper"]["measurement_noise"])  # type: ignore[arg-type]
             inc_units = False
         else:
-            r_form = self._increment_variance(x0, xn0)  # deg^2
+            mev = self.model.model_error_var if k.model_error_var is None else k.model_error_var
+            r_form = increment_variance(x0, xn0, self.noise, mev)  # deg^2
             inc_units = True
         u_safe = torch.where(mask, u0, 1.0)
         if k.measurement == "increment":
@@ -602,7 +899,7 @@ class RBFIdentifier(nn.Module):
             z = dx / u_safe
             R = r_form / (u_safe * u_safe) if inc_units else r_form
 
-        q = float(self._setting("process_noise"))
+        q = float(self._setting("process_noise"))  # type: ignore[arg-type]
         w_new, P_new, info = kalman_update(w, self.covariance, H, z, R, q, mask)
         self.weights.copy_(w_new)
         self.covariance.copy_(P_new)

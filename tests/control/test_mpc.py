@@ -1,4 +1,4 @@
-"""Tests of the gradient-based MPC baseline (SPEC §7).
+"""Tests of the gradient-based MPC baseline (docs/method.md §6).
 
 Reference optima: the closed-form least-squares solution and the LQR Riccati recursion on a
 linear plant, SciPy's L-BFGS-B (box bounds) and SLSQP (motor-range constraints) with exact
@@ -18,28 +18,19 @@ from torch import nn
 
 from i2ris_torch.config import ControlLimits, MPCConfig
 from i2ris_torch.control.cost import QuadraticCost
-from i2ris_torch.control.mpc import (
-    GradientMPC,
+from i2ris_torch.control.mpc import GradientMPC
+from i2ris_torch.control.optim import (
+    batched_adam,
     batched_lbfgs,
     inverse_reparametrize_controls,
     reparametrize_controls,
+    torch_lbfgs,
 )
+from tests.helpers import LinearModel
 
 H = 20
 Q, R, QH = 0.2, 0.6, 17.0
 F64 = torch.float64
-
-
-class LinearPlant(nn.Module):
-    """``x_next = x + g·u`` per DoF (deg/rad); ``g`` is a learnable parameter on purpose, to
-    check that the controller never writes ``.grad`` to a model's parameters."""
-
-    def __init__(self, gain=(20.0, 18.0)) -> None:
-        super().__init__()
-        self.gain = nn.Parameter(torch.tensor(gain, dtype=F64))
-
-    def forward(self, x, u):
-        return x + self.gain.to(x.dtype) * u
 
 
 def paper_cost() -> QuadraticCost:
@@ -113,7 +104,7 @@ def _scipy_reference(mpc, x, targets, U0, theta=None, constrained=False):
 
 @pytest.mark.parametrize("preview", [False, True])
 def test_linear_quadratic_equals_closed_form(preview):
-    plant = LinearPlant()
+    plant = LinearModel()
     mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
     x = torch.tensor([[1.0, -2.0], [4.0, 0.5]], dtype=F64)
     if preview:
@@ -143,7 +134,7 @@ def test_linear_quadratic_equals_closed_form(preview):
 @pytest.mark.parametrize("cfg", [dict(per_dof=False), dict(optimizer="torch_lbfgs",
                                                            max_iterations=500)])
 def test_other_solver_paths_reach_the_closed_form(cfg):
-    plant = LinearPlant()
+    plant = LinearModel()
     mpc = GradientMPC(plant, MPCConfig(horizon=H, **cfg), paper_cost()).double()
     x = torch.tensor([[1.0, -2.0], [4.0, 0.5]], dtype=F64)
     target = x + torch.tensor([[0.5, -0.3], [-1.0, 0.8]], dtype=F64)
@@ -157,7 +148,7 @@ def test_other_solver_paths_reach_the_closed_form(cfg):
 
 
 def test_regulation_equals_lqr_riccati():
-    plant = LinearPlant()
+    plant = LinearModel()
     mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
     x = torch.tensor([[2.0, -3.0]], dtype=F64)
     res = mpc(x, torch.zeros_like(x))
@@ -270,7 +261,7 @@ def test_hold_start_escapes_a_spurious_minimum_at_the_limit(identifier):
 
 
 def test_increment_limit_holds_and_matches_lbfgsb():
-    plant = LinearPlant()
+    plant = LinearModel()
     # Active limits converge slowly in P (module docstring): ~800 iterations to 1e-7 here.
     mpc = GradientMPC(plant, MPCConfig(horizon=H, max_iterations=1000), paper_cost()).double()
     a = mpc.limits.max_increment
@@ -287,10 +278,10 @@ def test_increment_limit_holds_and_matches_lbfgsb():
 
 
 def test_motor_range_holds_and_matches_slsqp():
-    plant = LinearPlant()
+    plant = LinearModel()
     limits = ControlLimits(max_increment=0.2, motor_min=-3.5, motor_max=3.5)
-    mpc = GradientMPC(plant, MPCConfig(horizon=H, max_iterations=1000, limits=limits),
-                      paper_cost()).double()
+    mpc = GradientMPC(plant, MPCConfig(horizon=H, max_iterations=1000), paper_cost(),
+                      limits=limits).double()
     x = torch.tensor([[40.0, -40.0]], dtype=F64)
     theta = torch.tensor([[3.3, -3.4]], dtype=F64)
     target = torch.tensor([[50.0, -48.0]], dtype=F64)  # beyond the motor range
@@ -335,11 +326,12 @@ def test_deterministic(identifier):
 
 @pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
 def test_works_without_grad_and_leaves_model_untouched(mode):
-    plant = LinearPlant()
+    # A learnable gain on purpose: the controller must never write .grad to the model.
+    plant = LinearModel(learnable=True)
     mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
     target = x + 0.5
-    ref = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    ref = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()(x, target)
     ctx = torch.no_grad() if mode == "no_grad" else torch.inference_mode()
     with ctx:
         res = mpc(x, target)
@@ -368,7 +360,13 @@ def test_dtype_and_device(identifier, device, dtype):
     res = mpc(x64.to(device, dtype), target64.to(device, dtype))
     for t in (res.u, res.U, res.cost, res.predicted):
         assert t.dtype == dtype and t.device.type == device.type
-    assert res.iterations.shape == (2,) and res.grad_norm.shape == (2,)
+    # The reported prediction and cost are those of the returned sequence, in its dtype.
+    J_own, cost_own, states_own = mpc.evaluate(x64.to(device, dtype), res.U,
+                                               mpc.expand_target(x64, target64).to(device, dtype))
+    torch.testing.assert_close(res.predicted, states_own, rtol=0, atol=0)
+    torch.testing.assert_close(res.cost, cost_own, rtol=0, atol=0)
+    assert torch.equal(res.u, res.U[:, 0])
+    assert ((res.iterations >= 1) & (res.iterations <= MPCConfig().max_iterations)).all()
     # Cost of the float32 solution evaluated in float64, against the float64 optimum.
     J = mpc.double().evaluate(x64.to(device), res.U.double(), mpc.expand_target(
         x64, target64).to(device))[1].cpu()
@@ -377,12 +375,13 @@ def test_dtype_and_device(identifier, device, dtype):
 
 
 def test_warm_start_is_the_shifted_solution():
-    mpc = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()
     mpc.reset(1)
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
     res = mpc(x, x + 0.5)
-    torch.testing.assert_close(mpc.U, torch.cat([res.U[:, 1:], res.U[:, -1:]], 1))
-    assert res.U.shape == (1, H, 2) and torch.equal(res.u, res.U[:, 0])
+    torch.testing.assert_close(mpc.U, torch.cat([res.U[:, 1:], res.U[:, -1:]], 1), rtol=0,
+                               atol=0)
+    assert torch.equal(res.u, res.U[:, 0])
     # Re-solving the problem the model predicts for the next step starts near its optimum.
     again = mpc(res.predicted[:, 0], x + 0.5)
     assert again.iterations.item() < res.iterations.item()
@@ -394,14 +393,14 @@ def test_joint_cost_is_broadcast_over_dofs():
             return paper_cost()(states, controls, targets).sum(-1)  # (B,)
 
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
-    per_dof = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()(x, x + 0.5)
-    joint = GradientMPC(LinearPlant(), MPCConfig(horizon=H), JointCost()).double()(x, x + 0.5)
-    assert joint.cost.shape == (1, 2)
+    per_dof = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()(x, x + 0.5)
+    joint = GradientMPC(LinearModel(), MPCConfig(horizon=H), JointCost()).double()(x, x + 0.5)
+    torch.testing.assert_close(joint.cost[:, 0], joint.cost[:, 1], rtol=0.0, atol=0.0)
     torch.testing.assert_close(joint.cost[:, 0], per_dof.cost.sum(-1), rtol=1e-9, atol=0.0)
 
 
 def test_validation_errors():
-    mpc = GradientMPC(LinearPlant(), MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()
     x = torch.zeros(2, 2, dtype=F64)
     with pytest.raises(ValueError, match="x must have shape"):
         mpc(torch.zeros(2, dtype=F64), torch.zeros(2, dtype=F64))
@@ -411,7 +410,7 @@ def test_validation_errors():
     with pytest.raises(ValueError, match="reset"):
         mpc(x, x)
     with pytest.raises(ValueError, match="MPCConfig"):
-        GradientMPC(LinearPlant(), {"horizon": H})
+        GradientMPC(LinearModel(), {"horizon": H})
     with pytest.raises(ValueError, match="U must have shape"):
         mpc.warm_start(torch.zeros(2, H + 1, 2))
 
@@ -435,3 +434,67 @@ def test_batched_lbfgs_on_independent_quadratics():
     x_star = torch.linalg.solve(Hm, c)
     torch.testing.assert_close(res.x, x_star, rtol=1e-7, atol=1e-9)
     assert math.isfinite(res.value.sum().item()) and (res.iterations > 0).all()
+
+
+def _quadratics(B=3, n=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, n, n, generator=g, dtype=F64)
+    Hm = A @ A.transpose(1, 2) / n + torch.eye(n, dtype=F64)
+    c = torch.randn(B, n, generator=g, dtype=F64)
+
+    def fun(X):
+        Hx = (Hm @ X.unsqueeze(-1)).squeeze(-1)
+        return 0.5 * (X * Hx).sum(-1) - (c * X).sum(-1), Hx - c
+
+    return fun, torch.linalg.solve(Hm, c)
+
+
+def test_batched_adam_rows_are_independent_and_converge():
+    fun, x_star = _quadratics()
+    res = batched_adam(fun, torch.zeros_like(x_star), max_iterations=3000, learning_rate=0.05,
+                       tolerance_grad=1e-9)
+    torch.testing.assert_close(res.x, x_star, rtol=1e-6, atol=1e-7)
+    for b in range(3):
+        def one(X, b=b):
+            f, g = fun(X.expand(3, -1))
+            return f[b:b + 1], g[b:b + 1]
+
+        r = batched_adam(one, torch.zeros_like(x_star[b:b + 1]), max_iterations=3000,
+                         learning_rate=0.05, tolerance_grad=1e-9)
+        assert r.iterations.item() == res.iterations[b].item()
+        torch.testing.assert_close(r.x, res.x[b:b + 1], rtol=0.0, atol=1e-14)
+
+
+def test_torch_lbfgs_reaches_the_minimiser_with_shared_counts():
+    """The reference optimiser (one problem for the whole batch) stops near, not at, the
+    minimiser of these quadratics (measured: |x - x*| = 2.3e-8 after 27 iterations)."""
+    fun, x_star = _quadratics(seed=1)
+    res = torch_lbfgs(fun, torch.zeros_like(x_star), max_iterations=200, tolerance_grad=1e-12,
+                      tolerance_change=0.0)
+    torch.testing.assert_close(res.x, x_star, rtol=1e-6, atol=1e-7)
+    assert res.grad.abs().max() < 1e-7
+    assert (res.iterations == res.iterations[0]).all() and res.iterations[0] > 0
+
+
+def test_compile_failure_falls_back_to_eager_once(monkeypatch):
+    """A failing compiler: one RuntimeWarning for the objective and the L-BFGS direction
+    together, then eager solves with the same numbers."""
+    calls = []
+
+    def broken_compile(fn, **kwargs):
+        calls.append(kwargs)
+
+        def run(*args, **kw):
+            raise RuntimeError("no C++ compiler")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    x = torch.tensor([[1.0, -2.0]], dtype=F64)
+    ref = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()(x, x + 0.5)
+    mpc = GradientMPC(LinearModel(), MPCConfig(horizon=H, compile=True), paper_cost()).double()
+    assert mpc.compiled
+    with pytest.warns(RuntimeWarning, match="torch.compile failed") as record:
+        res = mpc(x, x + 0.5)
+    assert len(record) == 1 and len(calls) == 1 and not mpc.compiled
+    assert torch.equal(res.U, ref.U) and torch.equal(res.cost, ref.cost)

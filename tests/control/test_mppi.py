@@ -1,6 +1,6 @@
-"""Tests of the batched MPPI policy (SPEC §6).
+"""Tests of the batched MPPI policy (docs/method.md §5).
 
-Toy dynamics: a scalar-per-DoF linear plant (closed-form finite-horizon optimum) and a small
+Toy dynamics: a scalar-per-DoF linear model (closed-form finite-horizon optimum) and a small
 module of the RBF identifier's form ``x + (phi(x, u) w) u`` with fixed random centres and
 per-episode weights. Everything runs eager except the one compiled-equals-eager test.
 """
@@ -19,25 +19,15 @@ from torch import nn
 from i2ris_torch.config import ControlLimits, MPPIConfig
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mppi import MPPI, adaptive_temperature, softmin_weights
+from tests.helpers import LinearModel
 
 H = 8
 D = 2
 
 
-class LinearPlant(nn.Module):
-    """``x+ = x + b u`` per DoF."""
-
-    def __init__(self, b: list[float]) -> None:
-        super().__init__()
-        self.register_buffer("b", torch.tensor(b, dtype=torch.float64))
-
-    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return x + self.b.to(x.dtype) * u
-
-
 class RBFForm(nn.Module):
     """``x + (phi(x, u) . w) u`` with fixed random centres; weights ``(B, D, N)`` per episode,
-    broadcast over the sample dims (the identifier's form, SPEC §4). Its weights are
+    broadcast over the sample dims (the identifier's form, docs/method.md §3). Its weights are
     parameters that require grad, so a kept autograd graph would show."""
 
     def __init__(self, batch: int, num_basis: int = 10, seed: int = 0) -> None:
@@ -96,7 +86,7 @@ def test_result_shapes_and_weights_sum_to_one(device, dtype, sampling, adaptive)
                                rtol=0, atol=_tol(dtype) * 10)
     assert torch.equal(r.U[:, 0], r.u)
     assert ((r.ess >= 1 - 1e-4) & (r.ess <= M + 1e-3)).all()
-    # ESS = 1 / sum rho^2 (SPEC §6).
+    # ESS = 1 / sum rho^2 (docs/method.md §5).
     torch.testing.assert_close(r.ess, 1 / r.weights.square().sum(1))
     # U is the weighted mean of the samples, per DoF.
     mean = (r.weights.unsqueeze(2) * r.extras["samples"]).sum(1)
@@ -112,14 +102,15 @@ def test_result_shapes_and_weights_sum_to_one(device, dtype, sampling, adaptive)
 
 
 def test_per_dof_weights_are_independent():
-    """Each DoF weights its own samples (PITFALLS): DoF 1's costs do not move DoF 0's U."""
+    """Each DoF weights its own samples (docs/method.md §11): DoF 1's costs do not move DoF
+    0's U."""
     B = 2
     x = torch.zeros(B, D, dtype=torch.float64)
     t0 = torch.tensor([[1.0, 2.0], [1.0, 2.0]], dtype=torch.float64)
     t1 = torch.tensor([[1.0, -7.0], [1.0, 5.0]], dtype=torch.float64)
     outs = []
     for t in (t0, t1):
-        ctrl = MPPI(LinearPlant([1.0, 0.5]), _cfg(temperature=0.1), QuadraticCost())
+        ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(temperature=0.1), QuadraticCost())
         outs.append(ctrl(x, t, generator=torch.Generator().manual_seed(3)))
     torch.testing.assert_close(outs[0].U[..., 0], outs[1].U[..., 0], rtol=0, atol=1e-15)
     assert not torch.allclose(outs[0].U[..., 1], outs[1].U[..., 1])
@@ -130,11 +121,22 @@ def test_joint_cost_is_broadcast_over_dofs():
         def forward(self, states, controls, targets):
             return (states - targets).square().sum((-1, -2)) + controls.square().sum((-1, -2))
 
-    ctrl = MPPI(LinearPlant([1.0, 0.5]), _cfg(), JointCost())
+    gain = torch.tensor([1.0, 0.5], dtype=torch.float64)
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), JointCost())
     x, target = _inputs(2, "cpu", torch.float64)
     r = ctrl(x, target, generator=torch.Generator().manual_seed(0))
-    assert r.sample_costs.shape == (2, 64, D) and r.cost.shape == (2, D)
+    # The joint cost of every sample, by hand, is reported on both DoFs.
+    samples = r.extras["samples"]  # (B, M, H, D)
+    states = x[:, None, None] + gain * samples.cumsum(2)
+    joint = (states - target[:, None, None]).square().sum((-1, -2)) + samples.square().sum(
+        (-1, -2))
+    for d in range(D):
+        torch.testing.assert_close(r.sample_costs[..., d], joint, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(r.weights[..., 0], r.weights[..., 1], rtol=0, atol=0)
+    torch.testing.assert_close(r.cost[:, 0], r.cost[:, 1], rtol=0, atol=0)
+    pred_joint = (r.predicted - target[:, None]).square().sum((-1, -2)) + r.U.square().sum(
+        (-1, -2))
+    torch.testing.assert_close(r.cost[:, 0], pred_joint, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("lam", [1e-6, 1e-2, 1.0, 1e3])
@@ -168,7 +170,7 @@ def test_temperature_to_zero_returns_lowest_cost_sample(dtype):
             torch.testing.assert_close(r.U[b, :, d], samples[b, best[b, d], :, d],
                                        rtol=0, atol=_tol(dtype))
     # ... and, as lambda grows, the mean of all samples.
-    ctrl = MPPI(LinearPlant([1.0, 0.5]), _cfg(num_samples=M, temperature=1e3),
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(num_samples=M, temperature=1e3),
                 QuadraticCost())
     x0 = torch.zeros(B, D, dtype=dtype)
     r = ctrl(x0, x0 + 0.01, generator=torch.Generator().manual_seed(5))
@@ -207,7 +209,7 @@ def test_nan_and_inf_sample_costs_get_zero_weight(dtype):
             return c
 
     B = 2
-    ctrl = MPPI(LinearPlant([1.0, 0.5]), _cfg(), BadSamples())
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), BadSamples())
     x, target = _inputs(B, "cpu", dtype)
     ctrl.reset(B)
     ctrl.U = torch.full((B, H, D), 0.01, dtype=dtype)
@@ -233,7 +235,7 @@ def test_sampling_modes_follow_spec(sampling, include_nominal):
     B, M, sigma = 2, 16, 0.01
     cfg = _cfg(num_samples=M, sampling=sampling, noise_std=sigma,
                include_nominal=include_nominal)
-    ctrl = MPPI(LinearPlant([1.0, 0.5]), cfg, QuadraticCost())
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), cfg, QuadraticCost())
     ctrl.reset(B)
     U0 = 0.02 * torch.randn(B, H, D, generator=torch.Generator().manual_seed(9),
                             dtype=torch.float64)
@@ -249,12 +251,12 @@ def test_sampling_modes_follow_spec(sampling, include_nominal):
         expected = U0[:, None] + sigma * eps
     if include_nominal:
         expected[:, 0] = U0
-    expected = expected.clamp(-cfg.limits.max_increment, cfg.limits.max_increment)
+    expected = expected.clamp(-ctrl.limits.max_increment, ctrl.limits.max_increment)
     torch.testing.assert_close(r.extras["samples"], expected, rtol=0, atol=1e-15)
 
 
 def test_warm_start_shifts_left_and_repeats_last():
-    ctrl = MPPI(LinearPlant([1.0, 0.5]), _cfg(), QuadraticCost())
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), QuadraticCost())
     x, target = _inputs(2, "cpu", torch.float64)
     r = ctrl(x, target, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(ctrl.U[:, :-1], r.U[:, 1:], rtol=0, atol=0)
@@ -274,15 +276,24 @@ def test_preview_of_constant_target_equals_held_target():
     torch.testing.assert_close(ra.U, rb.U, rtol=0, atol=0)
     preview = target.unsqueeze(1) + torch.linspace(0, 3, H, dtype=torch.float64)[None, :, None]
     rc = ctrl_b(x, preview, generator=torch.Generator().manual_seed(2))
-    assert rc.U.shape == (2, H, D)
+    # A preview is tracked step by step: sample costs against x_d[k], by hand.
+    samples = rc.extras["samples"]
+    xk, states = x.unsqueeze(1).expand(-1, samples.shape[1], -1), []
+    for k in range(H):
+        xk = ctrl_b.dynamics(xk, samples[:, :, k])
+        states.append(xk)
+    expected = QuadraticCost()(torch.stack(states, 2), samples, preview[:, None])
+    torch.testing.assert_close(rc.sample_costs, expected, rtol=1e-12, atol=1e-12)
+    held = QuadraticCost()(torch.stack(states, 2), samples, target[:, None, None])
+    assert not torch.allclose(rc.sample_costs, held)
 
 
 @pytest.mark.parametrize("sampling", ["random_walk", "gaussian"])
 def test_bounds_kept_with_theta(device, dtype, sampling):
     limits = ControlLimits(max_increment=0.05, motor_min=-1.0, motor_max=1.0)
     B, M = 3, 256
-    cfg = _cfg(num_samples=M, sampling=sampling, noise_std=0.5, limits=limits)
-    ctrl = MPPI(LinearPlant([20.0, 18.0]), cfg, QuadraticCost()).to(device)
+    cfg = _cfg(num_samples=M, sampling=sampling, noise_std=0.5)
+    ctrl = MPPI(LinearModel(), cfg, QuadraticCost(), limits=limits).to(device)
     theta = torch.tensor([[0.98, -0.99], [1.0, -1.0], [0.0, 0.5]], dtype=dtype, device=device)
     x = torch.zeros(B, D, dtype=dtype, device=device)
     far = torch.tensor([[80.0, -80.0], [80.0, -80.0], [-80.0, 80.0]], dtype=dtype,
@@ -332,9 +343,9 @@ def test_first_action_matches_lqr_optimum(seed):
     horizon, b, q, r, qh = 2, [1.0, 2.0], 1.0, 1.0, 1.0
     x0, xd = [0.0, 0.0], [1.0, -1.0]
     cfg = MPPIConfig(num_samples=4096, horizon=horizon, noise_std=1.0, sampling="gaussian",
-                     adaptive_temperature=True, target_ess_fraction=0.005, compile=False,
-                     limits=ControlLimits(max_increment=10.0))
-    ctrl = MPPI(LinearPlant(b), cfg, QuadraticCost(q, r, qh))
+                     adaptive_temperature=True, target_ess_fraction=0.005, compile=False)
+    ctrl = MPPI(LinearModel(gain=b), cfg, QuadraticCost(q, r, qh),
+                limits=ControlLimits(max_increment=10.0))
     res = ctrl(torch.tensor([x0], dtype=torch.float64), torch.tensor([xd], dtype=torch.float64),
                generator=torch.Generator().manual_seed(seed))
     for d in range(D):
@@ -351,7 +362,7 @@ def test_matches_pytorch_mppi_on_the_same_noise():
     q, r, qh = 0.2, 0.6, 17.0
     eps = torch.randn((1, M, H, 1), generator=torch.Generator().manual_seed(11),
                       dtype=torch.float64)
-    ours = MPPI(LinearPlant([b]), MPPIConfig(num_samples=M, horizon=H, noise_std=sigma,
+    ours = MPPI(LinearModel(gain=(b,)), MPPIConfig(num_samples=M, horizon=H, noise_std=sigma,
                                              temperature=lam, sampling="gaussian",
                                              compile=False), QuadraticCost(q, r, qh))
     res = ours(torch.zeros(1, 1, dtype=torch.float64),
@@ -420,21 +431,26 @@ def test_seeded_runs_identical_and_episodes_independent():
         assert torch.equal(ua, ub)
         assert not torch.equal(ua, uc)
     # One generator for the batch: two identical episodes still draw different noise.
-    ctrl = MPPI(LinearPlant([1.0, 1.0]), _cfg(), QuadraticCost())
+    ctrl = MPPI(LinearModel(gain=(1.0, 1.0)), _cfg(), QuadraticCost())
     r = ctrl(torch.zeros(2, D), torch.ones(2, D), generator=torch.Generator().manual_seed(0))
     assert not torch.allclose(r.extras["samples"][0], r.extras["samples"][1])
 
 
 def test_generator_on_other_device_and_dtype_follow_inputs(device):
-    ctrl = MPPI(LinearPlant([1.0, 0.5]).to(device), _cfg(), QuadraticCost()).to(device)
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)).to(device), _cfg(), QuadraticCost()).to(device)
     x = torch.zeros(2, D, device=device, dtype=torch.float64)
     r = ctrl(x, x + 1, generator=torch.Generator().manual_seed(0))  # CPU generator
     assert r.u.device.type == device.type and r.u.dtype == torch.float64
     assert ctrl.U.dtype == torch.float64 and ctrl.U.device.type == device.type
+    # The noise is the CPU generator's, copied over: Gaussian samples around U = 0.
+    eps = torch.randn((2, 64, H, D), generator=torch.Generator().manual_seed(0),
+                      dtype=torch.float64)
+    expected = (0.02 * eps).clamp(-ctrl.limits.max_increment, ctrl.limits.max_increment)
+    torch.testing.assert_close(r.extras["samples"].cpu(), expected, rtol=0, atol=0)
 
 
 def test_compiled_equals_eager():
-    """The one compiled test (compile is slow): same noise, same numbers (SPEC §6)."""
+    """The one compiled test (compile is slow): same noise, same numbers (docs/method.md §5)."""
     cfg = dict(num_samples=32, horizon=4, sampling="random_walk", adaptive_temperature=True,
                noise_std=0.02)
     x, target = _inputs(2, "cpu", torch.float32)
@@ -491,7 +507,7 @@ def test_no_growth_and_no_graph_over_1000_calls():
 
 
 def test_validation_errors_and_no_update_on_bad_input():
-    ctrl = MPPI(LinearPlant([1.0, 0.5]), _cfg(), QuadraticCost())
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), QuadraticCost())
     x = torch.zeros(2, D)
     ctrl(x, x + 1, generator=torch.Generator().manual_seed(0))
     U_before = ctrl.U.clone()
@@ -519,17 +535,27 @@ def test_validation_errors_and_no_update_on_bad_input():
 
 
 def test_state_dict_round_trip_and_dtype_move():
-    a = MPPI(LinearPlant([1.0, 0.5]), _cfg(), QuadraticCost())
+    a = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), QuadraticCost())
     x = torch.zeros(2, D)
     a(x, x + 1, generator=torch.Generator().manual_seed(0))
-    b = MPPI(LinearPlant([1.0, 0.5]), _cfg(), QuadraticCost())
+    b = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), QuadraticCost())
     b.reset(2)
     b.load_state_dict(a.state_dict())
     assert torch.equal(a.U, b.U) and torch.equal(a.u_prev, b.u_prev)
+    # The loaded warm start is used: same state, same noise -> the same step.
+    ra = a(x, x + 1, generator=torch.Generator().manual_seed(1))
+    rb = b(x, x + 1, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(ra.U, rb.U) and torch.equal(a.U, b.U)
+    U32 = b.U.clone()
     b.double()
-    assert b.U.dtype == torch.float64
+    assert b.U.dtype == torch.float64 and torch.equal(b.U, U32.double())
     r = b(x.double(), x.double() + 1, generator=torch.Generator().manual_seed(0))
     assert r.u.dtype == torch.float64
+    # Gaussian sampling around the converted warm start: sample = U + sigma eps, clipped.
+    eps = torch.randn((2, 64, H, D), generator=torch.Generator().manual_seed(0),
+                      dtype=torch.float64)
+    expected = (U32.double()[:, None] + 0.02 * eps).clamp(-0.2, 0.2)
+    torch.testing.assert_close(r.extras["samples"], expected, rtol=0, atol=1e-15)
 
 
 def test_runs_with_the_shipped_identifier():
@@ -545,7 +571,7 @@ def test_runs_with_the_shipped_identifier():
     for _ in range(3):
         r = ctrl(x, x + 2.0, generator=torch.Generator().manual_seed(0), theta=theta)
         assert torch.isfinite(r.U).all() and torch.isfinite(r.cost).all()
-        assert (r.u.abs() <= ctrl.cfg.limits.max_increment).all()
+        assert (r.u.abs() <= ctrl.limits.max_increment).all()
         with torch.no_grad():
             x = ident(x, r.u)
         theta = theta + r.u
@@ -566,8 +592,8 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
 
     monkeypatch.setattr(torch, "compile", broken_compile)
     x, target = _inputs(2, "cpu", torch.float64)
-    ctrl = MPPI(LinearPlant([1.0, 0.5]), _cfg(compile=True), QuadraticCost())
-    ref = MPPI(LinearPlant([1.0, 0.5]), _cfg(compile=False), QuadraticCost())
+    ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=True), QuadraticCost())
+    ref = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=False), QuadraticCost())
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         r = ctrl(x, target, generator=torch.Generator().manual_seed(0))
     assert not ctrl.compiled and len(calls) == 2  # C++-wrapper inductor, then plain

@@ -1,9 +1,9 @@
-"""Bench-data generator (SPEC §2) and the shipped data set."""
+"""Bench-data generator (docs/method.md §2) and the shipped data set."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
+import runpy
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,14 +21,12 @@ from i2ris_torch.data import (
     motor_sweeps,
 )
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository (tests/data/ -> tests/ -> root)
 
 
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "train" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def _script_main(name: str):
+    """``main`` of ``train/<name>.py``, loaded without running it as ``__main__``."""
+    return runpy.run_path(str(ROOT / "train" / f"{name}.py"), run_name=f"train_{name}")["main"]
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +36,7 @@ def default_data():
 
 def test_make_bench_data_reproduces_shipped_csv_bytes(tmp_path: Path) -> None:
     out = tmp_path / "bench.csv"
-    assert _script("make_bench_data").main(["--out", str(out)]) == 0
+    assert _script_main("make_bench_data")(["--out", str(out)]) == 0
     assert out.read_bytes() == DEFAULT_BENCH_CSV.read_bytes()
 
 
@@ -96,7 +94,9 @@ def test_first_sweep_follows_the_decaying_sine_formula() -> None:
     np.testing.assert_allclose(ramp, ramp[0], rtol=1e-2)  # straight ramp, not a sine
 
 
-def test_calibration_to_the_spec_facts(default_data) -> None:
+def test_calibration_to_the_documented_facts(default_data) -> None:
+    """docs/method.md §2.1: centre slope about 20 deg/rad, about ±45 deg near ±3 rad, 0.5 deg
+    camera noise on the recorded angle."""
     theta, x_true = default_data.theta, default_data.x_true
     for i in range(2):
         centre = np.abs(theta[:, i]) < 0.3

@@ -1,4 +1,4 @@
-"""Tests of the batched linear Kalman step (SPEC §5), cross-checked against filterpy."""
+"""Tests of the batched linear Kalman step (docs/method.md §4), cross-checked against filterpy."""
 
 from __future__ import annotations
 

@@ -102,14 +102,40 @@ def test_leading_batch_shapes(shape: tuple[int, ...]) -> None:
     torch.testing.assert_close(resp.sum(-1), torch.ones(shape[:-1], dtype=torch.float64))
 
 
+def _log_domain_reference(w: np.ndarray, mu: np.ndarray, cov: np.ndarray,
+                          x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """GMR moments of a 1-in/1-out mixture at inputs ``x (n,)`` in numpy float64, with the
+    responsibilities normalised by log-sum-exp: ``(mean (n,), var (n,), h (n, K))``."""
+    s_ii, s_oi, s_oo = cov[:, 0, 0], cov[:, 1, 0], cov[:, 1, 1]
+    log_h = (np.log(w) - 0.5 * np.log(2 * np.pi * s_ii)
+             - 0.5 * (x[:, None] - mu[:, 0]) ** 2 / s_ii)  # (n, K)
+    top = log_h.max(axis=1, keepdims=True)
+    h = np.exp(log_h - top)
+    h /= h.sum(axis=1, keepdims=True)  # log-sum-exp normalisation
+    m_k = mu[:, 1] + s_oi / s_ii * (x[:, None] - mu[:, 0])
+    c_k = s_oo - s_oi**2 / s_ii
+    mean = (h * m_k).sum(1)
+    var = (h * (c_k + (m_k - mean[:, None]) ** 2)).sum(1)
+    return mean, var, h
+
+
 def test_far_inputs_stay_finite() -> None:
     """Log-domain responsibilities: far from every component the densities underflow, the
-    regression must not become 0/0."""
+    regression must not become 0/0; it equals the log-sum-exp reference there."""
     w, mu, cov = random_mixture(5, 2, seed=2)
-    module = GaussianMixtureRegression(torch.tensor(w), torch.tensor(mu), torch.tensor(cov), 1)
+    x = np.array([-1e3, 1e3, 50.0, 0.3])
+    ref_mean, ref_var, ref_h = _log_domain_reference(w / w.sum(), mu, cov, x)
     for dtype in (torch.float32, torch.float64):
-        m, v = module.to(dtype).predict(torch.tensor([[-1e3], [1e3], [50.0]], dtype=dtype))
+        module = GaussianMixtureRegression(torch.tensor(w), torch.tensor(mu), torch.tensor(cov),
+                                           1).to(dtype)
+        inputs = torch.tensor(x[:, None], dtype=dtype)
+        m, v = module.predict(inputs)
         assert torch.isfinite(m).all() and torch.isfinite(v).all() and (v > 0).all()
+        tol = 1e-4 if dtype == torch.float32 else 1e-9
+        np.testing.assert_allclose(m[:, 0].double().numpy(), ref_mean, rtol=tol, atol=tol)
+        np.testing.assert_allclose(v[:, 0].double().numpy(), ref_var, rtol=tol, atol=tol)
+        np.testing.assert_allclose(module.responsibilities(inputs).double().numpy(), ref_h,
+                                   rtol=tol, atol=tol)
 
 
 def test_state_dict_round_trip_into_fresh_module() -> None:

@@ -1,4 +1,9 @@
-"""I2RISPlant: disturbance forms, noise law, limits, assets (SPEC §3)."""
+"""I2RISPlant: disturbance forms, noise law, limits, assets (docs/method.md §2).
+
+``reset``/``step`` return a :class:`~i2ris_torch.types.PlantStep`; the noise law comes from
+:class:`~i2ris_torch.config.NoiseConfig` and the motor range from
+:class:`~i2ris_torch.config.ControlLimits` (docs/method.md §1, §2.3).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,6 @@ import hashlib
 import json
 import math
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,10 +18,12 @@ import pytest
 import torch
 
 from i2ris_torch import I2RISPlant, PlantConfig
+from i2ris_torch.config import ControlLimits, NoiseConfig
 from i2ris_torch.data import DEFAULT_BENCH_CSV
 from i2ris_torch.models.plant import ASSET_DIR, METADATA_FILE, PLANT_FILE
+from i2ris_torch.types import PlantStep
 
-QUIET = PlantConfig(process_noise_coeff=0.0, measurement_noise_var=0.0)
+QUIET = NoiseConfig(process_coeff=0.0, camera_var=0.0)  # no process and no camera noise
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +37,8 @@ def gen(seed: int) -> torch.Generator:
 
 def run(plant: I2RISPlant, seed: int, steps: int = 20, batch: int = 4) -> torch.Tensor:
     u = 0.05 * torch.randn(steps, batch, 2, generator=gen(99), dtype=torch.float64)
-    zs = [plant.reset(batch, generator=gen(seed))]
-    zs += [plant.step(u[k].to(plant.theta.dtype)) for k in range(steps)]
+    zs = [plant.reset(batch, generator=gen(seed)).measurement]
+    zs += [plant.step(u[k].to(plant.theta.dtype)).measurement for k in range(steps)]
     return torch.stack(zs)
 
 
@@ -64,47 +70,93 @@ def test_seeded_runs_identical_and_seeds_differ(plant64: I2RISPlant) -> None:
     assert (a - c).abs().max() > 0.1
 
 
+def _fields(step: PlantStep) -> tuple[torch.Tensor, ...]:
+    return (step.measurement, step.theta, step.state, step.model_output, step.noise_variance)
+
+
 def test_step_generator_overrides_reset_generator(plant64: I2RISPlant) -> None:
     plant64.reset(2, generator=gen(0))
-    z1 = plant64.step(torch.zeros(2, 2, dtype=torch.float64), generator=gen(5))
+    s1 = plant64.step(torch.zeros(2, 2, dtype=torch.float64), generator=gen(5))
     plant64.reset(2, generator=gen(7))
-    z2 = plant64.step(torch.zeros(2, 2, dtype=torch.float64), generator=gen(5))
-    torch.testing.assert_close(z1, z2, rtol=0, atol=0)
+    s2 = plant64.step(torch.zeros(2, 2, dtype=torch.float64), generator=gen(5))
+    for a, b in zip(_fields(s1), _fields(s2), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert (s1.measurement - s1.state).abs().max() > 0  # the camera noise was drawn
 
 
-def test_output_form_noise_law_large_sample(plant64: I2RISPlant) -> None:
+def test_plant_step_reports_the_step_and_stays_valid(plant64: I2RISPlant) -> None:
+    """Every field of the record is the step's value (docs/method.md §2.3); a record kept from
+    an earlier step is not changed by later steps, so a loop can store the history."""
+    theta0 = torch.tensor([[0.4, -0.2], [-1.0, 1.5]], dtype=torch.float64)
+    first = plant64.reset(2, theta0=theta0, generator=gen(11))
+    kept = [t.clone() for t in _fields(first)]
+    torch.testing.assert_close(first.theta, theta0, rtol=0, atol=0)
+    m0 = plant64.mean(theta0)
+    torch.testing.assert_close(first.model_output, m0, rtol=0, atol=0)
+    torch.testing.assert_close(first.noise_variance, 0.02 * m0.abs(), rtol=0, atol=0)
+    u = torch.tensor([[0.1, -0.05], [0.2, 0.0]], dtype=torch.float64)
+    step = plant64.step(u)
+    torch.testing.assert_close(step.theta, theta0 + u, rtol=0, atol=0)
+    m1 = plant64.mean(theta0 + u)
+    torch.testing.assert_close(step.model_output, m1, rtol=0, atol=0)
+    torch.testing.assert_close(step.noise_variance, 0.02 * m1.abs(), rtol=0, atol=0)
+    for got, buf in zip(_fields(step), (plant64.measurement, plant64.theta, plant64.state,
+                                        plant64.model_output, plant64.noise_variance),
+                        strict=True):
+        torch.testing.assert_close(got, buf, rtol=0, atol=0)
+    # W and V were drawn: state differs from the noise-free output, measurement from state
+    assert (step.state - plant64.noise_free_output(step.theta)).abs().min() > 0
+    assert (step.measurement - step.state).abs().min() > 0
+    step.measurement.add_(100.0)  # the record's measurement is the caller's copy
+    assert (plant64.measurement - step.state).abs().max() < 1.0
+    for _ in range(3):
+        plant64.step(u)
+    for a, b in zip(_fields(first), kept, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("noise", [None, NoiseConfig(process_coeff=0.05, camera_var=0.04)],
+                         ids=["default", "custom"])
+def test_output_form_noise_law_large_sample(noise: NoiseConfig | None) -> None:
+    """Q_k = c |x_model| and r = camera_var of the plant's NoiseConfig (docs/method.md §2.3);
+    the default is c = 0.02, r = 0.01."""
+    plant = I2RISPlant.pretrained(dtype=torch.float64, noise=noise)
+    c, r = (0.02, 0.01) if noise is None else (0.05, 0.04)
+    assert (plant.noise.process_coeff, plant.noise.camera_var) == (c, r)
     b = 20000
     theta0 = torch.tensor([0.5, -0.3], dtype=torch.float64)
-    plant64.reset(b, theta0=theta0, generator=gen(3))
+    plant.reset(b, theta0=theta0, generator=gen(3))
     u = torch.tensor([[0.1, -0.2]], dtype=torch.float64).expand(b, 2)
-    z = plant64.step(u)
-    m = plant64.model_output
-    torch.testing.assert_close(plant64.noise_variance, 0.02 * m.abs(), rtol=0, atol=0)
-    torch.testing.assert_close(plant64.load, plant64.load_term(m), rtol=0, atol=0)
-    w = plant64.state - m - plant64.load  # (B, D) the process noise W
+    step = plant.step(u)
+    m = step.model_output
+    torch.testing.assert_close(m, plant.mean(theta0 + u), rtol=0, atol=0)
+    torch.testing.assert_close(step.noise_variance, c * m.abs(), rtol=0, atol=0)
+    torch.testing.assert_close(plant.load, plant.load_term(m), rtol=0, atol=0)
+    w = step.state - m - plant.load  # (B, D) the process noise W
     emp = w.var(dim=0)
-    q = plant64.noise_variance[0]
+    q = step.noise_variance[0]
     assert ((emp / q - 1).abs() < 0.05).all(), (emp, q)
     assert (w.mean(0).abs() < 4 * (q / b).sqrt()).all()
-    v = z - plant64.state
-    r = plant64.cfg.measurement_noise_var
+    v = step.measurement - step.state
     assert ((v.var(0) / r - 1).abs() < 0.05).all()
 
 
 def test_output_form_without_noise_is_mean_plus_load(plant64: I2RISPlant) -> None:
-    plant = I2RISPlant.pretrained(cfg=QUIET, dtype=torch.float64)
+    plant = I2RISPlant.pretrained(dtype=torch.float64, noise=QUIET)
     theta0 = torch.tensor([[0.2, -1.0], [2.0, 3.0]], dtype=torch.float64)
-    z = plant.reset(2, theta0=theta0, generator=gen(0))
+    first = plant.reset(2, theta0=theta0, generator=gen(0))
     m = plant.mean(theta0)
-    torch.testing.assert_close(z, m + 0.03 * m * torch.sin(10 * m * math.pi / 180), rtol=0,
+    torch.testing.assert_close(first.measurement,
+                               m + 0.03 * m * torch.sin(10 * m * math.pi / 180), rtol=0,
                                atol=1e-12)
+    torch.testing.assert_close(first.noise_variance, torch.zeros_like(m), rtol=0, atol=0)
     u = torch.tensor([[0.3, 0.1], [-0.5, 0.7]], dtype=torch.float64)
-    z = plant.step(u)
+    step = plant.step(u)
     expected_theta = torch.tensor([[0.5, -0.9], [1.5, 3.5]], dtype=torch.float64)  # clipped
-    torch.testing.assert_close(plant.theta, expected_theta, rtol=0, atol=1e-15)
-    m = plant.mean(plant.theta)
-    torch.testing.assert_close(z, m + plant.load_term(m), rtol=0, atol=0)
-    torch.testing.assert_close(plant.state, z, rtol=0, atol=0)
+    torch.testing.assert_close(step.theta, expected_theta, rtol=0, atol=1e-15)
+    m = plant.mean(step.theta)
+    torch.testing.assert_close(step.measurement, m + plant.load_term(m), rtol=0, atol=0)
+    torch.testing.assert_close(step.state, step.measurement, rtol=0, atol=0)
 
 
 def test_load_units() -> None:
@@ -114,43 +166,47 @@ def test_load_units() -> None:
     rad = I2RISPlant.pretrained(dtype=torch.float64).load_term(torch.tensor(10.0,
                                                                             dtype=torch.float64))
     assert abs(float(rad) - 0.03 * 10 * math.sin(10 * 10 * math.pi / 180)) < 1e-12
-    assert 0.29 < float(rad) < 0.3  # SPEC §3: about 0.3 deg at 10 deg
+    assert 0.29 < float(rad) < 0.3  # docs/method.md §2: about 0.3 deg at 10 deg
 
 
 def test_increment_form_difference_load(plant64: I2RISPlant) -> None:
-    cfg = replace(QUIET, disturbance="increment")
-    plant = I2RISPlant.pretrained(cfg=cfg, dtype=torch.float64)
+    cfg = PlantConfig(disturbance="increment")
+    plant = I2RISPlant.pretrained(cfg=cfg, dtype=torch.float64, noise=QUIET)
     plant.reset(3, generator=gen(0))
     u = 0.1 * torch.randn(30, 3, 2, generator=gen(1), dtype=torch.float64)
     for k in range(30):
         prev, m_prev = plant.state.clone(), plant.model_output.clone()
-        plant.step(u[k])
-        m = plant.model_output
+        step = plant.step(u[k])
+        m = step.model_output
         expected_load = plant.load_term(m) - plant.load_term(m_prev)
         torch.testing.assert_close(plant.load, expected_load, rtol=0, atol=0)
-        torch.testing.assert_close(plant.state, prev + (m - m_prev) + expected_load)
+        torch.testing.assert_close(step.state, prev + (m - m_prev) + expected_load)
     # without noise the deterministic part equals the output form
     torch.testing.assert_close(plant.state, plant.noise_free_output(plant.theta), atol=1e-10,
                                rtol=0)
 
 
 def test_increment_form_noise_accumulates(plant64: I2RISPlant) -> None:
-    cfg = PlantConfig(disturbance="increment", measurement_noise_var=0.0)
-    plant = I2RISPlant.pretrained(cfg=cfg, dtype=torch.float64)
+    cfg = PlantConfig(disturbance="increment")
+    plant = I2RISPlant.pretrained(cfg=cfg, dtype=torch.float64, noise=NoiseConfig(camera_var=0.0))
     b, steps = 20000, 4
     theta0 = torch.tensor([0.6, -0.6], dtype=torch.float64)
-    plant.reset(b, theta0=theta0, generator=gen(4))
-    total_q = plant.noise_variance[0].clone()
+    step = plant.reset(b, theta0=theta0, generator=gen(4))
+    total_q = step.noise_variance[0].clone()
     for _ in range(steps):
-        plant.step(torch.full((b, 2), 0.05, dtype=torch.float64))
-        total_q += plant.noise_variance[0]
-    walk = plant.state - plant.noise_free_output(plant.theta)  # sum of the W's
+        step = plant.step(torch.full((b, 2), 0.05, dtype=torch.float64))
+        # Q_k = c |m(theta[k+1])| in the increment form (docs/method.md §2.3)
+        torch.testing.assert_close(step.noise_variance, 0.02 * plant.mean(step.theta).abs(),
+                                   rtol=0, atol=0)
+        total_q += step.noise_variance[0]
+    torch.testing.assert_close(step.measurement, step.state, rtol=0, atol=0)  # r = 0
+    walk = step.state - plant.noise_free_output(step.theta)  # sum of the W's
     assert ((walk.var(0) / total_q - 1).abs() < 0.05).all(), (walk.var(0), total_q)
 
 
 def test_increment_form_state_load_pushes_every_step() -> None:
-    cfg = replace(QUIET, disturbance="increment", increment_load="state")
-    plant = I2RISPlant.pretrained(cfg=cfg, dtype=torch.float64)
+    cfg = PlantConfig(disturbance="increment", increment_load="state")
+    plant = I2RISPlant.pretrained(cfg=cfg, dtype=torch.float64, noise=QUIET)
     plant.reset(2, theta0=torch.tensor([0.5, -0.5], dtype=torch.float64))
     for _ in range(5):
         prev = plant.state.clone()
@@ -169,8 +225,33 @@ def test_motor_limits_hold(plant64: I2RISPlant) -> None:
     assert (plant64.theta == 3.5).all()
     plant64.step(torch.full((64, 2), -1e6, dtype=torch.float64))
     assert (plant64.theta == -3.5).all()
-    plant64.reset(2, theta0=torch.tensor([9.0, -9.0], dtype=torch.float64))
-    assert plant64.theta[0].tolist() == [3.5, -3.5]
+    first = plant64.reset(2, theta0=torch.tensor([9.0, -9.0], dtype=torch.float64))
+    assert plant64.theta[0].tolist() == [3.5, -3.5] and first.theta[1].tolist() == [3.5, -3.5]
+    assert (plant64.limits.motor_min, plant64.limits.motor_max) == (-3.5, 3.5)
+
+
+def test_custom_motor_limits() -> None:
+    """The motor range is the plant's ControlLimits (docs/method.md §1), in ``step``,
+    ``reset``, ``motor_angle_for`` and ``monotonicity``."""
+    limits = ControlLimits(motor_min=-1.0, motor_max=2.0)
+    plant = I2RISPlant.pretrained(dtype=torch.float64, noise=QUIET, limits=limits)
+    assert (plant.limits.motor_min, plant.limits.motor_max) == (-1.0, 2.0)
+    first = plant.reset(2, theta0=torch.tensor([[5.0, -5.0], [0.5, 1.9]], dtype=torch.float64))
+    assert first.theta.tolist() == [[2.0, -1.0], [0.5, 1.9]]
+    step = plant.step(torch.tensor([[-0.5, -0.5], [0.3, 0.3]], dtype=torch.float64))
+    assert step.theta.tolist() == [[1.5, -1.0], [0.8, 2.0]]
+    torch.testing.assert_close(step.measurement, plant.noise_free_output(step.theta), rtol=0,
+                               atol=0)
+    far = plant.motor_angle_for(torch.tensor([[500.0, -500.0]], dtype=torch.float64))
+    assert far.tolist() == [[2.0, -1.0]]
+    # inside the range the inversion is the same as with the default range
+    target = torch.tensor([[5.0, -5.0]], dtype=torch.float64)
+    torch.testing.assert_close(plant.noise_free_output(plant.motor_angle_for(target)), target,
+                               rtol=0, atol=1e-9)
+    wide = I2RISPlant.pretrained(dtype=torch.float64)
+    grid = torch.linspace(-1.0, 2.0, 2001, dtype=torch.float64)[:, None].expand(-1, 2)
+    expected = (torch.diff(wide.mean(grid), dim=0) / torch.diff(grid, dim=0)).min(0).values
+    torch.testing.assert_close(plant.monotonicity(), expected, rtol=1e-12, atol=1e-12)
 
 
 def test_motor_angle_for_inverts_the_noise_free_plant(plant64: I2RISPlant) -> None:
@@ -181,8 +262,8 @@ def test_motor_angle_for_inverts_the_noise_free_plant(plant64: I2RISPlant) -> No
     torch.testing.assert_close(plant64.mean(theta_m), target, rtol=0, atol=1e-9)
     far = plant64.motor_angle_for(torch.tensor([[500.0, -500.0]], dtype=torch.float64))
     assert far.tolist() == [[3.5, -3.5]]
-    quiet = I2RISPlant.pretrained(cfg=QUIET, dtype=torch.float64)
-    z = quiet.reset(3, theta0=theta)
+    quiet = I2RISPlant.pretrained(dtype=torch.float64, noise=QUIET)
+    z = quiet.reset(3, theta0=theta).measurement
     torch.testing.assert_close(z, target, rtol=0, atol=1e-9)  # starts at rest on the target
 
 
@@ -208,12 +289,26 @@ def test_device(device: torch.device, dtype: torch.dtype) -> None:
 
 def test_double_moves_episode_state(plant64: I2RISPlant) -> None:
     plant = I2RISPlant.pretrained(dtype=torch.float32)
-    plant.reset(3, generator=gen(0))
+    theta0 = torch.tensor([[0.3, -0.2], [1.0, 2.0], [-2.5, 0.0]])
+    first = plant.reset(3, theta0=theta0, generator=gen(0))
     plant.double()
     for name in ("theta", "state", "model_output", "load", "noise_variance", "measurement",
                  "measurement_noise_var"):
         assert getattr(plant, name).dtype == torch.float64, name
-    assert plant.step(torch.zeros(3, 2, dtype=torch.float64)).dtype == torch.float64
+    # the moved episode state holds the float32 values, and the episode goes on from there
+    torch.testing.assert_close(plant.state, first.state.double(), rtol=0, atol=0)
+    torch.testing.assert_close(plant.theta, first.theta.double(), rtol=0, atol=0)
+    u = torch.tensor([[0.1, 0.1], [-0.2, 0.05], [0.0, -0.1]], dtype=torch.float64)
+    step = plant.step(u, generator=gen(1))
+    assert step.measurement.dtype == torch.float64 and step.state.dtype == torch.float64
+    ref = I2RISPlant.pretrained(dtype=torch.float64)
+    ref.reset(3, theta0=theta0.double())
+    ref_step = ref.step(u, generator=gen(1))
+    torch.testing.assert_close(step.theta, (first.theta.double() + u), rtol=0, atol=0)
+    torch.testing.assert_close(step.measurement, ref_step.measurement, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(plant.measurement_noise_var,
+                               torch.tensor(plant.noise.camera_var, dtype=torch.float64),
+                               rtol=0, atol=1e-9)
 
 
 def test_state_dict_round_trip(plant64: I2RISPlant) -> None:
@@ -249,7 +344,10 @@ def _copy_assets(tmp_path: Path) -> Path:
 
 def test_corrupted_assets_raise_value_error_naming_the_file(tmp_path: Path) -> None:
     good = _copy_assets(tmp_path)
-    assert I2RISPlant.from_directory(good).num_dofs == 2
+    theta = torch.linspace(-3.5, 3.5, 29, dtype=torch.float64)[:, None].expand(-1, 2)
+    torch.testing.assert_close(I2RISPlant.from_directory(good, dtype=torch.float64).mean(theta),
+                               I2RISPlant.pretrained(dtype=torch.float64).mean(theta),
+                               rtol=0, atol=0)
     # truncated plant.pt, no metadata to catch it first
     trunc = _copy_assets(tmp_path / "t")
     data = (trunc / PLANT_FILE).read_bytes()
@@ -286,9 +384,12 @@ def test_save_load_round_trip(tmp_path: Path, plant64: I2RISPlant) -> None:
     plant64.save(tmp_path, {"note": "test"})
     meta = json.loads((tmp_path / METADATA_FILE).read_text())
     assert meta["note"] == "test" and len(meta["plant_sha256"]) == 64
-    again = I2RISPlant.from_directory(tmp_path, dtype=torch.float64)
+    again = I2RISPlant.from_directory(tmp_path, dtype=torch.float64, noise=QUIET)
     theta = torch.from_numpy(np.linspace(-3, 3, 13))[:, None].expand(-1, 2)
     torch.testing.assert_close(again.predict(theta), plant64.predict(theta), rtol=0, atol=0)
+    assert again.noise == QUIET and again.limits == ControlLimits()
+    z = again.reset(13, theta0=theta).measurement
+    torch.testing.assert_close(z, plant64.noise_free_output(theta), rtol=0, atol=0)
 
 
 def test_refit_reproduces_the_shipped_asset(plant64: I2RISPlant) -> None:
@@ -303,9 +404,16 @@ def test_fit_on_given_pairs_and_bad_data() -> None:
 
     theta = np.linspace(-3, 3, 400)[:, None].repeat(2, 1)
     x = 20.0 * np.tanh(theta) + np.sin(7 * theta) * 0.1
-    plant = I2RISPlant.fit(GMRConfig(num_components=4, n_init=1), data=(theta, x))
+    limits = ControlLimits(motor_min=-3.0, motor_max=3.0)
+    plant = I2RISPlant.fit(GMRConfig(num_components=4, n_init=1), data=(theta, x), noise=QUIET,
+                           limits=limits)
     assert plant.num_dofs == 2 and plant.gmrs[0].num_components == 4
+    assert plant.noise == QUIET and plant.limits == limits
     err = plant.mean(torch.from_numpy(theta)).numpy() - 20.0 * np.tanh(theta)
     assert np.abs(err).max() < 1.5
+    step = plant.reset(2, theta0=torch.tensor([[4.0, 0.5], [-4.0, -0.5]], dtype=torch.float64))
+    assert step.theta.tolist() == [[3.0, 0.5], [-3.0, -0.5]]
+    torch.testing.assert_close(step.measurement, plant.noise_free_output(step.theta), rtol=0,
+                               atol=0)
     with pytest.raises(ValueError, match=r"theta and x must both have shape \(T, D\)"):
         I2RISPlant.fit(data=(theta, x[:, :1]))

@@ -1,4 +1,9 @@
-"""Tests of the RBF identifier and its Kalman weight update (SPEC §4-5)."""
+"""Tests of the RBF identifier and its Kalman weight update (docs/method.md §3–4).
+
+:class:`RBFModel` is the fitted structure (standardisation, centres, widths, prior weights,
+noise statistics) and the frozen dynamics; :class:`RBFIdentifier` adds the per-episode weights
+``(B, D, N)`` and covariance ``(B, D, N, N)`` that the Kalman step adapts.
+"""
 
 from __future__ import annotations
 
@@ -10,9 +15,12 @@ import pytest
 import torch
 from sklearn.cluster import KMeans
 
-from i2ris_torch.config import KalmanConfig, RBFConfig
-from i2ris_torch.models.rbf import RBFIdentifier
-from i2ris_torch.types import Dynamics
+from i2ris_torch.config import KalmanConfig, NoiseConfig, RBFConfig
+from i2ris_torch.models.rbf import RBFIdentifier, RBFModel
+from i2ris_torch.noise import increment_variance
+
+ASSET_BUFFERS = ("input_mean", "input_std", "centers", "widths", "prior_weights",
+                 "model_error_var", "residual_var")  # docs/method.md §3
 
 
 def _toy_bench(T: int = 1500, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -31,35 +39,71 @@ def toy_model() -> RBFIdentifier:
     return RBFIdentifier.from_data(x, u, xn, RBFConfig(), KalmanConfig())
 
 
-def _naive_f_hat(model: RBFIdentifier, x: torch.Tensor, u: torch.Tensor,
+def _fresh(toy: RBFIdentifier, kalman: KalmanConfig | None = None, init: str = "pretrained",
+           noise: NoiseConfig | None = None) -> RBFIdentifier:
+    """A new identifier on a placeholder model, filled from ``toy``'s state_dict."""
+    ident = RBFIdentifier(RBFModel(2, 10), kalman, init, noise)
+    ident.load_state_dict(toy.state_dict())
+    return ident
+
+
+def _naive_f_hat(model: RBFModel, x: torch.Tensor, u: torch.Tensor,
                  w: torch.Tensor) -> torch.Tensor:
-    """SPEC §4 written literally: standardise, Gaussian basis, phi^T w. x, u (B, D); w (B, D, N)."""
+    """docs/method.md §3 written literally: standardise, Gaussian basis, phi^T w.
+
+    x, u (..., D), broadcastable; w broadcastable to (..., D, N).
+    """
+    x, u = torch.broadcast_tensors(x, u)
     s = torch.stack([(x - model.input_mean[:, 0]) / model.input_std[:, 0],
-                     (u - model.input_mean[:, 1]) / model.input_std[:, 1]], dim=-1)  # (B, D, 2)
-    d2 = ((s.unsqueeze(-2) - model.centers) ** 2).sum(-1)  # (B, D, N)
+                     (u - model.input_mean[:, 1]) / model.input_std[:, 1]], dim=-1)  # (..., D, 2)
+    d2 = ((s.unsqueeze(-2) - model.centers) ** 2).sum(-1)  # (..., D, N)
     phi = torch.exp(-d2 / (2 * model.widths**2))
     return (phi * w).sum(-1)
 
 
-def test_satisfies_dynamics_protocol_and_shapes(toy_model):
-    m = toy_model
-    assert isinstance(m, Dynamics)
-    x = torch.zeros(3, 2)
-    u = torch.full((3, 2), 0.05)
-    assert m(x, u).shape == (3, 2)
+def test_broadcast_shapes_match_the_literal_formula(toy_model):
+    """Every input layout of docs/method.md §3 gives ``x + f_hat u`` with each episode's
+    weights: (D,) and (B, D) before reset, (B, D), (B, M, D), (B, M, K, D) and broadcast
+    ``(B, 1, D)`` against ``(B, M, D)`` after ``reset(B)``."""
+    m = copy.deepcopy(toy_model).to(torch.float64)
+    g = torch.Generator().manual_seed(3)
+    m.reset(1)
+    x1 = 10 * torch.randn(3, 2, generator=g, dtype=torch.float64)
+    u1 = 0.1 * torch.randn(3, 2, generator=g, dtype=torch.float64)
+    w0 = m.weights[0]
+    torch.testing.assert_close(m(x1, u1), x1 + _naive_f_hat(m.model, x1, u1, w0) * u1,
+                               rtol=1e-12, atol=1e-12)  # one set of weights over any batch
+    torch.testing.assert_close(m(x1[0], u1[0]), m(x1, u1)[0], rtol=0, atol=0)
     m.reset(batch_size=4)
-    assert m.weights.shape == (4, 2, 10) and m.covariance.shape == (4, 2, 10, 10)
-    assert m(torch.zeros(4, 2), torch.zeros(4, 2)).shape == (4, 2)
-    assert m(torch.zeros(4, 7, 2), torch.full((4, 7, 2), 0.1)).shape == (4, 7, 2)
-    assert m.f_hat(torch.zeros(4, 7, 5, 2), torch.zeros(4, 7, 5, 2)).shape == (4, 7, 5, 2)
-    assert m.predict_next(torch.zeros(4, 1, 2), torch.zeros(4, 6, 2)).shape == (4, 6, 2)
+    m.weights.add_(torch.randn(4, 2, 10, generator=g, dtype=torch.float64))  # distinct episodes
+    w = m.weights  # (B, D, N)
+    x = 10 * torch.randn(4, 7, 5, 2, generator=g, dtype=torch.float64)
+    u = 0.1 * torch.randn(4, 7, 5, 2, generator=g, dtype=torch.float64)
+    f4 = _naive_f_hat(m.model, x, u, w[:, None, None])
+    torch.testing.assert_close(m.f_hat(x, u), f4, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(m(x, u), x + f4 * u, rtol=1e-12, atol=1e-12)
+    x3, u3 = x[:, :, 0], u[:, :, 0]
+    torch.testing.assert_close(m(x3, u3), x3 + _naive_f_hat(m.model, x3, u3, w[:, None]) * u3,
+                               rtol=1e-12, atol=1e-12)
+    x2, u2 = x[:, 0, 0], u[:, 0, 0]
+    torch.testing.assert_close(m(x2, u2), x2 + _naive_f_hat(m.model, x2, u2, w) * u2,
+                               rtol=1e-12, atol=1e-12)
+    # (B, 1, D) against (B, M, D): the state broadcasts over the samples
+    xb = x2.unsqueeze(1)
+    pred = m.predict_next(xb, u3)
+    torch.testing.assert_close(pred, xb + _naive_f_hat(m.model, xb, u3, w[:, None]) * u3,
+                               rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(pred, m(xb.expand_as(u3), u3), rtol=0, atol=0)
     with pytest.raises(ValueError, match="leading dim B=4"):
         m(torch.zeros(3, 2), torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="no batch dim but 4 episodes"):
+        m(torch.zeros(2), torch.zeros(2))
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 2\)"):
         m(torch.zeros(4, 3), torch.zeros(4, 3))
     with pytest.raises(ValueError, match="x must have shape"):
         m.update(torch.zeros(3, 2), torch.zeros(3, 2), torch.zeros(3, 2))
-    m.reset(batch_size=1)
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 2\)"):
+        m.model(torch.zeros(4, 3), torch.zeros(4, 3))
 
 
 def test_forward_matches_literal_formula_float64(toy_model):
@@ -69,7 +113,7 @@ def test_forward_matches_literal_formula_float64(toy_model):
     m.weights.add_(torch.randn(5, 2, 10, generator=g, dtype=torch.float64))
     x = 15 * torch.randn(5, 2, generator=g, dtype=torch.float64)
     u = 0.1 * torch.randn(5, 2, generator=g, dtype=torch.float64)
-    f = _naive_f_hat(m, x, u, m.weights)
+    f = _naive_f_hat(m.model, x, u, m.weights)
     torch.testing.assert_close(m.f_hat(x, u), f, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(m(x, u), x + f * u, rtol=1e-12, atol=1e-12)
     # (B, M, D): each episode's weights broadcast over the samples.
@@ -77,11 +121,20 @@ def test_forward_matches_literal_formula_float64(toy_model):
     us = u.unsqueeze(1).expand(5, 3, 2)
     for j in range(3):
         torch.testing.assert_close(m.f_hat(xs, us)[:, j],
-                                   _naive_f_hat(m, xs[:, j], us[:, j], m.weights))
+                                   _naive_f_hat(m.model, xs[:, j], us[:, j], m.weights))
+    # the fitted model alone: the same formula with the prior weights, and its features
+    w0 = m.model.prior_weights
+    torch.testing.assert_close(m.model.f_hat(x, u), _naive_f_hat(m.model, x, u, w0),
+                               rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(m.model.f_hat(x, u, m.weights), f, rtol=1e-12, atol=1e-12)
+    onehot = torch.eye(10, dtype=torch.float64)  # phi_i = f_hat with w = e_i
+    phi = torch.stack([_naive_f_hat(m.model, x, u, onehot[i]) for i in range(10)], -1)
+    torch.testing.assert_close(m.model.features(x, u), phi, rtol=1e-12, atol=1e-12)
 
 
 def test_slope_of_toy_envelope(toy_model):
-    """Pretrained on tanh(20 theta / 45) data: f_hat near the centre ~ 20 deg/rad (SPEC §2).
+    """Pretrained on tanh(20 theta / 45) data: f_hat near the centre ~ 20 deg/rad
+    (docs/method.md §2).
 
     Sine sweeps put (x, u) on an ellipse (|u| largest at x = 0), so evaluate on the data:
     at x = 0 with the sweep's peak increments (0.0565 and 0.0785 rad). Measured: 20.3 / 17.0
@@ -104,7 +157,7 @@ def test_gradcheck_float64(toy_model):
 
 def test_fit_centers_match_sklearn_and_width_rule():
     x, u, xn = _toy_bench()
-    m = RBFIdentifier(2, 10).fit_centers(x, u, seed=0, n_init=10)
+    m = RBFModel(2, 10).fit_centers(x, u, seed=0, n_init=10)
     for d in range(2):
         pair = np.stack([x[:, d], u[:, d]], axis=-1)
         mean, std = pair.mean(0), pair.std(0, ddof=1)
@@ -119,7 +172,7 @@ def test_fit_centers_match_sklearn_and_width_rule():
 
 def test_pretrain_is_ridge_least_squares():
     x, u, xn = _toy_bench()
-    m = RBFIdentifier(2, 10).to(torch.float64).fit_centers(x, u)
+    m = RBFModel(2, 10).to(torch.float64).fit_centers(x, u)
     ridge = 1e-2
     out = m.pretrain(x, u, xn, ridge=ridge)
     xt, ut = torch.tensor(x), torch.tensor(u)
@@ -139,109 +192,182 @@ def test_pretrain_is_ridge_least_squares():
         assert out["rmse"][d] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-10)
         # Camera noise 0.5 deg: the increment carries 2 * 0.25 deg^2; lag-1 finds most of it.
         assert 0.15 < out["noise_var"][d] < 0.3
-    assert torch.allclose(m.weights[0], m.prior_weights)
+        # docs/method.md §3: residual_var = var(e), model_error_var = max(0, var(e) - 2 sigma_v^2)
+        assert float(m.residual_var[d]) == pytest.approx(np.mean(e**2), rel=1e-10)
+        assert float(m.model_error_var[d]) == pytest.approx(
+            max(np.mean(e**2) - 2 * out["noise_var"][d], 0.0), rel=1e-10, abs=1e-15)
+    # a pretrained identifier on this model starts every episode from the ridge weights
+    ident = RBFIdentifier(m)
+    ident.reset(2)
+    assert torch.equal(ident.weights, m.prior_weights.expand(2, 2, 10))
 
 
 def test_reset_prior_copies_and_random_init_is_seeded(toy_model):
-    m = toy_model
+    m = copy.deepcopy(toy_model)
+    prior = m.model.prior_weights
     m.reset(3)
-    assert torch.equal(m.weights, m.prior_weights.expand(3, 2, 10))
+    assert torch.equal(m.weights, prior.expand(3, 2, 10))
     m.weights[0].add_(1.0)  # each episode owns its copy
-    assert torch.equal(m.weights[1], m.prior_weights)
+    assert torch.equal(m.weights[1], prior)
+    assert torch.equal(m.model.prior_weights, toy_model.model.prior_weights)  # model untouched
     eye = torch.eye(10, dtype=torch.float64)
     torch.testing.assert_close(m.covariance, eye.expand(3, 2, 10, 10))
-    r = RBFIdentifier(2, 10, init="random")
-    r.load_state_dict(m.state_dict())
+    r = _fresh(m, init="random")
     r.reset(4, generator=torch.Generator().manual_seed(5))
     w1 = r.weights.clone()
     r.reset(4, generator=torch.Generator().manual_seed(5))
     assert torch.equal(w1, r.weights)
     assert not torch.equal(w1[0], w1[1])
-    m.reset(1)
+    # the paper's w0 ~ N(0, I): the same draws as torch.randn from that generator
+    expected = torch.randn((4, 2, 10), generator=torch.Generator().manual_seed(5),
+                           dtype=r.weights.dtype)
+    assert torch.equal(w1, expected)
+
+
+def test_frozen_model_is_the_identifier_before_any_update(toy_model):
+    """docs/method.md §3: the frozen model (``ident.model``, prior weights) equals the adaptive
+    identifier right after ``reset`` with init="pretrained", does not depend on any batch
+    size, and ``update`` changes the identifier's prediction but never the model's."""
+    g = torch.Generator().manual_seed(21)
+    for dtype in (torch.float32, torch.float64):
+        ident = _fresh(toy_model).to(dtype)
+        model = ident.model
+        x = (10 * torch.randn(6, 5, 2, generator=g, dtype=torch.float64)).to(dtype)
+        u = (0.1 * torch.randn(6, 5, 2, generator=g, dtype=torch.float64)).to(dtype)
+        frozen = model(x, u)  # (B, M, D) with the prior weights
+        torch.testing.assert_close(frozen, x + _naive_f_hat(model, x, u, model.prior_weights) * u)
+        # no batch dependence: any leading shape, any slice, any identifier batch size
+        torch.testing.assert_close(model(x[:2], u[:2]), frozen[:2], rtol=0, atol=0)
+        torch.testing.assert_close(model(x[3, 1], u[3, 1]), frozen[3, 1], rtol=0, atol=0)
+        torch.testing.assert_close(model(x.reshape(30, 2), u.reshape(30, 2)),
+                                   frozen.reshape(30, 2), rtol=0, atol=0)
+        torch.testing.assert_close(model(x[None], u[None])[0], frozen, rtol=0, atol=0)
+        for B in (1, 6):
+            ident.reset(B)
+            torch.testing.assert_close(model(x, u), frozen, rtol=0, atol=0)
+            torch.testing.assert_close(ident(x, u), frozen, rtol=0, atol=0)
+            torch.testing.assert_close(ident.f_hat(x, u), model.f_hat(x, u), rtol=0, atol=0)
+        torch.testing.assert_close(ident(x[:, 0], u[:, 0]), model(x[:, 0], u[:, 0]), rtol=0,
+                                   atol=0)
+        prior = model.prior_weights.clone()
+        for k in range(5):  # the plant's slope is not the toy's: nonzero innovations
+            xk, uk = x[:, k], u[:, k].abs() + 0.05
+            ident.update(xk, uk, xk + 30.0 * uk)
+        adapted = ident(x, u)
+        assert (adapted - frozen).abs().max() > 1e-2, "update did not change the identifier"
+        torch.testing.assert_close(model(x, u), frozen, rtol=0, atol=0)
+        assert torch.equal(model.prior_weights, prior)
+        ident.reset(6)  # a new episode starts from the model again
+        torch.testing.assert_close(ident(x, u), frozen, rtol=0, atol=0)
 
 
 def test_state_dict_round_trip(toy_model):
-    m = toy_model
+    m = copy.deepcopy(toy_model)
     m.reset(3)
     g = torch.Generator().manual_seed(0)
     x = torch.randn(3, 2, generator=g) * 5
     m.update(x, torch.full((3, 2), 0.05), x + 1.0)
-    other = RBFIdentifier(2, 10)
-    other.load_state_dict(m.state_dict())
+    state = m.state_dict()
+    assert set(state) == {"weights", "covariance", *(f"model.{k}" for k in ASSET_BUFFERS)}
+    other = RBFIdentifier(RBFModel(2, 10))
+    other.load_state_dict(state)
     assert other.weights.shape == (3, 2, 10) and other.covariance.dtype == torch.float64
-    for k, v in m.state_dict().items():
+    for k, v in state.items():
         assert torch.equal(other.state_dict()[k], v), k
     xs, us = torch.randn(3, 4, 2, generator=g), torch.randn(3, 4, 2, generator=g) * 0.1
     assert torch.equal(other(xs, us), m(xs, us))
-    m.reset(1)
+    assert torch.equal(other.model(xs, us), m.model(xs, us))  # folded constants rebuilt on load
+    assert not torch.equal(other(xs, us), other.model(xs, us))  # the updated episode state
 
 
 def test_save_load_asset(toy_model, tmp_path):
-    pt, js = toy_model.save(tmp_path / "ident", {"note": "toy"})
-    assert pt.is_file() and js.is_file()
-    loaded = RBFIdentifier.load(tmp_path / "ident", rbf=RBFConfig(init="random"))
+    pt, js = toy_model.model.save(tmp_path / "ident", {"note": "toy"})
+    assert pt == tmp_path / "ident.pt" and js == tmp_path / "ident.json"
+    meta = RBFModel.asset_metadata(pt)
+    assert meta["note"] == "toy" and (meta["num_dofs"], meta["num_basis"]) == (2, 10)
+    model = RBFModel.load(tmp_path / "ident")
+    for k in ASSET_BUFFERS:
+        torch.testing.assert_close(getattr(model, k), getattr(toy_model.model, k), rtol=0,
+                                   atol=0)
+    loaded = RBFIdentifier(model, init="random")
     assert loaded.init == "random"
     x, u = torch.randn(5, 2) * 10, torch.randn(5, 2) * 0.1
-    torch.testing.assert_close(loaded(x, u), toy_model(x, u), rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(loaded.model(x, u), toy_model.model(x, u), rtol=1e-6, atol=1e-5)
+    loaded.reset(5, generator=torch.Generator().manual_seed(0))
+    assert (loaded(x, u) - model(x, u)).abs().max() > 1e-3  # random w0, not the prior
     with pytest.raises(ValueError, match="num_basis"):
-        RBFIdentifier.load(tmp_path / "ident", rbf=RBFConfig(num_basis=12))
+        RBFModel.load(tmp_path / "ident", num_basis=12)
 
 
 def test_load_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="not found"):
-        RBFIdentifier.load(tmp_path / "nothing")
+        RBFModel.load(tmp_path / "nothing")
     (tmp_path / "bad.pt").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="cannot read identifier asset"):
-        RBFIdentifier.load(tmp_path / "bad")
+        RBFModel.load(tmp_path / "bad")
 
 
 def test_shipped_asset_reproduces_from_bench_data():
     """The asset is what train/fit_identifier.py fits on the shipped CSV (float64)."""
-    import json
-    from importlib import resources
-
     from i2ris_torch.data import load_bench_data
 
     x, u, xn = load_bench_data().transitions()
     shipped = RBFIdentifier.pretrained(dtype=torch.float64)
-    assert RBFIdentifier.pretrained().centers.dtype == torch.get_default_dtype()
-    refit = RBFIdentifier.from_data(x, u, xn).double()  # float32 buffers: agree to ~1e-7
-    for k in RBFIdentifier._ASSET_BUFFERS:
-        torch.testing.assert_close(getattr(refit, k), getattr(shipped, k), rtol=1e-6, atol=1e-6)
-    meta = json.loads((resources.files("i2ris_torch") / "assets" / "identifier.json").read_text())
-    pred = shipped(torch.tensor(x), torch.tensor(u))
+    assert RBFIdentifier.pretrained().model.centers.dtype == torch.get_default_dtype()
+    assert RBFModel.pretrained().centers.dtype == torch.get_default_dtype()
+    refit = RBFModel.from_data(x, u, xn).double()  # float32 buffers: agree to ~1e-7
+    bare = RBFModel.pretrained(dtype=torch.float64)
+    for k in ASSET_BUFFERS:
+        torch.testing.assert_close(getattr(refit, k), getattr(shipped.model, k), rtol=1e-6,
+                                   atol=1e-6)
+        torch.testing.assert_close(getattr(bare, k), getattr(shipped.model, k), rtol=0, atol=0)
+    meta = RBFModel.asset_metadata()
+    xt, ut = torch.tensor(x), torch.tensor(u)
+    pred = shipped(xt, ut)
+    torch.testing.assert_close(shipped.model(xt, ut), pred, rtol=0, atol=0)
     rmse = (pred - torch.tensor(xn)).square().mean(0).sqrt()
     np.testing.assert_allclose(rmse.numpy(), meta["fit"]["rmse"], rtol=1e-9)
     assert (rmse < 0.8).all()  # measured 0.745 / 0.744 deg (camera noise alone: ~0.6-0.7)
 
 
 def test_dtype_and_device(toy_model, device, dtype):
-    m = RBFIdentifier(2, 10)
-    m.load_state_dict(toy_model.state_dict())
+    m = _fresh(toy_model)
+    ref = _fresh(toy_model).to(torch.float64)
     m = m.to(device=device, dtype=dtype)
     m.reset(2)
+    ref.reset(2)
     assert m.weights.dtype == dtype and m.covariance.dtype == torch.float64
     assert m.weights.device.type == device.type
-    x = torch.randn(2, 8, 2, device=device, dtype=dtype) * 10
-    u = torch.randn(2, 8, 2, device=device, dtype=dtype) * 0.1
+    g = torch.Generator().manual_seed(8)
+    x64 = torch.randn(2, 8, 2, generator=g, dtype=torch.float64) * 10
+    u64 = torch.randn(2, 8, 2, generator=g, dtype=torch.float64) * 0.1
+    x, u = x64.to(device, dtype), u64.to(device, dtype)
     y = m(x, u)
     assert y.dtype == dtype and y.device.type == device.type
-    step = m.update(x[:, 0], u[:, 0], y[:, 0] + 0.1)
-    assert step.innovation.dtype == dtype and step.skipped.shape == (2, 2)
-    assert torch.isfinite(m.weights).all()
+    # the buffers are the float32 fit, so float64 agrees with itself to rounding only
+    tol = 1e-4 if dtype == torch.float32 else 1e-10
+    torch.testing.assert_close(y.cpu().double(), ref(x64, u64), rtol=tol, atol=tol)
+    xn64 = ref(x64, u64)[:, 0] + 0.1
+    step = m.update(x[:, 0], u[:, 0], xn64.to(device, dtype))
+    ref_step = ref.update(x64[:, 0], u64[:, 0], xn64)
+    assert step.innovation.dtype == dtype and step.skipped.dtype == torch.bool
+    assert not step.skipped.any()
+    torch.testing.assert_close(step.innovation.cpu().double(), ref_step.innovation, rtol=tol,
+                               atol=tol)
+    torch.testing.assert_close(m.weights.cpu().double(), ref.weights, rtol=tol, atol=tol)
+    torch.testing.assert_close(m.covariance.cpu(), ref.covariance, rtol=tol, atol=tol)
+    assert (m.weights.cpu().double() - m.model.prior_weights.cpu().double()).abs().max() > 0
 
 
 def test_batched_update_equals_per_episode_loop(toy_model):
     """B x D episodes in one call == B separate identifiers (float64, 1e-12)."""
     B, steps = 5, 30
     g = torch.Generator().manual_seed(11)
-    batched = RBFIdentifier(2, 10, init="random")
-    batched.load_state_dict(toy_model.state_dict())
-    batched = batched.to(torch.float64)
+    batched = _fresh(toy_model, init="random").to(torch.float64)
     batched.reset(B, generator=torch.Generator().manual_seed(0))
     singles = []
     for b in range(B):
-        s = RBFIdentifier(2, 10).to(torch.float64)
+        s = RBFIdentifier(RBFModel(2, 10)).to(torch.float64)
         s.load_state_dict(batched.state_dict())
         s.reset(1)
         s.weights.copy_(batched.weights[b : b + 1])
@@ -262,13 +388,12 @@ def test_batched_update_equals_per_episode_loop(toy_model):
 
 @pytest.mark.parametrize("preset", ["paper", "default"])
 def test_ratio_and_increment_forms_agree(toy_model, preset):
-    """Same information (SPEC §5): ratio z = dx/u, H = phi, R/u^2 == increment z = dx, H = u phi."""
+    """Same information (docs/method.md §4): ratio z = dx/u, H = phi, R/u^2 == increment
+    z = dx, H = u phi."""
     g = torch.Generator().manual_seed(4)
     models = {}
     for form in ("increment", "ratio"):
-        m = RBFIdentifier(2, 10, KalmanConfig(preset=preset, measurement=form))
-        m.load_state_dict(toy_model.state_dict())
-        m = m.to(torch.float64)
+        m = _fresh(toy_model, KalmanConfig(preset=preset, measurement=form)).to(torch.float64)
         m.reset(3)
         models[form] = m
     for _ in range(40):
@@ -282,49 +407,58 @@ def test_ratio_and_increment_forms_agree(toy_model, preset):
                                rtol=1e-7, atol=1e-7)
 
 
-def test_presets_and_overrides(toy_model):
+@pytest.mark.parametrize("noise", [None, NoiseConfig(process_coeff=0.05, camera_var=0.3)],
+                         ids=["default_noise", "custom_noise"])
+def test_presets_and_overrides(toy_model, noise):
+    """docs/method.md §4: the default preset's R = model_error_var + c (|x| + |x_next|) + 2 r
+    with c, r from the identifier's NoiseConfig (default c = 0.02, r = 0.01)."""
     x = torch.tensor([[10.0, -5.0]], dtype=torch.float64)
     xn = torch.tensor([[11.0, -4.0]], dtype=torch.float64)
-    m = RBFIdentifier(2, 10).to(torch.float64)
-    m.load_state_dict(toy_model.state_dict())
-    k = m.kalman
-    mev = m.model_error_var
-    expected = mev + k.noise_law_coeff * (x.abs() + xn.abs()) + 2 * k.camera_noise_var
-    torch.testing.assert_close(m._increment_variance(x, xn), expected)
+    m = _fresh(toy_model, noise=noise).to(torch.float64)
+    c, r = (0.02, 0.01) if noise is None else (0.05, 0.3)
+    assert (m.noise.process_coeff, m.noise.camera_var) == (c, r)
+    mev = m.model.model_error_var
+    assert (mev > 0).all()  # the term is present in R
+    expected = mev + c * (x.abs() + xn.abs()) + 2 * r
+    torch.testing.assert_close(increment_variance(x, xn, m.noise, mev), expected)
     # One default-preset step from P0 = I: S = H^T (I + 1e-4 I) H + R.
     u = torch.tensor([[0.05, 0.05]], dtype=torch.float64)
     m.reset(1)
     step = m.update(x, u, xn)
-    H = u.unsqueeze(-1) * _basis(m, x, u)
+    H = u.unsqueeze(-1) * _basis(m.model, x, u)
     S = (1 + 1e-4) * (H * H).sum(-1) + expected
     torch.testing.assert_close(step.innovation_variance, S, rtol=1e-12, atol=1e-12)
-    # Paper preset: R' = 0.1 in ratio units, Q' = 0.07, P0 = I.
-    p = RBFIdentifier(2, 10, KalmanConfig(preset="paper", measurement="ratio")).to(torch.float64)
-    p.load_state_dict(toy_model.state_dict())
+    # kalman.model_error_var overrides the value stored with the model
+    e = _fresh(toy_model, KalmanConfig(model_error_var=0.5), noise=noise).to(torch.float64)
+    e.reset(1)
+    step = e.update(x, u, xn)
+    S = (1 + 1e-4) * (H * H).sum(-1) + 0.5 + c * (x.abs() + xn.abs()) + 2 * r
+    torch.testing.assert_close(step.innovation_variance, S, rtol=1e-12, atol=1e-12)
+    # Paper preset: R' = 0.1 in ratio units, Q' = 0.07, P0 = I (the noise law is not used).
+    p = _fresh(toy_model, KalmanConfig(preset="paper", measurement="ratio"),
+               noise=noise).to(torch.float64)
     p.reset(1)
     step = p.update(x, u, xn)
-    S = 1.07 * (_basis(p, x, u) ** 2).sum(-1) + 0.1
+    S = 1.07 * (_basis(p.model, x, u) ** 2).sum(-1) + 0.1
     torch.testing.assert_close(step.innovation_variance, S, rtol=1e-12, atol=1e-12)
     # Explicit values override the preset.
-    o = RBFIdentifier(2, 10, KalmanConfig(preset="paper", p0=2.0, process_noise=0.0,
-                                          measurement_noise=0.3)).to(torch.float64)
-    o.load_state_dict(toy_model.state_dict())
+    o = _fresh(toy_model, KalmanConfig(preset="paper", p0=2.0, process_noise=0.0,
+                                       measurement_noise=0.3), noise=noise).to(torch.float64)
     o.reset(1)
     torch.testing.assert_close(o.covariance[0, 0], 2.0 * torch.eye(10, dtype=torch.float64))
     step = o.update(x, u, xn)
-    H = u.unsqueeze(-1) * _basis(o, x, u)
+    H = u.unsqueeze(-1) * _basis(o.model, x, u)
     torch.testing.assert_close(step.innovation_variance, 2.0 * (H * H).sum(-1) + 0.3)
 
 
-def _basis(m: RBFIdentifier, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+def _basis(m: RBFModel, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     eye = torch.eye(10, dtype=x.dtype).expand(2, 10, 10)  # (D, N, N)
     return torch.stack([_naive_f_hat(m, x, u, eye[:, i].unsqueeze(0)) for i in range(10)], -1)
 
 
 def test_skip_and_never_nan_float32_1e5_updates(toy_model):
     """10^5 float32 updates (B = 1000 x D = 2 x 50 steps) with exact zeros and NaNs."""
-    m = RBFIdentifier(2, 10, init="random")
-    m.load_state_dict(toy_model.state_dict())
+    m = _fresh(toy_model, init="random")
     m.reset(1000, generator=torch.Generator().manual_seed(0))
     g = torch.Generator().manual_seed(1)
     x = torch.zeros(1000, 2)
@@ -351,16 +485,19 @@ def test_skip_and_never_nan_float32_1e5_updates(toy_model):
 
 def test_compiles_fullgraph(toy_model):
     """No data-dependent Python branching or .item() in forward (torch.compile-friendly)."""
-    m = RBFIdentifier(2, 10)
-    m.load_state_dict(toy_model.state_dict())
+    m = _fresh(toy_model)
     m.reset(2)
+    m.weights.add_(0.5)  # adaptive and frozen predictions differ
     x, u = torch.randn(2, 16, 2) * 10, torch.randn(2, 16, 2) * 0.1
     compiled = torch.compile(m, fullgraph=True, dynamic=False)
     torch.testing.assert_close(compiled(x, u), m(x, u), rtol=1e-6, atol=1e-5)
+    frozen = torch.compile(m.model, fullgraph=True, dynamic=False)
+    torch.testing.assert_close(frozen(x, u), m.model(x, u), rtol=1e-6, atol=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------
-# On the plant (SPEC §3 default: output disturbance, load 0.03 x sin(10 x [rad]) switched on)
+# On the plant (docs/method.md §2 default: output disturbance, load 0.03 x sin(10 x [rad])
+# switched on)
 #
 # Measured (shipped assets, float64, B = 16 episodes, last 100 of 400 steps, one-step RMSE of
 # the measured z [deg] pooled per DoF pitch/yaw; seeds 0 | 1; amp = 0.05 as in the tests):
@@ -403,7 +540,7 @@ def _plant_run(seed: int, batch: int = 16, steps: int = 400,
 
     plant = I2RISPlant.pretrained(dtype=torch.float64)
     assert plant.cfg.load_coeff > 0
-    z = plant.reset(batch, generator=torch.Generator().manual_seed(seed))
+    z = plant.reset(batch, generator=torch.Generator().manual_seed(seed)).measurement
     idents, frozens = {}, {}
     for name, (kalman, init) in _PLANT_CASES.items():
         ident = RBFIdentifier.pretrained(kalman, RBFConfig(init=init), dtype=torch.float64)
@@ -415,7 +552,7 @@ def _plant_run(seed: int, batch: int = 16, steps: int = 400,
     for _ in range(steps):
         theta = plant.theta.clone()
         eps = torch.randn(batch, 2, generator=gu, dtype=torch.float64)
-        z_next = plant.step((-0.05 * theta + amp * eps).clamp(-0.2, 0.2))
+        z_next = plant.step((-0.05 * theta + amp * eps).clamp(-0.2, 0.2)).measurement
         u = plant.theta - theta  # the applied increment (after motor clipping)
         for name, ident in idents.items():
             err_frz[name].append(z_next - frozens[name](z, u))
@@ -452,7 +589,8 @@ def test_plant_pretrained_default_preset_never_worse(plant_runs, seed):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_plant_paper_preset_chases_noise(plant_runs, seed):
-    """SPEC §5: the paper's R' = 0.1 is far below the noise on z = dx/u in deg/rad units, so the
-    filter chases measurement noise and one-step prediction degrades (kept, reported)."""
+    """docs/method.md §4: the paper's R' = 0.1 is far below the noise on z = dx/u in deg/rad
+    units, so the filter chases measurement noise and one-step prediction degrades (kept,
+    reported)."""
     upd, frz, _ = plant_runs[seed]["paper"]
     assert (upd > frz).all(), (upd, frz)

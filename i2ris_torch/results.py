@@ -1,0 +1,235 @@
+"""``results.csv`` (one row per episode), run folders and resuming an interrupted run.
+
+A row holds one episode of one controller: its reference, repeat and seed, the RMSE per DoF
+of the true tip angle and of the measurement, the noise floor and their ratio
+(``docs/method.md`` §8), the identifier's one-step error, the mean ESS, data faults, and the
+time per control step.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .config import ConfigError, ExperimentConfig, RunConfig, config_to_dict, load_config
+from .sim import SimResult
+from .types import DOF_NAMES
+
+__all__ = [
+    "CSV_COLUMNS",
+    "TIMING_COLUMNS",
+    "episode_rows",
+    "write_results_csv",
+    "read_results_csv",
+    "make_run_dir",
+    "check_resume",
+    "complete_rows",
+]
+
+CSV_COLUMNS = (
+    "controller",
+    "reference",
+    "repeat",
+    "seed",
+    "rmse_pitch",
+    "rmse_yaw",
+    "rmse_meas_pitch",
+    "rmse_meas_yaw",
+    "floor_pitch",
+    "floor_yaw",
+    "ratio_pitch",
+    "ratio_yaw",
+    "ess_mean",
+    "ident_err_pitch",
+    "ident_err_yaw",
+    "dropped",
+    "skipped_updates",
+    "ms_per_step",
+    "batched_us_per_episode_step",
+)
+TIMING_COLUMNS = ("ms_per_step", "batched_us_per_episode_step")
+_INT_COLUMNS = ("repeat", "seed", "dropped", "skipped_updates")
+_STR_COLUMNS = ("controller", "reference")
+
+
+def nan_mean(t: torch.Tensor) -> float:
+    """Mean of the finite entries (NaN when there are none)."""
+    v = t[torch.isfinite(t)]
+    return float(v.mean()) if v.numel() else float("nan")
+
+
+def episode_rows(
+    name: str,
+    sim: SimResult,
+    layout: Sequence[tuple[str, int]],
+    seed: int,
+    batched_us: float,
+) -> list[dict[str, Any]]:
+    """One row per episode ``b`` of ``sim``; ``layout[b]`` is its (reference, repeat).
+
+    ``ms_per_step`` is NaN until the timing runs fill it in.
+    """
+    rows = []
+    rm, rmz, fl = sim.rmse.cpu(), sim.rmse_measured.cpu(), sim.noise_floor.cpu()
+    ierr = torch.sqrt(
+        torch.nanmean(sim.identifier_error.cpu().double().square(), dim=1)
+    )  # (B, D)
+    for b, (ref, rep) in enumerate(layout):
+        row: dict[str, Any] = {"controller": name, "reference": ref, "repeat": rep, "seed": seed}
+        for d, dof in enumerate(DOF_NAMES):
+            row[f"rmse_{dof}"] = float(rm[b, d])
+            row[f"rmse_meas_{dof}"] = float(rmz[b, d])
+            row[f"floor_{dof}"] = float(fl[b, d])
+            row[f"ratio_{dof}"] = float(rm[b, d] / fl[b, d]) if fl[b, d] > 0 else float("nan")
+            row[f"ident_err_{dof}"] = float(ierr[b, d])
+        row["ess_mean"] = nan_mean(sim.ess[b].cpu())
+        row["dropped"] = int(sim.dropped[b].sum())
+        row["skipped_updates"] = int(sim.skipped_updates[b].sum())
+        row["ms_per_step"] = float("nan")
+        row["batched_us_per_episode_step"] = batched_us
+        rows.append(row)
+    return rows
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.6g}"
+    return v
+
+
+def write_results_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """Write ``rows`` atomically (a temporary file, then a rename)."""
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: _fmt(r[k]) for k in CSV_COLUMNS})
+    tmp.replace(path)
+
+
+def read_results_csv(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a ``results.csv`` with their types back (``nan`` for missing numbers).
+
+    Raises:
+        ValueError: the file is not a results table of this version (names the file).
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="") as fh:
+            reader = csv.DictReader(fh)
+            if reader.fieldnames is None:
+                return []
+            if tuple(reader.fieldnames) != CSV_COLUMNS:
+                raise ValueError(f"{path}: columns {reader.fieldnames} are not {list(CSV_COLUMNS)}")
+            rows = []
+            for line, raw in enumerate(reader, start=2):
+                row: dict[str, Any] = {}
+                for key in CSV_COLUMNS:
+                    value = raw[key]
+                    if value is None:
+                        raise ValueError(f"{path}: line {line} is truncated")
+                    if key in _STR_COLUMNS:
+                        row[key] = value
+                    elif key in _INT_COLUMNS:
+                        row[key] = int(value)
+                    else:
+                        row[key] = float(value)
+                rows.append(row)
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: cannot read results ({err})") from None
+    except ValueError as err:
+        if str(err).startswith(str(path)):
+            raise
+        raise ValueError(f"{path}: bad value in results ({err})") from None
+    return rows
+
+
+def make_run_dir(root: str | Path, name: str, out: str | Path | None = None) -> Path:
+    """A new run folder: ``out`` (must not exist or be empty) or ``root/name-<time>[-n]``."""
+    if out is not None:
+        p = Path(out)
+        if p.exists() and (not p.is_dir() or any(p.iterdir())):
+            raise ValueError(f"--out {p}: folder exists and is not empty; choose a new one")
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path(root) / f"{name}-{stamp}"
+    p, n = base, 1
+    while p.exists():
+        p = base.with_name(f"{base.name}-{n}")
+        n += 1
+    p.mkdir(parents=True)
+    return p
+
+
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+    """Dotted key of the first difference between two ``config_to_dict`` views."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in list(a) + [k for k in b if k not in a]:
+            sub = f"{prefix}.{key}" if prefix else str(key)
+            if key not in a or key not in b:
+                return sub
+            found = _first_difference(a[key], b[key], sub)
+            if found is not None:
+                return found
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            found = _first_difference(x, y, f"{prefix}[{i}]")
+            if found is not None:
+                return found
+        return None
+    return None if a == b else (prefix or "(top level)")
+
+
+def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
+    """Check that ``run_dir`` is a run folder of exactly ``cfg``; return its finished rows.
+
+    Raises:
+        ConfigError: no ``config.yaml`` there, or it differs from ``cfg`` (names the first
+            differing key).
+        ValueError: ``run_dir`` is not a folder, or its ``results.csv`` is unreadable.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"--resume {run_dir}: not a run folder")
+    saved_path = run_dir / "config.yaml"
+    if not saved_path.is_file():
+        raise ConfigError("no config.yaml: not a run folder, cannot resume", path=str(saved_path))
+    saved = load_config(saved_path)
+    if saved != cfg:
+        key = _first_difference(config_to_dict(saved), config_to_dict(cfg))
+        raise ConfigError(
+            "differs from the resolved config; resume needs the same config and overrides "
+            "(or start a new run folder)", key=key, path=str(saved_path),
+        )
+    csv_path = run_dir / "results.csv"
+    return read_results_csv(csv_path) if csv_path.is_file() else []
+
+
+def complete_rows(
+    previous: Sequence[dict[str, Any]],
+    name: str,
+    seed: int,
+    layout: Sequence[tuple[str, int]],
+    exp: ExperimentConfig,
+) -> list[dict[str, Any]] | None:
+    """The earlier rows of controller ``name`` and ``seed`` if they hold every episode of
+    ``layout`` (and their timing when timing runs are on), in layout order; else ``None``."""
+    by_key = {(r["reference"], r["repeat"]): r for r in previous
+              if r["controller"] == name and r["seed"] == seed}
+    if any(k not in by_key for k in layout):
+        return None
+    rows = [by_key[k] for k in layout]
+    if seed == exp.seeds[0]:
+        timed = min(exp.timing_episodes, exp.repeats)
+        if any(r["repeat"] < timed and not math.isfinite(r["ms_per_step"]) for r in rows):
+            return None  # interrupted during its timing runs: run it again
+    return rows

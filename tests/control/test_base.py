@@ -1,0 +1,325 @@
+"""Tests of what the controllers share: ``control/base.py`` and ``control/compiled.py``.
+
+Validation at the public boundary (every error names the argument and the shapes), the
+rollout against a hand loop, cost broadcasting, warm-start shift, projection onto the limits,
+the finiteness check (up front or inside the step) and compile with eager fallback.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from torch import nn
+
+from i2ris_torch.config import ControlLimits, MPCConfig, MPPIConfig
+from i2ris_torch.control.base import (
+    ControllerBase,
+    finite_flags,
+    per_dof_cost,
+    project_controls,
+    rollout,
+    shift_warm_start,
+    standard_normal,
+)
+from i2ris_torch.control.compiled import (
+    CompiledFunction,
+    canonical_strides,
+    compile_candidates,
+    with_own_code,
+)
+from i2ris_torch.control.cost import QuadraticCost
+from i2ris_torch.control.mpc import GradientMPC
+from i2ris_torch.control.mppi import MPPI
+from i2ris_torch.types import ControlResult
+from tests.helpers import LinearModel
+
+H, D = 5, 2
+F64 = torch.float64
+
+
+class Nonlinear(nn.Module):
+    """``x + g·sin(0.1 x)·u + u^2``: elementwise, so a hand loop reproduces it exactly."""
+
+    def forward(self, x, u):
+        return x + 20.0 * torch.sin(0.1 * x) * u + u * u
+
+
+class HoldController(ControllerBase):
+    """Applies the warm start's first control and shifts it; ``in_step`` reports the
+    finiteness flags from the "step" like MPPI does."""
+
+    def __init__(self, in_step: bool = False, forget_flags: bool = False) -> None:
+        super().__init__(LinearModel(), QuadraticCost(), H, ControlLimits())
+        self._finite_in_step = in_step
+        self.forget_flags = forget_flags
+        self.calls = 0
+
+    def _solve(self, x, target, generator, theta):
+        self.calls += 1
+        U = self._nominal(x) + 0.01
+        _, cost, states = self.evaluate(x, U, self.expand_target(x, target))
+        result = ControlResult(u=U[:, 0], U=U, cost=cost, predicted=states)
+        flags = None if self.forget_flags else finite_flags(x, target)
+        return result, {"U": shift_warm_start(U)}, flags if self._finite_in_step else None
+
+
+# ------------------------------------------------------------------------------------------
+# Validation
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("make", [
+    lambda: HoldController(),
+    lambda: MPPI(LinearModel(), MPPIConfig(horizon=H, num_samples=8, compile=False)),
+    lambda: GradientMPC(LinearModel(), MPCConfig(horizon=H, max_iterations=5)),
+], ids=["base", "mppi", "mpc"])
+def test_validation_errors_name_the_argument_and_shape(make):
+    ctrl = make()
+    x = torch.zeros(2, D, dtype=F64)
+    cases = [
+        ((torch.zeros(2, dtype=F64), torch.zeros(2, dtype=F64)), {},
+         r"x must have shape \(B, D\), got \(2,\)"),
+        ((torch.zeros(2, D, dtype=torch.long), x), {}, "x must be a floating-point tensor"),
+        ((x, torch.zeros(3, D, dtype=F64)), {},
+         r"target must have shape \(2, 2\) or \(B, H=5, D\), got \(3, 2\)"),
+        ((x, torch.zeros(2, H + 1, D, dtype=F64)), {},
+         r"preview target must have shape \(2, 5, 2\), got \(2, 6, 2\)"),
+        ((x, torch.zeros(2, D, 1, 1, dtype=F64)), {},
+         r"target must be \(B, D\) or \(B, H, D\), got \(2, 2, 1, 1\)"),
+        ((x, x), {"theta": torch.zeros(3, D, dtype=F64)},
+         r"theta must have shape \(2, 2\), got \(3, 2\)"),
+    ]
+    for args, kw, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            ctrl(*args, **kw)
+    # Nothing was sized or written by a rejected call.
+    assert ctrl.U.numel() == 0
+    ctrl.reset(3)
+    with pytest.raises(ValueError, match=r"holds U of shape \(3, 5, 2\); call reset\("
+                                         r"batch_size=2, num_dofs=2\)"):
+        ctrl(x, x)
+    with pytest.raises(ValueError, match="batch_size and num_dofs must be >= 1, got 0, 2"):
+        ctrl.reset(0)
+
+
+@pytest.mark.parametrize("in_step", [False, True])
+def test_non_finite_inputs_raise_and_update_nothing(in_step):
+    ctrl = HoldController(in_step=in_step)
+    x = torch.zeros(2, D, dtype=F64)
+    ctrl(x, x + 1)
+    U_before = ctrl.U.clone()
+    calls = ctrl.calls
+    bad = x.clone()
+    bad[1, 0] = float("inf")
+    with pytest.raises(ValueError, match="x contains NaN or inf"):
+        ctrl(bad, x)
+    with pytest.raises(ValueError, match="target contains NaN or inf"):
+        ctrl(x, torch.full((2, H, D), float("nan"), dtype=F64))
+    assert torch.equal(ctrl.U, U_before)
+    # Checked up front: the hook never ran; checked in the step: it ran, nothing was kept.
+    assert ctrl.calls == calls + (2 if in_step else 0)
+    r = ctrl(x, x + 1)
+    torch.testing.assert_close(r.U, U_before + 0.01, rtol=0, atol=0)
+
+
+def test_in_step_check_without_flags_is_an_error():
+    ctrl = HoldController(in_step=True, forget_flags=True)
+    x = torch.zeros(1, D, dtype=F64)
+    with pytest.raises(RuntimeError, match="returned no finiteness flags"):
+        ctrl(x, x)
+
+
+def test_first_call_sizes_the_warm_start_and_shifts_it():
+    ctrl = HoldController()
+    x = torch.zeros(2, D, dtype=F64)
+    r = ctrl(x, x + 1)
+    assert torch.equal(r.U, torch.full((2, H, D), 0.01, dtype=F64))
+    ctrl.U = torch.arange(2 * H * D, dtype=F64).view(2, H, D)
+    r = ctrl(x, x + 1)
+    expected = torch.arange(2 * H * D, dtype=F64).view(2, H, D) + 0.01
+    assert torch.equal(r.U, expected)
+    assert torch.equal(ctrl.U[:, :-1], expected[:, 1:])
+    assert torch.equal(ctrl.U[:, -1], expected[:, -1])
+
+
+def test_controllers_use_the_base_forward():
+    assert MPPI.forward is ControllerBase.forward
+    assert GradientMPC.forward is ControllerBase.forward
+
+
+# ------------------------------------------------------------------------------------------
+# Pure functions
+# ------------------------------------------------------------------------------------------
+
+
+def test_rollout_equals_a_hand_loop():
+    g = torch.Generator().manual_seed(0)
+    B, M = 3, 4
+    x = 10.0 * torch.randn(B, D, generator=g, dtype=F64)
+    U = 0.1 * torch.randn(B, M, H, D, generator=g, dtype=F64)
+    dyn = Nonlinear()
+    states = rollout(dyn, x, U)
+    expected = torch.empty(B, M, H, D, dtype=F64)
+    for b in range(B):
+        for m in range(M):
+            xk = x[b]
+            for k in range(H):
+                xk = xk + 20.0 * torch.sin(0.1 * xk) * U[b, m, k] + U[b, m, k] * U[b, m, k]
+                expected[b, m, k] = xk
+    assert torch.equal(states, expected)
+    # One sequence per episode (B, H, D): the same numbers as sample 0.
+    assert torch.equal(rollout(dyn, x, U[:, 0]), expected[:, 0])
+
+
+def test_rollout_rejects_dynamics_of_the_wrong_shape():
+    with pytest.raises(ValueError, match=r"dynamics\(x, u\) must return shape \(2, 3, 2\), "
+                                         r"got \(2, 3\)"):
+        rollout(lambda x, u: (x + u).sum(-1), torch.zeros(2, D), torch.zeros(2, 3, H, D))
+
+
+def test_per_dof_cost_broadcasts_a_joint_cost():
+    per = torch.arange(6.0).view(3, 2)
+    assert per_dof_cost(per, (3, 2)) is per
+    joint = torch.tensor([1.0, 2.0, 3.0])
+    assert torch.equal(per_dof_cost(joint, (3, 2)),
+                       torch.tensor([[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]))
+    with pytest.raises(ValueError, match=r"cost must return shape \(3, 2\) \(per DoF\) or "
+                                         r"\(3,\) \(joint\), got \(3, 4\)"):
+        per_dof_cost(torch.zeros(3, 4), (3, 2))
+
+
+def test_evaluate_objective_of_joint_and_per_dof_costs():
+    class Joint(nn.Module):
+        def forward(self, states, controls, targets):
+            return QuadraticCost()(states, controls, targets).sum(-1)
+
+    x = torch.tensor([[1.0, -2.0]], dtype=F64)
+    U = torch.full((1, H, D), 0.01, dtype=F64)
+    targets = torch.zeros(1, H, D, dtype=F64)
+    per = HoldController()
+    J, cost, states = per.evaluate(x, U, targets)
+    expected = QuadraticCost()(states, U, targets)
+    assert torch.equal(cost, expected) and torch.equal(J, expected.sum(-1))
+    joint = HoldController()
+    joint.cost = Joint()
+    Jj, costj, _ = joint.evaluate(x, U, targets)
+    assert torch.equal(Jj, expected.sum(-1)) and torch.equal(costj, Jj[:, None].expand(1, D))
+
+
+def test_shift_warm_start_values():
+    U = torch.arange(12.0).view(1, 6, 2)
+    expected = torch.tensor([[[2.0, 3], [4, 5], [6, 7], [8, 9], [10, 11], [10, 11]]])
+    assert torch.equal(shift_warm_start(U), expected)
+
+
+def test_project_controls_equals_step_by_step_clipping():
+    limits = ControlLimits(max_increment=0.2, motor_min=-1.0, motor_max=1.0)
+    g = torch.Generator().manual_seed(1)
+    U = 0.3 * torch.randn(2, 3, H, D, generator=g, dtype=F64)
+    theta = torch.tensor([[0.9, -0.95], [0.0, 1.0]], dtype=F64)
+    out = project_controls(U, limits, theta)
+    for b in range(2):
+        for m in range(3):
+            angle = theta[b].clone()
+            for k in range(H):
+                u = U[b, m, k].clamp(-0.2, 0.2)
+                nxt = (angle + u).clamp(-1.0, 1.0)
+                assert torch.equal(out[b, m, k], nxt - angle)
+                angle = nxt
+    assert torch.equal(project_controls(U, limits), U.clamp(-0.2, 0.2))
+
+
+def test_finite_flags_values():
+    x = torch.zeros(2, D)
+    bad = x.clone()
+    bad[0, 0] = float("nan")
+    assert finite_flags(x, x).tolist() == [True, True]
+    assert finite_flags(bad, x).tolist() == [False, True]
+    assert finite_flags(x, bad).tolist() == [True, False]
+
+
+def test_standard_normal_per_batch_and_per_episode_generators():
+    like = torch.zeros(1, dtype=F64)
+    one = standard_normal((2, 3, 4), torch.Generator().manual_seed(5), like)
+    assert torch.equal(one, torch.randn(2, 3, 4, generator=torch.Generator().manual_seed(5),
+                                        dtype=F64))
+    gens = [torch.Generator().manual_seed(s) for s in (1, 2)]
+    per = standard_normal((2, 3, 4), gens, like)
+    for b, s in enumerate((1, 2)):
+        assert torch.equal(per[b], torch.randn(3, 4, generator=torch.Generator().manual_seed(s),
+                                               dtype=F64))
+    with pytest.raises(ValueError, match="one torch.Generator or B=2 generators, got 1"):
+        standard_normal((2, 3), [torch.Generator()], like)
+
+
+# ------------------------------------------------------------------------------------------
+# compiled.py
+# ------------------------------------------------------------------------------------------
+
+
+def test_canonical_strides():
+    t = torch.arange(4.0).view(1, 4)
+    odd = t.as_strided((1, 4), (99, 1))  # contiguous by torch's rule, but stride 99
+    c = canonical_strides(odd)
+    assert c.stride() == (4, 1) and torch.equal(c, t)
+    nc = torch.arange(6.0).view(2, 3).t()
+    c = canonical_strides(nc)
+    assert c.is_contiguous() and c.stride() == (2, 1) and torch.equal(c, nc)
+    plain = torch.zeros(2, 3)
+    assert canonical_strides(plain) is plain
+
+
+def test_with_own_code_is_a_distinct_function_with_bound_settings():
+    def f(a, b, *, scale):
+        return scale * a + b
+
+    g1, g2 = with_own_code(f, "g", {"scale": 2.0}), with_own_code(f, "g", {"scale": 3.0})
+    assert g1.__code__ is not g2.__code__ and g1.__name__ == "g"
+    assert g1(1.0, 1.0) == 3.0 and g2(1.0, 1.0) == 4.0
+
+
+def test_compile_candidates():
+    assert compile_candidates("auto", "cpu") == [{"options": {"cpp_wrapper": True}}, {}]
+    assert compile_candidates("auto", "cuda") == [{}]
+    assert compile_candidates(None, "cpu") == [{}]
+    assert compile_candidates("reduce-overhead", "cuda") == [{"mode": "reduce-overhead"}]
+
+
+def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):
+    calls = []
+
+    def broken_compile(fn, **kwargs):
+        calls.append(kwargs)
+
+        def run(*args, **kw):
+            raise RuntimeError("no C++ compiler")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+
+    def double(t, *, k):
+        return k * t
+
+    fn = CompiledFunction(double, "Toy", settings={"k": 2.0}, mode="auto")
+    other = CompiledFunction(double, "Toy", settings={"k": 3.0}, share_with=fn)
+    t = torch.ones(3)
+    with pytest.warns(RuntimeWarning, match="Toy: torch.compile failed"):
+        assert torch.equal(fn(t), 2.0 * t)
+    assert len(calls) == 2 and not fn.compiled and not other.compiled
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert torch.equal(fn(t), 2.0 * t) and torch.equal(other(t), 3.0 * t)
+    assert len(calls) == 2  # never compiled again, the shared instance included
+
+    def user_error(t):
+        raise ValueError("bad model")
+
+    bad = CompiledFunction(user_error, "Toy")
+    with pytest.raises(ValueError, match="bad model"):
+        bad(t)
+    assert bad.compiled
+    off = CompiledFunction(double, "Toy", settings={"k": 5.0}, enabled=False)
+    assert not off.compiled and torch.equal(off(t), 5.0 * t)
