@@ -63,6 +63,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="finished trials before the median pruner prunes (default 5)")
     parser.add_argument("--evaluate", action="store_true",
                         help="then run best.yaml on the evaluation seeds into <out>/evaluation")
+    parser.add_argument("--no-plots", action="store_true", help="no PNG plots")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--verbose", action="store_true", help="show Optuna's trial log")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -129,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             bar.refresh()
 
     try:
-        summary = run_study(setup, progress=progress)
+        summary = run_study(setup, progress=progress, plots=not args.no_plots)
     except StudyInterrupted as err:
         if bar is not None:
             bar.close()

@@ -47,6 +47,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "GaussianMixtureRegression": "i2ris_torch.models.gmr",
     "I2RISPlant": "i2ris_torch.models.plant",
+    "HysteresisPlant": "i2ris_torch.models.hysteresis",
     "RBFModel": "i2ris_torch.models.rbf",
     "RBFIdentifier": "i2ris_torch.models.rbf",
     "kalman_update": "i2ris_torch.estimation.kalman",

@@ -385,6 +385,24 @@ class MPPIConfig(_Validated):
     ``compile_mode``: ``auto`` = inductor with its C++ wrapper on CPU (lowest per-call
     overhead), plain inductor on GPU; any other value is passed to ``torch.compile(mode=...)``
     (``reduce-overhead`` = CUDA graphs).
+
+    Search adaptation (docs/method.md §5, "adaptive search"; every default is off and gives
+    the plain step bit for bit):
+
+    - ``noise_adaptation`` (alpha, 0 = off): a per-(episode, DoF) sampling std, reset to
+      ``noise_std``, updated after every MPPI iteration to
+      ``clip((1 - alpha) sigma + alpha s, noise_std_min, noise_std_max)`` with ``s`` the
+      weighted std of the samples' deviations (mean over the horizon) from the new nominal
+      (``noise_adaptation_center: new``, CEM) or from the sampling centre (``old``: includes
+      the mean shift, as CMA-ES's rank-mu update does, so sigma can grow).
+    - ``feedforward``: a sequence that makes the model's rollout hit the previewed targets,
+      by ``feedforward_iterations`` Newton steps per horizon step and DoF (central finite
+      difference slope) inside the limits; ``nominal`` samples around it instead of the warm
+      start, ``sample`` makes it the last sample.
+    - ``iterations``: MPPI iterations per control step, each sampling around the previous
+      one's weighted mean with fresh noise.
+    - ``noise_smoothing`` (beta, 0 = white): AR(1) noise along the horizon,
+      ``eps_k = beta eps_{k-1} + sqrt(1 - beta^2) n_k`` (same marginal std).
     """
 
     num_samples: int = _num(20, ge=1)
@@ -400,6 +418,20 @@ class MPPIConfig(_Validated):
     compile_mode: Literal[
         "auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"
     ] = "auto"
+    noise_adaptation: float = _num(0.0, ge=0.0, le=1.0)
+    noise_adaptation_center: Literal["new", "old"] = "new"
+    noise_std_min: float = _num(0.002, gt=0.0)
+    noise_std_max: float = _num(0.05, gt=0.0)
+    feedforward: Literal["off", "nominal", "sample"] = "off"
+    feedforward_iterations: int = _num(2, ge=1)
+    iterations: int = _num(1, ge=1)
+    noise_smoothing: float = _num(0.0, ge=0.0, lt=1.0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.noise_std_min > self.noise_std_max:
+            _fail("noise_std_min", f"must be <= noise_std_max ({self.noise_std_max}), got "
+                                   f"{self.noise_std_min}")
 
 
 @dataclass(frozen=True)
@@ -423,6 +455,10 @@ class MPCConfig(_Validated):
     the first call of each shape compiles for tens of seconds). ``hold_start`` starts every
     problem from the cheaper of the shifted warm start and ``u = 0`` (hold the motor), which
     frees a solver that the warm start keeps in a spurious minimum at the increment limit.
+    ``parallel_line_search`` (``lbfgs`` only) evaluates all trial steps of the line search
+    in one batched call and takes the cheapest Armijo point, so that the solve runs as a
+    start graph, blocks of ``iterations_per_call`` iterations (one host read each) and a
+    finish graph (docs/method.md §6); False is the sequential backtracking search.
     """
 
     horizon: int = _num(20, ge=1)
@@ -436,6 +472,8 @@ class MPCConfig(_Validated):
     per_dof: bool = True
     compile: bool = False
     hold_start: bool = True
+    parallel_line_search: bool = True
+    iterations_per_call: int = _num(1, ge=1)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from .config import ConfigError, ControllerSpec, RunConfig, dump_config
 from .factory import LoopParts, build_loop, build_model, build_plant
 from .logging import Logger, NullLogger, TensorBoardLogger, final_metrics, log_episodes, run_hparams
 from .metrics import timing_summary
+from .models.hysteresis import HysteresisPlant
 from .models.plant import I2RISPlant
 from .models.rbf import RBFModel
 from .results import (
@@ -78,7 +79,7 @@ class ExperimentResult:
 
 @dataclass
 class _Setup:
-    plant: I2RISPlant
+    plant: I2RISPlant | HysteresisPlant
     model: RBFModel
     references: dict[str, np.ndarray]
     theta0: dict[str, torch.Tensor]

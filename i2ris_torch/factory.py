@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from torch import nn
 
 from .config import (
     ControllerSpec,
@@ -29,7 +30,6 @@ from .estimation.state import TipAngleEstimator
 from .models.hysteresis import HysteresisPlant
 from .models.plant import I2RISPlant
 from .models.rbf import RBFIdentifier, RBFModel
-from .types import Dynamics
 
 __all__ = ["build_plant", "build_model", "build_controller", "build_loop", "LoopParts"]
 
@@ -116,7 +116,7 @@ def _with_overrides(base: Any, overrides: dict[str, Any]) -> Any:
     return from_dict(data, type(base))
 
 
-def build_controller(spec: ControllerSpec, cfg: RunConfig, dynamics: Dynamics) -> ControllerBase:
+def build_controller(spec: ControllerSpec, cfg: RunConfig, dynamics: nn.Module) -> ControllerBase:
     """MPPI or GradientMPC on ``dynamics`` with the run's cost, limits and the spec's
     overrides."""
     cost = QuadraticCost.from_config(cfg.cost)
@@ -145,7 +145,7 @@ class LoopParts:
     """
 
     controller: ControllerBase
-    dynamics: Dynamics
+    dynamics: nn.Module
     identifier: RBFIdentifier | None
     estimator: TipAngleEstimator | None
 
@@ -159,7 +159,7 @@ def build_loop(spec: ControllerSpec, cfg: RunConfig, model: RBFModel,
     """
     model = model.to(device=device, dtype=dtype)
     identifier: RBFIdentifier | None = None
-    dynamics: Dynamics
+    dynamics: nn.Module
     if spec.model == "adaptive":
         identifier = RBFIdentifier(model, cfg.kalman, cfg.rbf.init, cfg.noise)
         identifier = identifier.to(device=device, dtype=dtype)

@@ -560,6 +560,8 @@ def prepare_study(
         tuning_references=tuple(exp.tuning_references or exp.references),
         tuning_seeds=tuple(exp.tuning_seeds),
     )
+    # A new engine for every study run (a cached one could hold a deleted SQLite file).
+    _STORAGES.pop((url, heartbeat), None)
     if storage is not None:
         _open_storage(setup)  # a bad URL fails before the folder is made
     study_dir.mkdir(parents=True, exist_ok=True)
@@ -572,7 +574,21 @@ def prepare_study(
     return setup
 
 
-def _open_storage(setup: StudySetup) -> optuna.storages.RDBStorage:
+# One storage (SQLAlchemy engine and connection pool) per URL and process.
+_STORAGES: dict[tuple[str, int], Any] = {}
+
+
+def _open_storage(setup: StudySetup, fresh: bool = False) -> optuna.storages.RDBStorage:
+    key = (setup.storage, setup.heartbeat)
+    if not fresh and key in _STORAGES:
+        return _STORAGES[key]
+    storage = _new_storage(setup)
+    if not fresh:
+        _STORAGES[key] = storage
+    return storage
+
+
+def _new_storage(setup: StudySetup) -> optuna.storages.RDBStorage:
     import optuna
 
     kwargs: dict[str, Any] = {}
@@ -620,11 +636,12 @@ def _create_or_load(setup: StudySetup) -> optuna.Study:
     return study
 
 
-def _load(setup: StudySetup) -> optuna.Study:
+def _load(setup: StudySetup, fresh: bool = False) -> optuna.Study:
     import optuna
 
     with _quiet_optuna():
-        return optuna.load_study(study_name=setup.study_name, storage=_open_storage(setup),
+        return optuna.load_study(study_name=setup.study_name,
+                                 storage=_open_storage(setup, fresh),
                                  sampler=_sampler(setup), pruner=_pruner(setup))
 
 
@@ -887,8 +904,11 @@ def _fail_stale(study: optuna.Study, setup: StudySetup) -> list[int]:
 
 
 def _work(setup: StudySetup, stop_at: float | None,
-          progress: Callable[[StudyProgress], None] | None) -> None:
-    """One worker: start trials until the budget or the deadline; KeyboardInterrupt passes."""
+          progress: Callable[[StudyProgress], None] | None, tensorboard: bool = True) -> None:
+    """One worker: start trials until the budget or the deadline; KeyboardInterrupt passes.
+
+    ``tensorboard``: log each finished trial (spawned workers leave that to the parent).
+    """
     import optuna
 
     study = _load(setup)
@@ -897,7 +917,8 @@ def _work(setup: StudySetup, stop_at: float | None,
     tb_root = Path(setup.study_dir) / "tensorboard"
 
     def after(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
-        _log_trial_tensorboard(trial, tb_root, setup)
+        if tensorboard:
+            _log_trial_tensorboard(trial, tb_root, setup)
         if progress is not None:
             progress(StudyProgress(_count(study)[0], setup.n_trials, _best_value(study)))
 
@@ -945,7 +966,7 @@ def _fail_last(study: optuna.Study, setup: StudySetup) -> None:
         return
     with contextlib.suppress(Exception):
         # A fresh connection: the study's session may be what broke.
-        _load(setup).tell(last, state=TrialState.FAIL, skip_if_finished=True)
+        _load(setup, fresh=True).tell(last, state=TrialState.FAIL, skip_if_finished=True)
 
 
 class _Interrupts:
@@ -1008,7 +1029,7 @@ def _worker_process(setup: StudySetup, stop_at: float | None, threads: int, verb
 
         optuna.logging.set_verbosity(verbosity)
         torch.set_num_threads(threads)
-        _work(setup, stop_at, None)
+        _work(setup, stop_at, None, tensorboard=False)
         queue.put(("done", ""))
     except KeyboardInterrupt:
         queue.put(("interrupted", ""))
@@ -1043,11 +1064,15 @@ def _run_workers(setup: StudySetup, stop_at: float | None,
         while any(p.is_alive() for p in procs):
             for p in procs:
                 p.join(timeout=0.5 / len(procs))
-            if progress is not None:
-                done = _count(study)[0]
-                if done != last:
+            done = _count(study)[0]
+            if done != last:
+                # One TensorBoard writer (here) for every worker's trials, as they finish.
+                for t in study.get_trials(deepcopy=False):
+                    if t.state.is_finished():
+                        _log_trial_tensorboard(t, Path(setup.study_dir) / "tensorboard", setup)
+                if progress is not None:
                     progress(StudyProgress(done, setup.n_trials, _best_value(study)))
-                    last = done
+                last = done
     except KeyboardInterrupt:
         for p in procs:
             if p.is_alive() and p.pid is not None:
@@ -1061,10 +1086,9 @@ def _run_workers(setup: StudySetup, stop_at: float | None,
     errors = [msg for status, msg in reports if status == "error"]
     if errors:
         raise TuningError(f"a worker failed: {errors[0]}")
-    crashed = [p.name for p in procs if p.exitcode not in (0, None)]
-    if crashed:
-        raise TuningError(f"worker {crashed[0]} exited with code "
-                          f"{procs[[p.name for p in procs].index(crashed[0])].exitcode}")
+    for p in procs:
+        if p.exitcode not in (0, None):
+            raise TuningError(f"worker {p.name} exited with code {p.exitcode}")
 
 
 def _join(procs: Sequence[Any], timeout: float) -> None:
@@ -1081,6 +1105,7 @@ def run_study(
     setup: StudySetup,
     *,
     progress: Callable[[StudyProgress], None] | None = None,
+    plots: bool = True,
 ) -> StudySummary:
     """Run the study's trials (in this process, or ``setup.workers`` processes), then write
     the outputs (:func:`write_outputs`).
@@ -1089,6 +1114,7 @@ def run_study(
         setup: from :func:`prepare_study`.
         progress: called with the study's :class:`StudyProgress` after every finished trial
             (with several workers: whenever the count changes).
+        plots: draw the PNG plots (never after an interrupt).
 
     Raises:
         StudyInterrupted: on KeyboardInterrupt, after writing the outputs of every finished
@@ -1114,7 +1140,7 @@ def run_study(
     except Exception as err:  # noqa: BLE001 - e.g. the storage went away mid-study
         raise TuningError(f"study {setup.study_name!r} stopped: {type(err).__name__}: "
                           f"{err}") from err
-    summary = write_outputs(setup, plots=not interrupted)
+    summary = write_outputs(setup, plots=plots and not interrupted)
     summary.wall_s = time.time() - start
     summary.interrupted = interrupted
     if interrupted:

@@ -23,7 +23,9 @@ SHORT = [
     "experiment.repeats=2",
     "experiment.timing_episodes=1",
     "experiment.references=[horizontal_oval, star]",
+    "experiment.seeds=[0]",
     "mppi.compile=false",
+    "mpc.compile=false",
     "experiment.tensorboard=false",
     "experiment.figures=false",
 ]

@@ -35,7 +35,7 @@ from i2ris_torch.control.mppi import MPPI
 from i2ris_torch.estimation.state import TipAngleEstimator
 from i2ris_torch.experiment import run_experiment
 from i2ris_torch.models.plant import ASSET_DIR, METADATA_FILE, PLANT_FILE, I2RISPlant
-from i2ris_torch.models.rbf import RBFIdentifier
+from i2ris_torch.models.rbf import RBFIdentifier, RBFModel
 from i2ris_torch.results import (
     CSV_COLUMNS,
     TIMING_COLUMNS,
@@ -284,7 +284,7 @@ def test_nan_inf_measurements_skip_updates_and_commands_stay_valid(feedback):
     assert (sim.skipped_updates >= expected).all()
     assert (sim.skipped_updates <= 2 * expected).all()
     assert torch.isfinite(sim.control).all() and torch.isfinite(sim.feedback).all()
-    assert sim.control.abs().max() <= cfg.limits.max_increment + 1e-6
+    assert sim.control.abs().max() <= ctrl.limits.max_increment + 1e-6
     assert torch.isfinite(ident.weights).all() and torch.isfinite(ident.covariance).all()
     assert torch.isfinite(sim.rmse).all() and torch.isfinite(sim.rmse_measured).all()
     assert torch.equal(torch.isnan(sim.measurement).sum(1), expected)  # inf recorded as NaN
@@ -341,7 +341,7 @@ def test_mppi_extreme_temperature_and_huge_costs_stay_finite(temperature, adapti
         r = ctrl(x, target, generator=g, theta=theta)
         for t in (r.u, r.U, r.cost, r.weights, r.ess):
             assert torch.isfinite(t).all()
-        assert r.u.abs().max() <= cfg.limits.max_increment + 1e-6
+        assert r.u.abs().max() <= ctrl.limits.max_increment + 1e-6
         assert (r.weights >= 0).all()
         torch.testing.assert_close(r.weights.sum(1), torch.ones(B, 2, dtype=dtype),
                                    rtol=0, atol=1e-5)
@@ -365,22 +365,22 @@ def ident_copy(tmp_path):
 
 
 def test_identifier_asset_truncated_or_wrong_kind_names_the_file(ident_copy, tmp_path):
-    assert RBFIdentifier.load(ident_copy).num_basis == 10
+    assert RBFModel.load(ident_copy).num_basis == 10
     data = ident_copy.read_bytes()
     ident_copy.write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match=r"identifier\.pt: cannot read identifier asset"):
-        RBFIdentifier.load(ident_copy)
+        RBFModel.load(ident_copy)
     ident_copy.write_bytes(b"")
     with pytest.raises(ValueError, match=r"identifier\.pt: cannot read identifier asset"):
-        RBFIdentifier.load(ident_copy)
+        RBFModel.load(ident_copy)
     torch.save([1, 2, 3], ident_copy)
     with pytest.raises(ValueError, match=r"identifier\.pt: cannot read identifier asset"):
-        RBFIdentifier.load(ident_copy)
+        RBFModel.load(ident_copy)
     state = torch.load(ASSET_DIR / "identifier.pt", weights_only=True)
     del state["widths"]
     torch.save(state, ident_copy)
     with pytest.raises(ValueError, match=r"identifier\.pt: identifier asset lacks \['widths'\]"):
-        RBFIdentifier.load(ident_copy)
+        RBFModel.load(ident_copy)
 
 
 @pytest.mark.parametrize("key,bad", [
@@ -392,7 +392,7 @@ def test_identifier_asset_mismatched_shapes_name_the_file(ident_copy, key, bad):
     state[key] = bad(state[key])
     torch.save(state, ident_copy)
     with pytest.raises(ValueError, match=r"identifier\.pt"):
-        RBFIdentifier.load(ident_copy)
+        RBFModel.load(ident_copy)
 
 
 def test_identifier_asset_non_finite_names_the_file(ident_copy):
@@ -400,7 +400,7 @@ def test_identifier_asset_non_finite_names_the_file(ident_copy):
     state["prior_weights"][0, 0] = float("nan")
     torch.save(state, ident_copy)
     with pytest.raises(ValueError, match=r"identifier\.pt"):
-        RBFIdentifier.load(ident_copy)
+        RBFModel.load(ident_copy)
 
 
 def test_plant_asset_mismatched_metadata_and_empty_file(tmp_path):

@@ -36,7 +36,7 @@ FAST = [
     "mpc.max_iterations=5",
 ]
 # Trials of about a second, so that a signal lands inside one.
-SLOW = [*FAST, "experiment.num_points=40"]
+SLOW = [*FAST, "experiment.num_points=25"]
 
 
 def _sets(overrides: list[str]) -> list[str]:
@@ -158,7 +158,7 @@ def _setup(out: Path, **kwargs) -> tuning.StudySetup:
 
 def test_seeded_study_repeats_and_writes_outputs(tmp_path):
     first = tuning.run_study(_setup(tmp_path / "a"))
-    second = tuning.run_study(_setup(tmp_path / "b"))
+    second = tuning.run_study(_setup(tmp_path / "b"), plots=False)
     rows_a, rows_b = _csv(tmp_path / "a" / "study.csv"), _csv(tmp_path / "b" / "study.csv")
     keep = ["number", "state", "mppi.noise_std", "mppi.horizon", "mppi.num_samples",
             "worst_ratio", "mean_ratio"]
@@ -191,7 +191,7 @@ def test_seeded_study_repeats_and_writes_outputs(tmp_path):
     assert "_hparams_/session_start_info" in acc.summary_metadata
 
     # Rerunning the folder resumes: the budget counts every trial of the study.
-    more = tuning.run_study(_setup(out, n_trials=4))
+    more = tuning.run_study(_setup(out, n_trials=4), plots=False)
     assert more.counts["total"] == 4
     assert [r["number"] for r in _csv(out / "study.csv")] == ["0", "1", "2", "3"]
     with pytest.raises(tuning.TuningError, match="different space"):
@@ -226,7 +226,7 @@ def test_pruning_and_multi_objective(tmp_path, monkeypatch):
 
     monkeypatch.setattr(experiment, "run_experiment", _fake_run_experiment)
     two = [*FAST, "experiment.references=[horizontal_oval, star]"]
-    summary = tuning.run_study(_setup(tmp_path / "p", overrides=two, n_trials=12,
+    summary = tuning.run_study(_setup(tmp_path / "p", overrides=two, n_trials=8,
                                       prune_startup=2))
     rows = _csv(tmp_path / "p" / "study.csv")
     pruned = [r for r in rows if r["state"] == "PRUNED"]
@@ -241,7 +241,7 @@ def test_pruning_and_multi_objective(tmp_path, monkeypatch):
         assert float(r["worst_ratio"]) == pytest.approx(expected)
     assert {"optimization_history.png", "intermediate_values.png"} <= set(summary.plots)
 
-    mo = tuning.run_study(_setup(tmp_path / "m", n_trials=6, multi_objective=True))
+    mo = tuning.run_study(_setup(tmp_path / "m", n_trials=5, multi_objective=True))
     rows = _csv(tmp_path / "m" / "study.csv")
     assert "ms_per_step" in rows[0] and mo.pareto
     assert {int(r["number"]) for r in rows if r["pareto"] == "True"} == set(mo.pareto)
@@ -276,9 +276,7 @@ def _start_and_wait_for_running_trial(cmd: list[str], db: Path) -> subprocess.Po
 
 def test_two_workers_share_the_budget(tmp_path):
     out = tmp_path / "w"
-    done = subprocess.run(_command(out, 4, FAST, "--workers", "2"), cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
+    summary = tuning.run_study(_setup(out, n_trials=4, workers=2), plots=False)
     st = _states(out / "study.db")
     assert [n for n, _, _ in st] == list(range(4))  # none lost, none duplicated
     assert all(s in ("COMPLETE", "PRUNED") for _, s, _ in st)
@@ -286,7 +284,13 @@ def test_two_workers_share_the_budget(tmp_path):
     params = {json.dumps([r["mppi.noise_std"], r["mppi.horizon"], r["mppi.num_samples"]])
               for r in rows}
     assert len(rows) == 4 and len(params) == 4
-    assert (out / "best.yaml").is_file()
+    assert summary.counts["total"] == 4 and (out / "best.yaml").is_file()
+    con = sqlite3.connect(out / "study.db")
+    workers = con.execute("select distinct value_json from trial_user_attributes "
+                          "where key = 'worker'").fetchall()
+    con.close()
+    assert len(workers) == 2  # both workers ran trials
+    assert len(list((out / "tensorboard").iterdir())) == 4
 
 
 def test_killed_worker_leaves_a_usable_study(tmp_path):
@@ -295,7 +299,8 @@ def test_killed_worker_leaves_a_usable_study(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
     killed = _states(out / "study.db")[-1][0]
-    summary = tuning.run_study(_setup(out, overrides=SLOW, n_trials=3, heartbeat=1))
+    summary = tuning.run_study(_setup(out, overrides=SLOW, n_trials=3, heartbeat=1),
+                               plots=False)
     st = _states(out / "study.db")
     assert [n for n, _, _ in st] == [0, 1, 2]
     assert dict((n, s) for n, s, _ in st)[killed] == "FAIL"

@@ -230,8 +230,8 @@ class ControllerBase(nn.Module, ABC):
     def _nominal(self, x: Tensor) -> Tensor:
         """The warm start ``U (B, H, D)`` in ``x``'s dtype and device.
 
-        An empty buffer (never reset, or reset for another batch only in name) is sized by
-        ``reset(B, D)``; a buffer of another shape is an error naming the fix.
+        An empty buffer (before the first :meth:`reset`) is sized by ``reset(B, D)``; a buffer
+        of another shape is an error naming the fix.
         """
         B, D = x.shape
         U = self.U
@@ -311,7 +311,8 @@ class ControllerBase(nn.Module, ABC):
             raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
         if not x.is_floating_point():
             raise ValueError(f"x must be a floating-point tensor, got {x.dtype}")
-        shape, B, D = target.shape, *x.shape
+        B, D = x.shape
+        shape = target.shape
         if shape != (B, D) and shape != (B, self.horizon, D):
             self._check_target(x, target)  # raises the message for this shape
         if theta is not None and theta.shape != x.shape:

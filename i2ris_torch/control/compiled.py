@@ -9,7 +9,7 @@ one ``RuntimeWarning``. Compiled and eager runs give the same numbers up to roun
 
 from __future__ import annotations
 
-import inspect
+import types
 import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -71,25 +71,21 @@ def canonical_strides(t: Tensor) -> Tensor:
 def with_own_code(
     fn: Callable[..., Any], name: str, settings: Mapping[str, Any] | None = None
 ) -> Callable[..., Any]:
-    """``fn(a, b, ..., **settings)`` as a function with a code object of its own.
+    """``fn(*args, **settings)`` as a function with a code object of its own.
 
     Dynamo keeps its compiled graphs (and its recompile limit, 8 by default) per code
     object, and a ``functools.partial`` or a shared method is traced through one shared code
     object: with several controller instances (shapes, settings, thread counts) the limit was
     hit and the function silently ran eager. A fresh code object per wrapper keeps every
-    instance's graphs apart. The wrapper takes ``fn``'s positional parameters by name (not
-    ``*args``): dynamo then guards each input directly, without a guard on an argument tuple.
+    instance's graphs apart.
     """
     kwargs = dict(settings or {})
-    params = [
-        p.name for p in inspect.signature(fn).parameters.values()
-        if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name not in kwargs
-    ]
-    args = ", ".join(params)
-    source = f"def {name}({args}):\n    return fn({args}, **kwargs)\n"
-    namespace: dict[str, Any] = {}
-    exec(compile(source, f"<{name}>", "exec"), {"fn": fn, "kwargs": kwargs}, namespace)  # noqa: S102
-    return namespace[name]
+
+    def call(*args: Any) -> Any:
+        return fn(*args, **kwargs)
+
+    code = call.__code__.replace()  # a copy: distinct identity, same behaviour
+    return types.FunctionType(code, call.__globals__, name, None, call.__closure__)
 
 
 def _clone(out: Any) -> Any:

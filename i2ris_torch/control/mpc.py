@@ -48,15 +48,18 @@ from torch import Tensor, nn
 from ..config import ControlLimits, MPCConfig
 from ..types import ControlResult
 from .base import ControllerBase, GeneratorLike, Solution, project_controls, shift_warm_start
-from .compiled import CompiledFunction
+from .compiled import CompiledFunction, canonical_strides
 from .cost import QuadraticCost
 from .optim import (
     BatchedOptimResult,
+    LBFGSState,
     Objective,
     batched_adam,
     batched_lbfgs,
     inverse_reparametrize_controls,
     lbfgs_direction,
+    parallel_lbfgs,
+    parallel_lbfgs_iterations,
     reparametrize_controls,
     torch_lbfgs,
 )
@@ -111,6 +114,14 @@ class GradientMPC(ControllerBase):
         self._objective_fn = CompiledFunction(self._objective, "GradientMPC", enabled=cfg.compile)
         self._direction_fn = CompiledFunction(lbfgs_direction, "GradientMPC",
                                               share_with=self._objective_fn)
+        # The parallel-line-search path (docs/method.md §6): start, blocks of iterations and
+        # finish, each one graph; they fall back to eager together with the two above.
+        self._start_fn = CompiledFunction(self._parallel_start, "GradientMPC",
+                                          share_with=self._objective_fn)
+        self._block_fn = CompiledFunction(self._parallel_block, "GradientMPC",
+                                          share_with=self._objective_fn)
+        self._finish_fn = CompiledFunction(self._parallel_finish, "GradientMPC",
+                                           share_with=self._objective_fn)
 
     @property
     def compiled(self) -> bool:
@@ -146,6 +157,8 @@ class GradientMPC(ControllerBase):
         self, x: Tensor, target: Tensor, generator: GeneratorLike, theta: Tensor | None
     ) -> Solution:
         """Minimise every episode's (or every episode and DoF's) cost; ``generator`` unused."""
+        if self.cfg.optimizer == "lbfgs" and self.cfg.parallel_line_search:
+            return self._solve_parallel(x, target, theta)
         B, D = x.shape
         c = self.cfg
         # Inputs may come from inference mode or carry a graph: use plain detached copies.
@@ -192,6 +205,170 @@ class GradientMPC(ControllerBase):
                 },
             )
             return result, {"U": shift_warm_start(U)}, None
+
+    # ----------------------------------------------------------------------------------
+    # Parallel line search: the whole solve in three kinds of graph (docs/method.md §6, §11)
+    # ----------------------------------------------------------------------------------
+
+    def _solve_parallel(self, x: Tensor, target: Tensor, theta: Tensor | None) -> Solution:
+        """L-BFGS with the parallel line search of :func:`.optim.parallel_lbfgs_iterations`.
+
+        One start graph (warm/hold start, first value and gradient), ``~iterations /
+        iterations_per_call`` block graphs with one host read each, one finish graph
+        (controls, projection, cost, prediction, warm start, per-episode statistics).
+        """
+        B, D = x.shape
+        c = self.cfg
+        # torch.func.grad differentiates whatever the outer grad mode (it is a function
+        # transform), and under no_grad nothing else records a graph, e.g. through a model
+        # with learnable parameters; inference-mode inputs are copied out of that mode.
+        with torch.inference_mode(False), torch.no_grad():
+            x = canonical_strides(x.detach().clone())
+            targets = self.expand_target(x, target.detach().to(x.dtype)).contiguous()
+            if theta is not None:
+                theta = canonical_strides(theta.detach().to(x.dtype).clone())
+            U0 = canonical_strides(self._nominal(x).detach().clone())
+            per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
+            X, f, g = self._start_fn(U0, x, targets, theta, per_dof)
+
+            def block(state: LBFGSState) -> LBFGSState:
+                # Outputs of a graph come back with arbitrary strides on size-1 dims; a graph
+                # compiled with dynamic=False would recompile for them (compiled.py).
+                st = tuple(canonical_strides(t) for t in state)
+                return self._block_fn(*st, x, targets, theta, per_dof)  # type: ignore[no-any-return]
+
+            def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
+                return self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
+
+            res = parallel_lbfgs(trials, X, c.max_iterations, c.tolerance_grad,
+                                 c.tolerance_change, c.history_size,
+                                 c.max_step if c.max_step > 0 else None, start=(f, g),
+                                 block=block, iterations_per_call=c.iterations_per_call)
+            out = self._finish_fn(canonical_strides(res.x), canonical_strides(res.grad),
+                                  res.iterations, res.evaluations, x, targets, theta, per_dof)
+        U, cost, states, warm, iters, evals, grad_norm, per_row = out
+        result = ControlResult(
+            u=U[:, 0],
+            U=U,
+            cost=cost,
+            predicted=states,
+            iterations=iters,
+            grad_norm=grad_norm,
+            extras={"function_evaluations": evals, "iterations_per_row": per_row},
+        )
+        return result, {"U": warm}, None
+
+    def _to_rows(self, P: Tensor, per_dof: bool) -> Tensor:
+        """``P (B, T, H, D)`` as the optimiser's rows ``(B·D, T, H)`` or ``(B, T, H·D)``."""
+        B, T, H, D = P.shape
+        if per_dof:
+            return P.permute(0, 3, 1, 2).reshape(B * D, T, H)
+        return P.reshape(B, T, H * D)
+
+    def _from_rows(self, Xt: Tensor, B: int, D: int, per_dof: bool) -> Tensor:
+        """Rows ``(R, T, n)`` back to ``P (B, T, H, D)`` (the inverse of :meth:`_to_rows`)."""
+        T, H = Xt.shape[1], self.horizon
+        if per_dof:
+            return Xt.reshape(B, D, T, H).permute(0, 2, 3, 1)
+        return Xt.reshape(B, T, H, D)
+
+    def _trial_controls(self, P: Tensor, theta: Tensor | None) -> Tensor:
+        """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)``."""
+        B, T, H, D = P.shape
+        V = torch.diff(P, dim=2, prepend=torch.zeros_like(P[:, :, :1]))
+        if theta is None:
+            return reparametrize_controls(V, self.limits, None)
+        # The motor-range map runs along H per sequence: fold the trials into the batch.
+        flat = reparametrize_controls(V.reshape(B * T, H, D), self.limits,
+                                      theta.repeat_interleave(T, dim=0))
+        return flat.view(B, T, H, D)
+
+    def _row_values(
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+    ) -> Tensor:
+        """Objective ``(R, T)`` of every row at ``T`` trial points ``Xt (R, T, n)``."""
+        B, D = x.shape
+        P = self._from_rows(Xt, B, D, per_dof)
+        U = self._trial_controls(P, theta)
+        # The trials are the sample dim M of the rollout (B, M, H, D): one rollout for all.
+        objective, cost, _ = self.evaluate(x, U, targets.unsqueeze(1))
+        if per_dof:
+            return cost.permute(0, 2, 1).reshape(B * D, -1)
+        return objective
+
+    def _trial_value_and_grad(
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+    ) -> tuple[Tensor, Tensor]:
+        """Values ``(R, T)`` and gradients ``(R, T, n)`` at trial points ``Xt (R, T, n)``.
+
+        ``torch.func.grad_and_value`` differentiates with respect to ``Xt`` only (no
+        ``.grad`` reaches the model) and traces into the same graph as the rest of the
+        iteration; rows and trials are independent, so the gradient of the sum is every
+        trial's own gradient.
+        """
+
+        def total(X: Tensor) -> tuple[Tensor, Tensor]:
+            f = self._row_values(X, x, targets, theta, per_dof)
+            return f.sum(), f
+
+        grad, (_, f) = torch.func.grad_and_value(total, has_aux=True)(Xt)
+        return f, grad
+
+    def _parallel_start(
+        self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Rows ``X (R, n)`` of the start with their values ``(R,)`` and gradients ``(R, n)``.
+
+        The warm start ``U0 (B, H, D)`` and, with ``hold_start``, the hold start ``u = 0``
+        are evaluated as two trial points of one call; each row keeps the cheaper
+        (the hold start only where strictly cheaper, as in :meth:`_better_start`).
+        """
+        P0 = inverse_reparametrize_controls(U0, self.limits, theta).cumsum(dim=1)
+        if self.cfg.hold_start:
+            zero = inverse_reparametrize_controls(torch.zeros_like(U0), self.limits, theta)
+            P = torch.stack([P0, zero.cumsum(dim=1)], dim=1)  # (B, 2, H, D)
+        else:
+            P = P0.unsqueeze(1)
+        Xt = self._to_rows(P, per_dof)
+        f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
+        if not self.cfg.hold_start:
+            return Xt[:, 0], f[:, 0], g[:, 0]
+        hold = (f[:, 1] < f[:, 0]).unsqueeze(-1)  # (R, 1)
+        return (torch.where(hold, Xt[:, 1], Xt[:, 0]), torch.where(hold[:, 0], f[:, 1], f[:, 0]),
+                torch.where(hold, g[:, 1], g[:, 0]))
+
+    def _parallel_block(
+        self, X: Tensor, f: Tensor, g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, h0: Tensor,
+        active: Tensor, iters: Tensor, evals: Tensor, small: Tensor, x: Tensor,
+        targets: Tensor, theta: Tensor | None, per_dof: bool,
+    ) -> LBFGSState:
+        """``cfg.iterations_per_call`` iterations of :func:`.optim.parallel_lbfgs_iterations`
+        on the state ``(X, ..., small)`` (:data:`.optim.LBFGSState`)."""
+        c = self.cfg
+
+        def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
+            return self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
+
+        return parallel_lbfgs_iterations(
+            trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
+            c.max_iterations, c.tolerance_grad, c.tolerance_change,
+            c.max_step if c.max_step > 0 else None,
+        )
+
+    def _parallel_finish(
+        self, X: Tensor, grad: Tensor, iters: Tensor, evals: Tensor, x: Tensor, targets: Tensor,
+        theta: Tensor | None, per_dof: bool,
+    ) -> tuple[Tensor, ...]:
+        """From the final rows ``X (R, n)``: ``U (B, H, D)``, per-DoF cost ``(B, D)``, states
+        ``(B, H, D)``, the shifted warm start, per-episode iterations and evaluations
+        ``(B,)``, ``grad_norm (B,)`` and per-row iterations ``(B, R/B)``."""
+        B, D = x.shape
+        P = self._from_rows(X.unsqueeze(1), B, D, per_dof)[:, 0]
+        U = project_controls(self._controls(P, theta), self.limits, theta)
+        _, cost, states = self.evaluate(x, U, targets)
+        per_row = iters.view(B, -1)
+        return (U, cost, states, shift_warm_start(U), per_row.amax(1), evals.view(B, -1).amax(1),
+                grad.reshape(B, -1).norm(dim=-1), per_row)
 
     def _optimise(self, fun: Objective, start: Tensor) -> BatchedOptimResult:
         """Run the configured optimiser on the rows ``start (rows, n)``."""

@@ -48,11 +48,17 @@ from ..config import ControlLimits
 
 __all__ = [
     "BatchedOptimResult",
+    "LBFGSState",
     "Objective",
+    "PARALLEL_STEPS",
+    "TrialObjective",
     "batched_adam",
     "batched_lbfgs",
     "inverse_reparametrize_controls",
     "lbfgs_direction",
+    "lbfgs_init",
+    "parallel_lbfgs",
+    "parallel_lbfgs_iterations",
     "reparametrize_controls",
     "torch_lbfgs",
 ]
@@ -67,6 +73,20 @@ _ARMIJO = 1e-4
 _MAX_LINE_SEARCH = 25
 
 Objective = Callable[[Tensor], tuple[Tensor, Tensor]]
+#: ``X (B, T, n) -> (f (B, T), grad (B, T, n))``: ``T`` trial points per row at once.
+TrialObjective = Callable[[Tensor], tuple[Tensor, Tensor]]
+#: Row state of :func:`parallel_lbfgs_iterations`: ``(X (B, n), f (B,), g (B, n),
+#: S (B, m, n), Y (B, m, n), rho (B, m), h0 (B, 1), active (B,) bool, iterations (B,),
+#: evaluations (B,), small (B,))`` with ``small`` the count of consecutive iterations with a
+#: relative cost change below the tolerance. A plain tuple of tensors, so that it passes in
+#: and out of one compiled graph.
+LBFGSState = tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor,
+                   Tensor, Tensor]
+#: Trial steps of the parallel line search, as fractions of the first step: evaluated
+#: together (one batched evaluation), the cheapest that satisfies Armijo is taken. 2 lets a
+#: badly scaled first (steepest-descent) step grow; the tail reaches the 1e-3 t that the
+#: sequential search reaches after ~4 interpolations (docs/method.md §6).
+PARALLEL_STEPS = (2.0, 1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 1e-3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,6 +305,177 @@ def batched_lbfgs(
         )
         X, f, g = Xn, fn, gn
         active = accepted & ~converged & (iters < max_iterations)
+    return BatchedOptimResult(X, f, g, iters, evals)
+
+
+def lbfgs_init(
+    x0: Tensor, f0: Tensor, g0: Tensor, history_size: int, tolerance_grad: float
+) -> LBFGSState:
+    """Initial :data:`LBFGSState` of ``B`` rows at ``x0 (B, n)`` with ``f0 (B,)``, ``g0 (B, n)``.
+
+    A row starts active when its value is finite and its largest gradient entry is above
+    ``tolerance_grad``; its memory is empty (``rho = 0``).
+    """
+    B, n = x0.shape
+    S = x0.new_zeros(B, history_size, n)
+    active = torch.isfinite(f0) & (g0.abs().amax(-1) > tolerance_grad)
+    zeros = torch.zeros(B, dtype=torch.long, device=x0.device)
+    return (x0, f0, g0, S, torch.zeros_like(S), x0.new_zeros(B, history_size),
+            x0.new_ones(B, 1), active, zeros, zeros + 1, zeros)
+
+
+def parallel_lbfgs_iterations(
+    fun: TrialObjective,
+    state: LBFGSState,
+    iterations: int,
+    max_iterations: int,
+    tolerance_grad: float = 1e-7,
+    tolerance_change: float = 1e-9,
+    max_step: float | None = None,
+    steps: tuple[float, ...] = PARALLEL_STEPS,
+) -> LBFGSState:
+    """``iterations`` L-BFGS iterations of every active row, with a parallel line search.
+
+    The same method as :func:`batched_lbfgs` (per-row memory, scale-free curvature test,
+    steepest-descent restart, Armijo condition, trust region, stopping tests), with two
+    changes that remove every host synchronisation, so that a block of iterations is one
+    compiled graph (``docs/method.md`` §6 and §11: at these sizes the time is per-op and
+    per-call overhead, not arithmetic):
+
+    * the line search evaluates the value and gradient at all trial steps ``t0·steps``
+      (``t0`` as in :func:`batched_lbfgs`, each capped by the trust region) in one batched
+      call of ``fun`` and takes the cheapest Armijo point; sequential backtracking needed a
+      call, and a host read, per trial;
+    * a row that stops (converged, failed or out of iterations) keeps its state under a
+      mask and is still evaluated, so that shapes never change. A row whose line search
+      finds no Armijo point forgets its memory and retries from steepest descent; with no
+      memory left it stops.
+
+    Args:
+        fun: ``X (B, T, n) -> (f (B, T), grad (B, T, n))``, rows independent.
+        state: :data:`LBFGSState` from :func:`lbfgs_init` or an earlier call.
+        iterations: iterations to run (unrolled in a compiled graph).
+        max_iterations: iteration limit per row over all calls.
+        tolerance_grad, tolerance_change, max_step: as in :func:`batched_lbfgs`.
+        steps: trial fractions of the first step.
+
+    Returns:
+        the new :data:`LBFGSState`; ``evaluations`` counts trial points.
+    """
+    X, f, g, S, Y, rho, h0, active, iters, evals, small = state
+    tiny = torch.finfo(X.dtype).tiny
+    eps = torch.finfo(X.dtype).eps
+    ftol = max(tolerance_change, eps)
+    fractions = torch.tensor(steps, dtype=X.dtype, device=X.device)  # (T,)
+    T = fractions.shape[0]
+    for _ in range(iterations):
+        d = lbfgs_direction(g, S, Y, rho, h0)
+        gtd = (g * d).sum(-1)
+        restart = ~(gtd < 0)  # not a descent direction (or NaN): steepest descent
+        rho = torch.where(restart.unsqueeze(-1), torch.zeros_like(rho), rho)
+        h0 = torch.where(restart.unsqueeze(-1), torch.ones_like(h0), h0)
+        d = torch.where(restart.unsqueeze(-1), -g, d)
+        gtd = (g * d).sum(-1)
+        has_memory = rho[:, -1] > 0
+        first = (1.0 / g.abs().sum(-1).clamp_min(tiny)).clamp(max=1.0)
+        t0 = torch.where(has_memory, torch.ones_like(first), first)  # (B,)
+        t = t0.unsqueeze(-1) * fractions  # (B, T)
+        if max_step is not None:
+            cap = max_step / d.abs().amax(-1).clamp_min(tiny)
+            t = torch.minimum(t, cap.unsqueeze(-1))
+        Xt = X.unsqueeze(1) + t.unsqueeze(-1) * d.unsqueeze(1)  # (B, T, n)
+        ft, gt = fun(Xt)
+        ok = torch.isfinite(ft) & (ft <= f.unsqueeze(-1) + _ARMIJO * t * gtd.unsqueeze(-1))
+        score = torch.where(ok, ft, torch.full_like(ft, float("inf")))
+        best = score.argmin(-1, keepdim=True)  # (B, 1)
+        accepted = active & ok.any(-1)
+        Xn = torch.where(accepted.unsqueeze(-1),
+                         Xt.gather(1, best.unsqueeze(-1).expand(-1, 1, X.shape[1])).squeeze(1),
+                         X)
+        fn = torch.where(accepted, ft.gather(1, best).squeeze(1), f)
+        gn = torch.where(accepted.unsqueeze(-1),
+                         gt.gather(1, best.unsqueeze(-1).expand(-1, 1, X.shape[1])).squeeze(1),
+                         g)
+        evals = evals + T * active.long()
+
+        s, y = Xn - X, gn - g
+        ys = (s * y).sum(-1)
+        store = (accepted & (ys > eps * s.norm(dim=-1) * y.norm(dim=-1))).unsqueeze(-1)
+        S = torch.where(store.unsqueeze(-1), torch.cat([S[:, 1:], s.unsqueeze(1)], 1), S)
+        Y = torch.where(store.unsqueeze(-1), torch.cat([Y[:, 1:], y.unsqueeze(1)], 1), Y)
+        safe_ys = torch.where(store.squeeze(-1), ys, torch.ones_like(ys))
+        rho = torch.where(store, torch.cat([rho[:, 1:], (1.0 / safe_ys).unsqueeze(1)], 1), rho)
+        yy = (y * y).sum(-1).clamp_min(tiny)
+        h0 = torch.where(store, (ys / yy).unsqueeze(-1), h0)
+        # A failed line search: forget the memory and retry from steepest descent once.
+        failed = active & ~accepted
+        rho = torch.where(failed.unsqueeze(-1), torch.zeros_like(rho), rho)
+        h0 = torch.where(failed.unsqueeze(-1), torch.ones_like(h0), h0)
+
+        iters = iters + active.long()
+        # The cost-change test must hold twice in a row: the cheapest trial of one iteration
+        # can be a short step, and one such step stopped rows early (measured: 7e-9 relative
+        # above the optimum with 40 variables, where the gradient was still 5e-6).
+        small = torch.where(accepted & ((f - fn).abs() <= ftol * f.abs()), small + 1,
+                            torch.zeros_like(small))
+        converged = (
+            (gn.abs().amax(-1) <= tolerance_grad)
+            | (small >= 2)
+            | (s.abs().amax(-1) <= tolerance_change)
+        )
+        active = (
+            ((accepted & ~converged) | (failed & has_memory))
+            & (iters < max_iterations)
+        )
+        X, f, g = Xn, fn, gn
+    return X, f, g, S, Y, rho, h0, active, iters, evals, small
+
+
+def parallel_lbfgs(
+    fun: TrialObjective,
+    x0: Tensor,
+    max_iterations: int,
+    tolerance_grad: float = 1e-7,
+    tolerance_change: float = 1e-9,
+    history_size: int = 10,
+    max_step: float | None = None,
+    *,
+    start: tuple[Tensor, Tensor] | None = None,
+    block: Callable[[LBFGSState], LBFGSState] | None = None,
+    iterations_per_call: int = 1,
+) -> BatchedOptimResult:
+    """Minimise ``B`` independent problems by L-BFGS with a parallel line search.
+
+    Drives :func:`parallel_lbfgs_iterations` in blocks of ``iterations_per_call``, with one
+    host read (whether any row is still active) per block.
+
+    Args:
+        fun: ``X (B, T, n) -> (f (B, T), grad (B, T, n))``, rows independent.
+        x0: ``(B, n)`` starting points.
+        max_iterations, tolerance_grad, tolerance_change, history_size, max_step: as in
+            :func:`batched_lbfgs`.
+        start: ``(f (B,), grad (B, n))`` at ``x0`` when the caller has them, else ``None``.
+        block: replacement for one block with the signature ``state -> state`` (e.g. a
+            compiled graph of :func:`parallel_lbfgs_iterations`), or ``None``.
+        iterations_per_call: iterations per block.
+
+    Returns:
+        :class:`BatchedOptimResult`.
+    """
+    X = x0.detach()
+    if start is None:
+        f0, g0 = fun(X.unsqueeze(1))
+        start = (f0.squeeze(1), g0.squeeze(1))
+    state = lbfgs_init(X, start[0], start[1], history_size, tolerance_grad)
+
+    def run(st: LBFGSState) -> LBFGSState:
+        return parallel_lbfgs_iterations(fun, st, iterations_per_call, max_iterations,
+                                         tolerance_grad, tolerance_change, max_step)
+
+    step = run if block is None else block
+    while bool(state[7].any()):
+        state = step(state)
+    X, f, g, *_, iters, evals, _ = state
     return BatchedOptimResult(X, f, g, iters, evals)
 
 

@@ -23,7 +23,7 @@ Fitting (:meth:`HysteresisPlant.fit`, ``train/fit_hysteresis_plant.py``):
    chain cannot tell the motors apart), motor ``j`` becomes an input of DoF ``d`` if it
    lowers that residual by at least ``coupling_threshold`` (5 %) of its own-motor value. On
    the realistic bench data pitch takes the yaw motor (-98 %) and yaw ignores the pitch motor
-   (-0.3 %): the one-way coupling of the real robot.
+   (-0.5 %): the one-way coupling of the real robot.
 3. *GMR.* One multi-input :class:`GaussianMixtureRegression` per DoF on its play states.
    Samples inside a run of ``min_rest_samples`` or more in which one of its input motors stands
    still are left out of that DoF's fit: they repeat one input value (the other motor of a
@@ -58,7 +58,7 @@ from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
 from ..types import DOF_NAMES, PlantStep
 from .gmr import GaussianMixtureRegression
-from .plant import ASSET_DIR, I2RISPlant
+from .plant import ASSET_DIR, PlantSimulation
 
 __all__ = [
     "HysteresisPlant",
@@ -236,7 +236,7 @@ def _as_pair(data: Any) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 
 
-class HysteresisPlant(nn.Module):
+class HysteresisPlant(PlantSimulation, nn.Module):
     """Batched simulated I2RIS with play-operator hysteresis and cross-coupling
     (``docs/method.md`` §10); satisfies :class:`~i2ris_torch.types.Plant`.
 
@@ -265,12 +265,6 @@ class HysteresisPlant(nn.Module):
     measurement: Tensor
     measurement_noise_var: Tensor
 
-    # The static plant's load, noise draw and measurement, reused as they are (same formulas,
-    # same generator use; they read only cfg, state and the buffers above).
-    load_term = I2RISPlant.load_term
-    _randn = I2RISPlant._randn
-    _measure = I2RISPlant._measure
-
     def __init__(
         self,
         gmrs: Sequence[GaussianMixtureRegression] | Mapping[str, Any],
@@ -288,10 +282,10 @@ class HysteresisPlant(nn.Module):
         if len(gmrs) == 0 or not all(isinstance(g, GaussianMixtureRegression) for g in gmrs):
             raise ValueError("gmrs must be a non-empty sequence of GaussianMixtureRegression")
         d = len(gmrs)
-        inputs = [[i] for i in range(d)] if inputs is None else [list(map(int, s))
-                                                                  for s in inputs]
-        _check_inputs(inputs, d, "inputs")
-        for i, (g, idx) in enumerate(zip(gmrs, inputs, strict=True)):
+        index: list[list[int]] = ([[i] for i in range(d)] if inputs is None
+                                  else [list(map(int, s)) for s in inputs])
+        _check_inputs(index, d, "inputs")
+        for i, (g, idx) in enumerate(zip(gmrs, index, strict=True)):
             if g.input_dim != len(idx) or g.output_dim != 1:
                 raise ValueError(f"gmrs[{i}] must map (..., {len(idx)}) -> (..., 1) for inputs "
                                  f"{idx}, got d_in={g.input_dim}, d_out={g.output_dim}")
@@ -307,7 +301,7 @@ class HysteresisPlant(nn.Module):
             raise ValueError(f"cfg must be a PlantConfig, got {type(self.cfg).__name__}")
         self.noise = NoiseConfig() if noise is None else noise
         self.limits = ControlLimits() if limits is None else limits
-        self.inputs: tuple[tuple[int, ...], ...] = tuple(tuple(s) for s in inputs)
+        self.inputs: tuple[tuple[int, ...], ...] = tuple(tuple(s) for s in index)
         self.gmrs = nn.ModuleList(gmrs)
         self.gmrs.to(dtype=ref.dtype, device=ref.device)
         self.register_buffer("play_width", width.clone())

@@ -47,7 +47,7 @@ from ..noise import process_variance
 from ..types import DOF_NAMES, PlantStep
 from .gmr import GaussianMixtureRegression
 
-__all__ = ["I2RISPlant", "ASSET_DIR", "PLANT_FILE", "METADATA_FILE", "DOF_NAMES"]
+__all__ = ["I2RISPlant", "PlantSimulation", "ASSET_DIR", "PLANT_FILE", "METADATA_FILE", "DOF_NAMES"]
 
 ASSET_DIR: Path = Path(__file__).resolve().parent.parent / "assets"
 PLANT_FILE = "plant.pt"
@@ -61,7 +61,46 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-class I2RISPlant(nn.Module):
+class PlantSimulation:
+    """The disturbance, noise draw and measurement shared by the simulated plants
+    (``docs/method.md`` §2.3); the plant supplies ``cfg``, ``noise`` and its episode buffers."""
+
+    cfg: PlantConfig
+    theta: Tensor
+    state: Tensor
+    model_output: Tensor
+    noise_variance: Tensor
+    measurement: Tensor
+    measurement_noise_var: Tensor
+
+    def load_term(self, x: Tensor) -> Tensor:
+        """Environmental load [deg] at tip angle ``x`` [deg] (``docs/method.md`` §2)."""
+        c, a = self.cfg.load_coeff, self.cfg.load_frequency
+        arg = a * x * (math.pi / 180.0) if self.cfg.load_unit == "rad" else a * x
+        return c * x * torch.sin(arg)
+
+    def _randn(self, like: Tensor, generator: torch.Generator | None) -> Tensor:
+        if generator is None:
+            return torch.randn(like.shape, dtype=like.dtype, device=like.device)
+        eps = torch.randn(like.shape, generator=generator, dtype=like.dtype,
+                          device=generator.device)
+        return eps.to(like.device)
+
+    def _measure(self, generator: torch.Generator | None) -> PlantStep:
+        v = self._randn(self.state, generator) * self.measurement_noise_var.to(
+            self.state.dtype).sqrt()
+        self.measurement = self.state + v
+        return PlantStep(
+            measurement=self.measurement.clone(),
+            theta=self.theta,
+            state=self.state,
+            model_output=self.model_output,
+            noise_variance=self.noise_variance,
+        )
+
+
+
+class I2RISPlant(PlantSimulation, nn.Module):
     """Batched simulated I2RIS plant (``docs/method.md`` §2); satisfies
     :class:`~i2ris_torch.types.Plant`.
 
@@ -328,12 +367,6 @@ class I2RISPlant(nn.Module):
             (grad,) = torch.autograd.grad(self.mean(t).sum(), t)
         return grad
 
-    def load_term(self, x: Tensor) -> Tensor:
-        """Environmental load [deg] at tip angle ``x`` [deg] (``docs/method.md`` §2)."""
-        c, a = self.cfg.load_coeff, self.cfg.load_frequency
-        arg = a * x * (math.pi / 180.0) if self.cfg.load_unit == "rad" else a * x
-        return c * x * torch.sin(arg)
-
     def noise_free_output(self, theta: Tensor) -> Tensor:
         """``m(theta) + load(m(theta))``, the plant without noise (output form), ``(..., D)``."""
         m = self.mean(theta)
@@ -387,25 +420,6 @@ class I2RISPlant(nn.Module):
         return (torch.diff(m, dim=0) / torch.diff(grid)[:, None]).min(dim=0).values
 
     # ---------------------------------------------------------------- simulation
-    def _randn(self, like: Tensor, generator: torch.Generator | None) -> Tensor:
-        if generator is None:
-            return torch.randn(like.shape, dtype=like.dtype, device=like.device)
-        eps = torch.randn(like.shape, generator=generator, dtype=like.dtype,
-                          device=generator.device)
-        return eps.to(like.device)
-
-    def _measure(self, generator: torch.Generator | None) -> PlantStep:
-        v = self._randn(self.state, generator) * self.measurement_noise_var.to(
-            self.state.dtype).sqrt()
-        self.measurement = self.state + v
-        return PlantStep(
-            measurement=self.measurement.clone(),
-            theta=self.theta,
-            state=self.state,
-            model_output=self.model_output,
-            noise_variance=self.noise_variance,
-        )
-
     @torch.no_grad()
     def reset(
         self,
