@@ -42,6 +42,8 @@ mppi:
   sampling: gaussian
   adaptive_temperature: true
   target_ess_fraction: 0.1
+  feedforward: mixture
+  feedforward_iterations: 2
   compile: true
 
 mpc:
@@ -72,9 +74,10 @@ experiment:
                       star]
   num_points: 200
   repeats: 5
+  seeds: [2, 3]                 # evaluation seeds, as in tuned.yaml
+  tuning_seeds: [0, 1]          # the seeds tuned.yaml's settings were chosen on
   start: reference
   timing_episodes: 1
-  timing_steps: 60
   timing_threads: 1
   controllers:
     - {name: MPPI, type: mppi, feedback: estimate, target: preview}

@@ -47,11 +47,9 @@ experiment:
   repeats: 5                  # each reference tracked 5 times
   seeds: [0]
   start: reference
-  # The paper's table times one episode on one CPU thread. One timed episode per reference
-  # and controller, its first 60 steps: MPC takes ~0.1 s per step on these settings, and
-  # timing all 25 episodes in full would take longer than the whole experiment.
+  # The paper's table times one episode on one CPU thread: one timed episode per reference
+  # and controller, all of its 200 steps.
   timing_episodes: 1
-  timing_steps: 60
   timing_threads: 1
   controllers:
     # The paper's MPPI feeds back the measured state.

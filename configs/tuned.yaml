@@ -38,7 +38,14 @@ mppi:
   sampling: gaussian          # around the warm-started nominal; the random walk drifts
   adaptive_temperature: true  # lambda per step and DoF so that ESS = 10% of M (paper's
   target_ess_fraction: 0.1    # lambda = 0.01 gives ESS = 1: best-of-M, docs/method.md §11)
-  compile: true
+  # Half of the samples around the model's inverse along the previewed reference (docs/
+  # method.md §5): chosen on tuning seeds 100/101 and six tuning references that are neither
+  # the paper's five nor the generalization suite (eval/ablation_mppi.py); on the evaluation
+  # seeds it takes the suite's worst ratio from 2.26 to 1.15 and leaves slow references as
+  # they were (README "Adaptive search"). ~5% more time per step.
+  feedforward: mixture
+  feedforward_iterations: 2
+  compile: true               # ~1.6 ms per step, B = 1, one CPU thread
 
 mpc:
   horizon: 10                 # same horizon, cost and model as the MPPI: a fair comparison
@@ -55,10 +62,13 @@ estimator:
 experiment:
   num_points: 200
   repeats: 5
-  seeds: [0]
+  # Evaluation protocol (docs/method.md §9): the settings above were chosen on seeds 0 and 1
+  # (and on these five references); they are reported on seeds 2 and 3, never used to tune.
+  seeds: [2, 3]
+  tuning_seeds: [0, 1]
   start: reference
-  timing_episodes: 1           # one timed episode (B = 1, one thread) per reference,
-  timing_steps: 60             # its first 60 steps: MPC is slow to time in full
+  timing_episodes: 1           # one timed episode (B = 1, one thread) per reference, all
+                               # of its 200 steps
   timing_threads: 1
   controllers:
     # Starts from the state estimate of docs/method.md §7 and sees the next H reference points.

@@ -1,8 +1,8 @@
 """Latency and optimality of one gradient-MPC control step (docs/method.md §6) vs MPPI, IPOPT.
 
     python eval/bench_mpc.py [--steps 50] [--dtype float32] [--frozen] [--no-casadi]
-                             [--no-compile] [--adam-iterations 500]
-                             [--out eval/results/bench_mpc.json]
+                             [--no-compile] [--no-sequential] [--adam-iterations 500]
+                             [--batch 25] [--out eval/results/bench_mpc.json]
 
 Paper settings: B = 1 episode, H = 20, D = 2, Q = 0.2, R = 0.6, Q_H = 17, the shipped RBF
 identifier (adaptive: updated after every step; ``--frozen`` keeps its pretrained weights)
@@ -15,7 +15,9 @@ paper's held target). Every solver solves the *same* problem at every step (same
 target, motor angle and identifier weights), each warm-started from its own previous
 solution; the plant is driven by GradientMPC (L-BFGS, eager). Solvers:
 
-* GradientMPC L-BFGS (eager, and compiled unless ``--no-compile``) and Adam (eager);
+* GradientMPC L-BFGS with the parallel line search (the default, docs/method.md §6) and
+  with the sequential backtracking search (``parallel_line_search=False``, unless
+  ``--no-sequential``), each eager and compiled (unless ``--no-compile``), and Adam (eager);
 * MPPI, paper preset (M = 20, lambda = 0.01, sigma = 0.005, random walk), eager and compiled;
 * CasADi + IPOPT on the same identifier written symbolically from its buffers (exact
   Hessian, warm-started from the shifted previous solution, ``print_level 0``), unless
@@ -26,6 +28,11 @@ comparison is fair: per solver the median / mean / p90 µs per control step, mea
 mean cost and the relative gap to IPOPT's cost at the same step. The first solve of every
 solver (compilation, IPOPT set-up) is a warm-up outside the statistics. Prints a Markdown
 table and the MPC / MPPI time ratios, writes JSON.
+
+``--batch B`` (default 25, 0: off) also times one call of the compiled parallel L-BFGS on
+``B`` episodes at once (every step's problem with ``B`` fixed target offsets of up to ±1°,
+each episode warm-started from its own solution) and reports it against the B = 1 time of
+the same solver at the same steps.
 """
 
 from __future__ import annotations
@@ -84,11 +91,11 @@ class CasadiSolver:
         import casadi as ca
 
         self.ca = ca
-        D, N = ident.num_dofs, ident.num_basis
-        mean = ident.input_mean.double().numpy()
-        std = ident.input_std.double().numpy()
-        centers = ident.centers.double().numpy()
-        widths = ident.widths.double().numpy()
+        model = ident.model  # the RBF structure; the episode weights are a parameter
+        D, N = model.num_dofs, model.num_basis
+        # The torch features exp(-(dx^2 + du^2)) with dx = x_shift + x·x_scale (rbf.py).
+        xs, xc = model._x_shift.double().numpy(), model._x_scale.double().numpy()
+        us, uc = model._u_shift.double().numpy(), model._u_scale.double().numpy()
         self.D, self.N, self.limits = D, N, limits
         U = ca.SX.sym("U", H * D)
         x0, xd = ca.SX.sym("x0", D), ca.SX.sym("xd", H * D)
@@ -96,10 +103,8 @@ class CasadiSolver:
         u_s, x_s = ca.SX.sym("u_s"), ca.SX.sym("x_s")
         J, g, fhat = 0, [], []
         for d in range(D):
-            sx = (x_s - mean[d, 0]) / std[d, 0]
-            su = (u_s - mean[d, 1]) / std[d, 1]
-            phi = [ca.exp(-((sx - centers[d, i, 0]) ** 2 + (su - centers[d, i, 1]) ** 2)
-                          / (2.0 * widths[d, i] ** 2)) for i in range(N)]
+            phi = [ca.exp(-((xs[d, i] + x_s * xc[d, i]) ** 2 + (us[d, i] + u_s * uc[d, i]) ** 2))
+                   for i in range(N)]
             wd = ca.SX.sym("wd", N)
             fhat.append(ca.Function(f"f{d}", [x_s, u_s, wd], [sum(wd[i] * phi[i]
                                                                   for i in range(N))]))
@@ -161,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frozen", action="store_true", help="no identifier update")
     parser.add_argument("--no-casadi", action="store_true")
     parser.add_argument("--no-compile", action="store_true", help="skip compiled solvers")
+    parser.add_argument("--no-sequential", action="store_true",
+                        help="skip the sequential line-search L-BFGS")
+    parser.add_argument("--batch", type=int, default=25, help="batched timing (0: off)")
     parser.add_argument("--adam-iterations", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
@@ -199,6 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     solvers: list[Any] = [TorchSolver("MPC L-BFGS (eager)", mpc(), dtype)]
     if not args.no_compile:
         solvers.append(TorchSolver("MPC L-BFGS (compiled)", mpc(compile=True), dtype))
+    if not args.no_sequential:
+        solvers.append(TorchSolver("MPC L-BFGS sequential LS (eager)",
+                                   mpc(parallel_line_search=False), dtype))
+        if not args.no_compile:
+            solvers.append(TorchSolver("MPC L-BFGS sequential LS (compiled)",
+                                       mpc(parallel_line_search=False, compile=True), dtype))
     solvers.append(TorchSolver(f"MPC Adam {args.adam_iterations} it (eager)",
                                mpc(optimizer="adam", max_iterations=args.adam_iterations), dtype))
     solvers.append(TorchSolver("MPPI paper (eager)", mppi(False), dtype))
@@ -213,15 +227,47 @@ def main(argv: list[str] | None = None) -> int:
         casadi_err = cas.model_error(ident64, pts_x, pts_u)
         solvers.append(cas)
 
+    batched = None
+    if args.batch > 0 and not args.no_compile:
+        ident_b = copy.deepcopy(ident)
+        ident_b.reset(args.batch)
+        batched = GradientMPC(ident_b, MPCConfig(horizon=H, compile=True), cost,
+                              limits=limits).to(dtype)
+        # Fixed per-episode target offsets in [-1, 1] deg (the same at every step).
+        offsets = torch.linspace(-1.0, 1.0, args.batch, dtype=torch.float64).unsqueeze(-1) \
+            * torch.tensor([[1.0, -0.5]], dtype=torch.float64)
+    batch_times: list[float] = []
+    batch_iters: list[float] = []
+    batch_cost_gap: list[float] = []  # cost of the episode at offset 0
+
+    def solve_batch(z: torch.Tensor, target: torch.Tensor, theta: torch.Tensor) -> None:
+        assert batched is not None
+        Bb = args.batch
+        ident_b.weights = ident.weights.expand(Bb, -1, -1).clone()
+        xb, tb = z.expand(Bb, -1).to(dtype), (target + offsets).to(dtype)
+        t0 = time.perf_counter()
+        res = batched(xb, tb, theta=theta.expand(Bb, -1).to(dtype))
+        batch_times.append(time.perf_counter() - t0)
+        batch_iters.append(float(res.iterations.max()))
+        # The episode at offset 0 (the middle one, B odd) is scored against IPOPT below.
+        mid = Bb // 2
+        batch_cost_gap.append(float(scorer.evaluate(z, res.U[mid:mid + 1].double(),
+                                                    scorer.expand_target(z, target + offsets[
+                                                        mid:mid + 1]))[0][0]))
+
     plant = I2RISPlant.pretrained(dtype=torch.float64)
     ref = torch.tensor(reference_trajectory("horizontal_oval", 200), dtype=torch.float64)
     plant_gen = torch.Generator().manual_seed(args.seed)
-    z = plant.reset(1, plant.motor_angle_for(ref[:1]), generator=plant_gen)
+    z = plant.reset(1, plant.motor_angle_for(ref[:1]), generator=plant_gen).measurement
 
     # Warm-up (compilation, IPOPT set-up) on the first problem, then fresh warm starts.
     for s in solvers:
         s.solve(z, ref[1:2], plant.theta, ident.weights[0])
         s.reset()
+    if batched is not None:
+        solve_batch(z, ref[1:2], plant.theta)
+        batched.reset(args.batch)
+        batch_times.clear(), batch_iters.clear(), batch_cost_gap.clear()
 
     names = [s.name for s in solvers]
     times = {n: [] for n in names}
@@ -242,7 +288,9 @@ def main(argv: list[str] | None = None) -> int:
             infos[s.name].append(info)
             if u_drive is None:
                 u_drive = U[:, 0]
-        z_next = plant.step(u_drive)
+        if batched is not None:
+            solve_batch(z, target, theta)
+        z_next = plant.step(u_drive).measurement
         if not args.frozen:
             ident.update(z.to(dtype), u_drive.to(dtype), z_next.to(dtype))
         z = z_next
@@ -260,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
             "median_us": float(np.median(t)), "mean_us": float(t.mean()),
             "p90_us": float(np.percentile(t, 90)),
             "mean_iterations": float(np.mean(it)) if it else None,
+            "us_per_iteration": float(np.median(t) / np.mean(it)) if it else None,
             "max_iterations": float(np.max(it)) if it else None,
             "mean_cost": float(c.mean()),
             "mean_rel_gap_vs_ipopt": float(gap.mean()),
@@ -276,14 +325,16 @@ def main(argv: list[str] | None = None) -> int:
             ratios[f"{mp} / {pp}"] = by[mp]["median_us"] / by[pp]["median_us"]
 
     gap_head = "gap vs IPOPT" if not args.no_casadi else f"gap vs {ref_name}"
-    head = ["solver", "median [µs]", "mean [µs]", "p90 [µs]", "mean it.", "mean cost",
+    head = ["solver", "median [µs]", "mean [µs]", "p90 [µs]", "mean it.", "µs / it.",
+            "mean cost",
             f"mean {gap_head}", f"max {gap_head}", "steps > 1e-4"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         mi = "" if r["mean_iterations"] is None else f"{r['mean_iterations']:.1f}"
         lines.append("| " + " | ".join([
             r["solver"], f"{r['median_us']:,.0f}", f"{r['mean_us']:,.0f}", f"{r['p90_us']:,.0f}",
-            mi, f"{r['mean_cost']:.6g}", f"{r['mean_rel_gap_vs_ipopt']:.2e}",
+            mi, "" if r["us_per_iteration"] is None else f"{r['us_per_iteration']:,.0f}",
+            f"{r['mean_cost']:.6g}", f"{r['mean_rel_gap_vs_ipopt']:.2e}",
             f"{r['max_rel_gap_vs_ipopt']:.2e}", str(r["steps_gap_above_1e-4"])]) + " |")
     table = "\n".join(lines)
     print(f"B = 1, H = {H}, D = 2, {args.steps} closed-loop steps, torch.set_num_threads(1), "
@@ -292,6 +343,22 @@ def main(argv: list[str] | None = None) -> int:
     print("\nTime ratios (median per control step):")
     for k, v in ratios.items():
         print(f"  {k}: {v:.1f}x")
+    batch_summary = None
+    if batch_times:
+        one = by["MPC L-BFGS (compiled)"]["median_us"]
+        bt = np.array(batch_times) * 1e6
+        batch_summary = {"B": args.batch, "median_us": float(np.median(bt)),
+                         "mean_us": float(bt.mean()), "p90_us": float(np.percentile(bt, 90)),
+                         "mean_iterations_max_over_episodes": float(np.mean(batch_iters)),
+                         "ratio_to_B1_median": float(np.median(bt) / one)}
+        if not args.no_casadi:  # the episode at offset 0 solves IPOPT's problem
+            bgap = (np.array(batch_cost_gap) - ref_cost) / np.abs(ref_cost)
+            batch_summary |= {"mean_rel_gap_vs_ipopt": float(bgap.mean()),
+                              "max_rel_gap_vs_ipopt": float(bgap.max())}
+        print(f"\nMPC L-BFGS (compiled), B = {args.batch} in one call: median "
+              f"{batch_summary['median_us']:,.0f} µs, {batch_summary['ratio_to_B1_median']:.2f}x "
+              f"its B = 1 median; mean iterations (max over episodes) "
+              f"{batch_summary['mean_iterations_max_over_episodes']:.1f}")
     if casadi_err is not None:
         print(f"\nCasADi vs torch identifier: max |f_hat difference| = {casadi_err:.2e} deg/rad")
 
@@ -313,6 +380,7 @@ def main(argv: list[str] | None = None) -> int:
         "casadi_model_max_abs_error": casadi_err,
         "rows": rows,
         "time_ratios": ratios,
+        "batched": batch_summary,
         "per_step": {"cost": costs, "us": {n: [t * 1e6 for t in times[n]] for n in names}},
         "table_markdown": table,
     }

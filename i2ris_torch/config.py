@@ -386,7 +386,7 @@ class MPPIConfig(_Validated):
     overhead), plain inductor on GPU; any other value is passed to ``torch.compile(mode=...)``
     (``reduce-overhead`` = CUDA graphs).
 
-    Search adaptation (docs/method.md §5, "adaptive search"; every default is off and gives
+    Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):
 
     - ``noise_adaptation`` (alpha, 0 = off): a per-(episode, DoF) sampling std, reset to
@@ -397,8 +397,10 @@ class MPPIConfig(_Validated):
       the mean shift, as CMA-ES's rank-mu update does, so sigma can grow).
     - ``feedforward``: a sequence that makes the model's rollout hit the previewed targets,
       by ``feedforward_iterations`` Newton steps per horizon step and DoF (central finite
-      difference slope) inside the limits; ``nominal`` samples around it instead of the warm
-      start, ``sample`` makes it the last sample.
+      difference slope) inside the limits; ``nominal`` samples around
+      ``U + feedforward_blend (ff - U)`` instead of the warm start ``U``, ``mixture`` samples
+      the second half of the ``M`` samples around it (the first half around ``U``),
+      ``sample`` makes it the last sample.
     - ``iterations``: MPPI iterations per control step, each sampling around the previous
       one's weighted mean with fresh noise.
     - ``noise_smoothing`` (beta, 0 = white): AR(1) noise along the horizon,
@@ -422,8 +424,9 @@ class MPPIConfig(_Validated):
     noise_adaptation_center: Literal["new", "old"] = "new"
     noise_std_min: float = _num(0.002, gt=0.0)
     noise_std_max: float = _num(0.05, gt=0.0)
-    feedforward: Literal["off", "nominal", "sample"] = "off"
+    feedforward: Literal["off", "nominal", "mixture", "sample"] = "off"
     feedforward_iterations: int = _num(2, ge=1)
+    feedforward_blend: float = _num(1.0, ge=0.0, le=1.0)
     iterations: int = _num(1, ge=1)
     noise_smoothing: float = _num(0.0, ge=0.0, lt=1.0)
 

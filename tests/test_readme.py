@@ -28,3 +28,10 @@ def test_readme_python_examples_run():
     assert (res.u.abs() > 0).all()  # a 5 deg target needs a motor increment
     ratio = namespace["sim"].rmse / namespace["sim"].noise_floor
     assert ratio.shape == (1, 2) and torch.isfinite(ratio).all()
+
+
+def test_readme_test_command_is_what_ci_runs():
+    ci = (README.parent / ".ci" / "run").read_text()
+    command = 'pip install -e ".[dev]" && ruff check . && mypy && python -m pytest'
+    assert command in README.read_text()
+    assert command.replace("pip install -e", "pip install -q -e") in ci

@@ -38,6 +38,20 @@ such problem is one row of the batched optimiser, so a batched solve reproduces
 per-episode solves and ``iterations`` is per episode (the largest over its DoFs). Splitting
 the DoFs cut the iterations of a 50-step closed loop from 48 to 33 on average.
 ``optimizer="torch_lbfgs"`` (``torch.optim.LBFGS`` on the summed costs) is the reference.
+
+**Parallel line search** (``MPCConfig.parallel_line_search``, the default for ``lbfgs``).
+At B = 1, H = 20 one iteration moves a few hundred numbers, so its time is per-op and
+per-call overhead (``docs/method.md`` §11): the sequential solver spent ~1.5 ms per iteration
+compiled, most of it in Python, autograd and host reads between tiny graphs. The parallel
+path (:func:`.optim.parallel_lbfgs_iterations`) evaluates all trial steps of the line search
+as the sample dim of one rollout, with the gradient from ``torch.func.grad_and_value`` in the
+same graph, and keeps stopped rows under masks; a solve is one start graph (warm/hold start
+and first gradient), one graph per ``iterations_per_call`` iterations with one host read
+each, and one finish graph. With ``theta`` the iterations first use the increment-only map
+``u = a·sin(v)`` and flag any evaluated running angle within ``a`` of the motor range: where
+none is, the exact map's clamps are all inactive and both maps agree in value and gradient
+at every evaluated point, so the iterates are the exact map's; otherwise the problem is
+solved again with the exact map (its sequential clamps cost ~60 % of an iteration).
 """
 
 from __future__ import annotations
@@ -92,8 +106,10 @@ class GradientMPC(ControllerBase):
     with ``torch.autograd.grad`` with respect to the decision variable only, so no ``.grad``
     is written to the model's parameters and no graph outlives a call. Works under an outer
     ``torch.no_grad()`` or ``torch.inference_mode()``; returned tensors are detached.
-    With ``cfg.compile`` the objective-and-gradient evaluation and the L-BFGS direction run
-    through :class:`~.compiled.CompiledFunction` (plain ``torch.compile`` settings).
+    With ``cfg.compile`` the start, iteration-block and finish graphs of the parallel line
+    search (or, with ``parallel_line_search=False``, the objective-and-gradient evaluation
+    and the L-BFGS direction) run through :class:`~.compiled.CompiledFunction` (plain
+    ``torch.compile`` settings).
     """
 
     def __init__(
@@ -230,20 +246,33 @@ class GradientMPC(ControllerBase):
             U0 = canonical_strides(self._nominal(x).detach().clone())
             per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
             X, f, g = self._start_fn(U0, x, targets, theta, per_dof)
+            # With theta, first solve with the increment-only map u = a·sin(v) and a flag
+            # telling whether any evaluated running angle came within max_increment of the
+            # motor range; if none did, every clamp of the exact map was inactive at every
+            # evaluated point, so values, gradients and hence iterates are exactly those of
+            # the exact map (docs/method.md §6), at a fraction of its cost: its sequential
+            # clamps were 60 % of an iteration. Otherwise solve again with the exact map.
+            for exact in ((False, True) if theta is not None else (True,)):
+                flags: list[Tensor] = []
 
-            def block(state: LBFGSState) -> LBFGSState:
-                # Outputs of a graph come back with arbitrary strides on size-1 dims; a graph
-                # compiled with dynamic=False would recompile for them (compiled.py).
-                st = tuple(canonical_strides(t) for t in state)
-                return self._block_fn(*st, x, targets, theta, per_dof)  # type: ignore[no-any-return]
+                def block(state: LBFGSState, exact: bool = exact,
+                          flags: list[Tensor] = flags) -> LBFGSState:
+                    # Outputs of a graph come back with arbitrary strides on size-1 dims; a
+                    # graph compiled with dynamic=False would recompile for them.
+                    st = tuple(canonical_strides(t) for t in state)
+                    *new, near = self._block_fn(*st, x, targets, theta, per_dof, exact)
+                    flags.append(near)
+                    return tuple(new)
 
-            def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
-                return self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
+                def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
+                    return self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
 
-            res = parallel_lbfgs(trials, X, c.max_iterations, c.tolerance_grad,
-                                 c.tolerance_change, c.history_size,
-                                 c.max_step if c.max_step > 0 else None, start=(f, g),
-                                 block=block, iterations_per_call=c.iterations_per_call)
+                res = parallel_lbfgs(trials, X, c.max_iterations, c.tolerance_grad,
+                                     c.tolerance_change, c.history_size,
+                                     c.max_step if c.max_step > 0 else None, start=(f, g),
+                                     block=block, iterations_per_call=c.iterations_per_call)
+                if exact or not (flags and bool(torch.stack(flags).any())):
+                    break
             out = self._finish_fn(canonical_strides(res.x), canonical_strides(res.grad),
                                   res.iterations, res.evaluations, x, targets, theta, per_dof)
         U, cost, states, warm, iters, evals, grad_norm, per_row = out
@@ -272,24 +301,41 @@ class GradientMPC(ControllerBase):
             return Xt.reshape(B, D, T, H).permute(0, 2, 3, 1)
         return Xt.reshape(B, T, H, D)
 
-    def _trial_controls(self, P: Tensor, theta: Tensor | None) -> Tensor:
-        """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)``."""
+    def _trial_controls(
+        self, P: Tensor, theta: Tensor | None, near: list[Tensor] | None = None
+    ) -> Tensor:
+        """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)``.
+
+        With ``near`` (a list) and ``theta``, the increment-only map is used and a ``()``
+        bool is appended: whether any running angle ``theta + cumsum(u)`` (or ``theta``)
+        lies within ``max_increment`` of the motor range, where the exact map differs.
+        """
         B, T, H, D = P.shape
         V = torch.diff(P, dim=2, prepend=torch.zeros_like(P[:, :, :1]))
         if theta is None:
             return reparametrize_controls(V, self.limits, None)
+        if near is not None:
+            lim = self.limits
+            U = reparametrize_controls(V, lim, None)
+            start = theta.clamp(lim.motor_min, lim.motor_max).unsqueeze(1).unsqueeze(1)
+            angle = torch.cat([start.expand(B, T, 1, D), start + U.detach().cumsum(2)], 2)
+            a = lim.max_increment
+            near.append(((angle > lim.motor_max - a) | (angle < lim.motor_min + a)).any())
+            return U
         # The motor-range map runs along H per sequence: fold the trials into the batch.
         flat = reparametrize_controls(V.reshape(B * T, H, D), self.limits,
                                       theta.repeat_interleave(T, dim=0))
         return flat.view(B, T, H, D)
 
     def _row_values(
-        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
+        near: list[Tensor] | None = None,
     ) -> Tensor:
-        """Objective ``(R, T)`` of every row at ``T`` trial points ``Xt (R, T, n)``."""
+        """Objective ``(R, T)`` of every row at ``T`` trial points ``Xt (R, T, n)``
+        (``near``: see :meth:`_trial_controls`)."""
         B, D = x.shape
         P = self._from_rows(Xt, B, D, per_dof)
-        U = self._trial_controls(P, theta)
+        U = self._trial_controls(P, theta, near)
         # The trials are the sample dim M of the rollout (B, M, H, D): one rollout for all.
         objective, cost, _ = self.evaluate(x, U, targets.unsqueeze(1))
         if per_dof:
@@ -297,21 +343,37 @@ class GradientMPC(ControllerBase):
         return objective
 
     def _trial_value_and_grad(
-        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
+        near: list[Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Values ``(R, T)`` and gradients ``(R, T, n)`` at trial points ``Xt (R, T, n)``.
 
         ``torch.func.grad_and_value`` differentiates with respect to ``Xt`` only (no
         ``.grad`` reaches the model) and traces into the same graph as the rest of the
-        iteration; rows and trials are independent, so the gradient of the sum is every
-        trial's own gradient.
+        iteration (eagerly, ``torch.autograd.grad`` with respect to ``Xt`` only); rows and
+        trials are independent, so the gradient of the sum is every trial's own gradient.
         """
 
-        def total(X: Tensor) -> tuple[Tensor, Tensor]:
-            f = self._row_values(X, x, targets, theta, per_dof)
-            return f.sum(), f
+        flags: list[Tensor] = []
+        if not torch.compiler.is_compiling():
+            # Eager: the autograd engine costs about half of torch.func's per-op wrapping.
+            with torch.enable_grad():
+                leaf = Xt.detach().requires_grad_(True)
+                f = self._row_values(leaf, x, targets, theta, per_dof,
+                                     flags if near is not None else None)
+                (grad,) = torch.autograd.grad(f.sum(), leaf)
+            if near is not None:
+                near.extend(flags)
+            return f.detach(), grad
 
-        grad, (_, f) = torch.func.grad_and_value(total, has_aux=True)(Xt)
+        def total(X: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
+            f = self._row_values(X, x, targets, theta, per_dof,
+                                 flags if near is not None else None)
+            return f.sum(), (f, *flags)  # the flag leaves through the aux outputs
+
+        grad, (_, (f, *flag)) = torch.func.grad_and_value(total, has_aux=True)(Xt)
+        if near is not None:
+            near.extend(flag)
         return f, grad
 
     def _parallel_start(
@@ -340,20 +402,27 @@ class GradientMPC(ControllerBase):
     def _parallel_block(
         self, X: Tensor, f: Tensor, g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, h0: Tensor,
         active: Tensor, iters: Tensor, evals: Tensor, small: Tensor, x: Tensor,
-        targets: Tensor, theta: Tensor | None, per_dof: bool,
-    ) -> LBFGSState:
+        targets: Tensor, theta: Tensor | None, per_dof: bool, exact: bool,
+    ) -> tuple[Tensor, ...]:
         """``cfg.iterations_per_call`` iterations of :func:`.optim.parallel_lbfgs_iterations`
-        on the state ``(X, ..., small)`` (:data:`.optim.LBFGSState`)."""
+        on the state ``(X, ..., small)`` (:data:`.optim.LBFGSState`), followed by a ``()``
+        bool: whether the increment-only map (``exact=False``, with ``theta``) evaluated a
+        running angle near the motor range (always False otherwise)."""
         c = self.cfg
+        near: list[Tensor] = []
 
         def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
-            return self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
+            return self._trial_value_and_grad(Xt, x, targets, theta, per_dof,
+                                              None if exact else near)
 
-        return parallel_lbfgs_iterations(
+        state = parallel_lbfgs_iterations(
             trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
             c.max_iterations, c.tolerance_grad, c.tolerance_change,
             c.max_step if c.max_step > 0 else None,
         )
+        flag = torch.stack(near).any() if near else torch.zeros((), dtype=torch.bool,
+                                                                device=X.device)
+        return (*state, flag)
 
     def _parallel_finish(
         self, X: Tensor, grad: Tensor, iters: Tensor, evals: Tensor, x: Tensor, targets: Tensor,

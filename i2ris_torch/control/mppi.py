@@ -24,6 +24,20 @@ One control step, for every episode and DoF at once (no Python loop over samples
 Steps 2-7 are one pure function of tensors, :func:`mppi_step`, which ``torch.compile``
 compiles into one graph per input shape (``compile=True``, :mod:`.compiled`), with a
 one-time fallback to the eager function and a warning where compilation fails.
+
+Adaptive search (``MPPIConfig``; all off by default, which is the step above bit for bit).
+A fixed sigma tuned on slow references starves fast ones (``docs/method.md`` §11 item 13),
+so the step can adapt where and how widely it samples:
+
+- ``feedforward``: before sampling, invert the model along the previewed targets
+  (:func:`feedforward_controls`, per-step scalar Newton with a finite-difference slope) and
+  sample around that sequence (``nominal``, optionally blended with the warm start), around
+  it with half of the samples (``mixture``), or add it as one sample (``sample``);
+- ``noise_adaptation``: a per-(episode, DoF) sigma buffer, the smoothed weighted std of the
+  samples (CEM / covariance-adapting MPPI), clipped to ``[noise_std_min, noise_std_max]``;
+- ``iterations``: several sample-and-reweight rounds per step, each around the previous
+  weighted mean, with fresh noise drawn outside the graph as ``(B, I, M, H, D)``;
+- ``noise_smoothing``: AR(1) noise along the horizon (:func:`ar1_noise`).
 """
 
 from __future__ import annotations
@@ -49,6 +63,8 @@ from .base import (
 )
 from .compiled import CompiledFunction, canonical_strides
 from .cost import QuadraticCost
+from .search import adapt_sigma, ar1_noise, feedforward_controls
+from .weights import adaptive_temperature, softmin_weights
 
 __all__ = [
     "MPPI",
@@ -58,204 +74,6 @@ __all__ = [
     "ar1_noise",
     "feedforward_controls",
 ]
-
-# Adaptive temperature search interval, relative to the largest finite cost spread per
-# (B, D): at 1e-6 x spread the softmin is best-of-M, at 1e3 x spread it is uniform
-# (docs/method.md §5).
-_LOG_REL_TEMP_MIN = math.log(1e-6)
-_LOG_REL_TEMP_MAX = math.log(1e3)
-
-
-def softmin_weights(costs: Tensor, temperature: Tensor | float) -> tuple[Tensor, Tensor, Tensor]:
-    """Softmin weights over the sample dimension, safe for any temperature and cost scale.
-
-    ``rho = softmax(-(J - min J) / lambda)`` over ``M`` per ``(B, D)`` (``docs/method.md``
-    §5). Non-finite costs get weight exactly 0. Where every sample of a ``(B, D)`` column is
-    non-finite the weights are all 0 and ``valid`` is False there.
-
-    Args:
-        costs: ``(B, M, D)`` sample costs.
-        temperature: scalar or ``(B, 1, D)`` positive temperature.
-
-    Returns:
-        ``weights (B, M, D)``, ``ess (B, D)`` (``1 / sum rho^2``, 0 where not valid) and
-        ``valid (B, D)`` bool.
-    """
-    delta, finite, valid = _cost_spread(costs)
-    weights = _weights_from_spread(delta, temperature, valid)
-    ess = _ess(weights, valid)
-    return weights, ess, valid.squeeze(1)
-
-
-def _cost_spread(costs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``J - min J`` over finite samples, ``+inf`` for non-finite ones. Shapes ``(B, M, D)``,
-    ``(B, M, D)`` bool and ``(B, 1, D)`` bool (some sample finite)."""
-    finite = torch.isfinite(costs)
-    inf = torch.full_like(costs, math.inf)
-    masked = torch.where(finite, costs, inf)
-    best = masked.amin(dim=1, keepdim=True)  # (B, 1, D)
-    valid = torch.isfinite(best)
-    best = torch.where(valid, best, torch.zeros_like(best))
-    delta = torch.where(finite, costs - best, inf)  # >= 0, inf marks "no weight"
-    return delta, finite, valid
-
-
-def _weights_from_spread(delta: Tensor, temperature: Tensor | float, valid: Tensor) -> Tensor:
-    """Softmax over ``M`` of ``-delta / lambda``. The largest logit is exactly 0 (the best
-    sample has ``delta = 0``), so no max-shift is needed and nothing overflows; infinite
-    ``delta`` (non-finite costs) gives exactly 0. An all-invalid column (0/0) is zeroed.
-
-    Written out rather than ``torch.softmax(dim=1)``: ATen's softmax over a non-last dim
-    always enters a parallel region, which costs milliseconds per call on a busy machine
-    (measured 7 ms for a (2, 8, 2) tensor with 2 threads, 10 µs with 1).
-    """
-    e = torch.exp(-delta / temperature)
-    w = e / e.sum(dim=1, keepdim=True)
-    return torch.where(valid, w, torch.zeros_like(w))
-
-
-def _ess(weights: Tensor, valid: Tensor) -> Tensor:
-    """``1 / sum rho^2`` per ``(B, D)``, 0 where the column has no finite cost."""
-    ess = weights.square().sum(dim=1, keepdim=True).reciprocal()
-    return torch.where(valid, ess, torch.zeros_like(ess)).squeeze(1)
-
-
-def adaptive_temperature(
-    costs: Tensor, target_ess_fraction: float, iterations: int
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Temperature per ``(B, D)`` that holds ``ESS ~= target_ess_fraction * M_finite``.
-
-    Bisection in log space (``docs/method.md`` §5) over ``lambda in [1e-6, 1e3] x spread``,
-    where ``spread`` is the largest finite ``J - min J`` of the column, so the search is
-    scale-free. ESS grows monotonically with lambda; the upper end of the final bracket is
-    returned, so ``ESS >= target`` up to the bracket width ``ln(1e9) / 2**iterations``. Fully
-    vectorised: a fixed number of iterations, no data-dependent Python branching.
-
-    Args:
-        costs: ``(B, M, D)`` sample costs (non-finite entries get weight 0).
-        target_ess_fraction: target ``ESS / M_finite`` in ``(0, 1]``.
-        iterations: bisection steps.
-
-    Returns:
-        ``weights (B, M, D)``, ``ess (B, D)``, ``temperature (B, D)``, ``valid (B, D)``.
-    """
-    delta, finite, valid = _cost_spread(costs)
-    spread = torch.where(finite, delta, torch.zeros_like(delta)).amax(dim=1, keepdim=True)
-    tiny = torch.finfo(costs.dtype).tiny ** 0.5  # keeps spread * 1e-6 a normal number
-    spread = spread.clamp_min(tiny)  # (B, 1, D); all-equal costs: any lambda is uniform
-    scaled = delta / spread  # in [0, 1] or inf
-    n_finite = finite.sum(dim=1, keepdim=True).to(costs.dtype)
-    target = (target_ess_fraction * n_finite).clamp_min(1.0)
-    lo = torch.full_like(spread, _LOG_REL_TEMP_MIN)
-    hi = torch.full_like(spread, _LOG_REL_TEMP_MAX)
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        e = torch.exp(-scaled * torch.exp(-mid))  # unnormalised weights, max exactly 1
-        # ESS = (sum e)^2 / sum e^2, the same as 1 / sum rho^2 without normalising.
-        too_peaked = e.sum(dim=1, keepdim=True).square() < target * e.square().sum(
-            dim=1, keepdim=True
-        )
-        lo = torch.where(too_peaked, mid, lo)
-        hi = torch.where(too_peaked, hi, mid)
-    rel = torch.exp(hi)
-    weights = _weights_from_spread(scaled, rel, valid)
-    ess = _ess(weights, valid)
-    return weights, ess, (rel * spread).squeeze(1), valid.squeeze(1)
-
-
-def ar1_noise(eps: Tensor, beta: float) -> Tensor:
-    """AR(1) noise along the horizon: ``e_0 = n_0``, ``e_k = beta e_{k-1} + sqrt(1-beta^2) n_k``.
-
-    Every ``e_k`` keeps unit variance (``e_0`` starts stationary) and the lag-l correlation is
-    ``beta^l``: smooth (coloured) samples at the same per-step exploration
-    (``docs/method.md`` §5, adaptive search). ``beta = 0`` returns ``eps`` itself.
-
-    Args:
-        eps: ``(..., H, D)`` standard normal noise.
-        beta: lag-1 correlation in ``[0, 1)``.
-
-    Returns:
-        ``(..., H, D)`` correlated standard normal noise.
-    """
-    if beta == 0.0:
-        return eps
-    scale = math.sqrt(1.0 - beta * beta)
-    out = [eps[..., 0, :]]
-    for k in range(1, eps.shape[-2]):
-        out.append(beta * out[-1] + scale * eps[..., k, :])
-    return torch.stack(out, dim=-2)
-
-
-def feedforward_controls(
-    dynamics: Callable[[Tensor, Tensor], Tensor],
-    x: Tensor,
-    targets: Tensor,
-    U: Tensor,
-    theta: Tensor | None,
-    limits: ControlLimits,
-    iterations: int,
-) -> Tensor:
-    """Controls that make the model's rollout hit the previewed targets, inside the limits.
-
-    Step by step along the horizon, per DoF, ``iterations`` Newton steps on the scalar
-    equation ``dynamics(x_k, u) = r_{k+1}`` in ``u``, starting from the warm start ``U_k``;
-    the slope is a central finite difference through ``dynamics`` (any model of the protocol;
-    the DoFs are decoupled, ``docs/method.md`` §1, so perturbing every DoF at once gives
-    every DoF's own slope). Each Newton iterate is clipped to the increment limit and, with
-    ``theta``, to the motor range left at that step. ``x_{k+1}`` is the model's state under
-    the final ``u_k``, so a clipped step is caught up later. The three evaluations of one
-    Newton step are one ``dynamics`` call on ``(B, 3, D)``.
-
-    Args:
-        dynamics: ``dynamics(x, u) -> x_next`` for ``(B, M, D)`` inputs.
-        x: ``(B, D)`` current state.
-        targets: ``(B, H, D)`` desired ``x_1 .. x_H``.
-        U: ``(B, H, D)`` warm start (Newton's starting point).
-        theta: ``(B, D)`` motor angles or ``None``.
-        limits: actuator limits.
-        iterations: Newton steps per horizon step.
-
-    Returns:
-        ``(B, H, D)`` feasible increments.
-    """
-    h = _FD_STEP
-    a = limits.max_increment
-    lo_u = torch.full_like(x, -a)
-    hi_u = torch.full_like(x, a)
-    angle = None if theta is None else theta.to(x.dtype)
-    xk = x
-    out = []
-    for k in range(U.shape[1]):
-        lo, hi = lo_u, hi_u
-        if angle is not None:
-            lo = torch.maximum(lo, limits.motor_min - angle)
-            hi = torch.minimum(hi, limits.motor_max - angle)
-        u = torch.minimum(torch.maximum(U[:, k], lo), hi)
-        r = targets[:, k]
-        x3 = xk.unsqueeze(1).expand(-1, 3, -1)  # (B, 3, D)
-        for _ in range(iterations):
-            u3 = torch.stack([u - h, u, u + h], dim=1)  # (B, 3, D)
-            f3 = dynamics(x3, u3)
-            slope = (f3[:, 2] - f3[:, 0]) / (2.0 * h)
-            # A flat model (|slope| ~ 0) gives no usable Newton step: keep u there.
-            flat = slope.abs() < _MIN_SLOPE
-            step = (f3[:, 1] - r) / torch.where(flat, torch.ones_like(slope), slope)
-            u = torch.where(flat, u, u - step)
-            u = torch.minimum(torch.maximum(u, lo), hi)
-        xk = dynamics(xk.unsqueeze(1), u.unsqueeze(1))[:, 0]
-        if angle is not None:
-            angle = angle + u
-        out.append(u)
-    return torch.stack(out, dim=1)
-
-
-# Central-difference step of the feed-forward inversion [rad]: the identifier's slope changes
-# over ~0.1 rad, and a 1e-3 rad step keeps the float32 rounding of x (~1e-6 deg) far below
-# the difference (~2e-2 deg at 20 deg/rad).
-_FD_STEP = 1e-3
-# Slopes below this [deg/rad] are treated as zero by the feed-forward Newton step.
-_MIN_SLOPE = 1e-6
-
 
 def mppi_step(
     dynamics: Callable[[Tensor, Tensor], Tensor],
@@ -282,6 +100,7 @@ def mppi_step(
     noise_std_max: float = math.inf,
     feedforward: str = "off",
     feedforward_iterations: int = 2,
+    feedforward_blend: float = 1.0,
     mppi_iterations: int = 1,
     noise_smoothing: float = 0.0,
 ) -> dict[str, Tensor]:
@@ -302,7 +121,8 @@ def mppi_step(
         limits: actuator limits.
         sampling, noise_std, include_nominal, temperature, adaptive, target_ess_fraction,
         noise_adaptation, noise_adaptation_center, noise_std_min, noise_std_max, feedforward,
-        feedforward_iterations, noise_smoothing: see :class:`~i2ris_torch.config.MPPIConfig`.
+        feedforward_iterations, feedforward_blend, noise_smoothing: see
+        :class:`~i2ris_torch.config.MPPIConfig`.
         iterations: bisection steps of the adaptive temperature
             (``MPPIConfig.temperature_iterations``).
         mppi_iterations: MPPI iterations per step (``MPPIConfig.iterations``).
@@ -328,7 +148,11 @@ def mppi_step(
     if feedforward != "off":
         ff = feedforward_controls(dynamics, x, targets, U, theta, limits,
                                   feedforward_iterations)  # (B, H, D)
-    centre = ff if (ff is not None and feedforward == "nominal") else U
+    centre = U
+    if ff is not None and feedforward == "nominal":
+        # Blend < 1 keeps part of the warm start, which low-passes the feed-forward's
+        # deadbeat response to the estimate's noise (docs/method.md §11, raw feedback).
+        centre = ff if feedforward_blend == 1.0 else U + feedforward_blend * (ff - U)
     sig = sigma
     out: dict[str, Tensor] = {}
     for j in range(mppi_iterations):
@@ -345,6 +169,11 @@ def mppi_step(
         else:
             # Later iterations refine the previous iteration's mean: Gaussian around it.
             samples = centre[:, None] + scaled
+        if ff is not None and feedforward == "mixture" and j == 0:
+            # The second half of the samples explores around the feed-forward sequence: the
+            # softmin then picks whichever cloud, warm start or inverse, tracks better.
+            half = samples.shape[1] // 2
+            samples = torch.cat([samples[:, :half], ff[:, None] + scaled[:, half:]], dim=1)
         if include_nominal:
             samples = torch.cat([centre[:, None], samples[:, 1:]], dim=1)
         if ff is not None and feedforward == "sample":
@@ -371,7 +200,7 @@ def mppi_step(
         U_new = project_controls(U_new, limits, theta)
         if adapt:
             assert sig is not None
-            sig = _adapt_sigma(sig, samples, weights, U_new if noise_adaptation_center ==
+            sig = adapt_sigma(sig, samples, weights, U_new if noise_adaptation_center ==
                                "new" else centre, valid, noise_adaptation, noise_std_min,
                                noise_std_max)
         centre = U_new
@@ -396,21 +225,6 @@ def mppi_step(
         "sigma": sig,
         "inputs_finite": inputs_finite,
     }
-
-
-def _adapt_sigma(sigma: Tensor, samples: Tensor, weights: Tensor, centre: Tensor,
-                 valid: Tensor, alpha: float, lo: float, hi: float) -> Tensor:
-    """Smoothed weighted std of the samples about ``centre`` (``docs/method.md`` §5).
-
-    ``s = sqrt(sum_i rho_i mean_k (u_ik - c_k)^2)`` per ``(B, D)``, then
-    ``clip((1 - alpha) sigma + alpha s, lo, hi)``; a column without a finite cost keeps its
-    sigma. Shapes: ``sigma (B, D)``, ``samples (B, M, H, D)``, ``weights (B, M, D)``,
-    ``centre (B, H, D)``, ``valid (B, D)``.
-    """
-    dev2 = (samples - centre[:, None]).square().mean(dim=2)  # (B, M, D)
-    s = (weights * dev2).sum(dim=1).sqrt()  # (B, D)
-    new = ((1.0 - alpha) * sigma + alpha * s).clamp(lo, hi)
-    return torch.where(valid, new, sigma)
 
 
 class MPPI(ControllerBase):
@@ -439,8 +253,10 @@ class MPPI(ControllerBase):
     ``U`` only as sample 0 when ``include_nominal`` is set (and as the fallback below).
     ``forward(x, target, generator=None, theta=None)`` returns a
     :class:`~i2ris_torch.types.ControlResult`; ``extras`` holds ``samples (B, M, H, D)``
-    (the projected sample sequences) and ``all_invalid (B, D)`` (True where every sample
-    cost was non-finite: the previous nominal is kept there, its weights and ESS are 0).
+    (the projected sample sequences), ``all_invalid (B, D)`` (True where every sample
+    cost was non-finite: the previous nominal is kept there, its weights and ESS are 0) and
+    ``noise_std (B, D)`` (the sampling std of the next step). With ``cfg.iterations > 1``
+    samples, costs, weights, ESS and temperature are the last iteration's.
     The finiteness of ``x`` and ``target`` is checked inside the step and read back once
     (:class:`~.base.ControllerBase`); nothing is updated when it fails. ``generator``: one
     generator or ``B`` of them (:func:`~.base.standard_normal`). With ``cfg.compile`` the
@@ -481,6 +297,7 @@ class MPPI(ControllerBase):
             noise_std_max=cfg.noise_std_max,
             feedforward=cfg.feedforward,
             feedforward_iterations=cfg.feedforward_iterations,
+            feedforward_blend=cfg.feedforward_blend,
             mppi_iterations=cfg.iterations,
             noise_smoothing=cfg.noise_smoothing,
         )

@@ -321,7 +321,8 @@ def lbfgs_init(
     active = torch.isfinite(f0) & (g0.abs().amax(-1) > tolerance_grad)
     zeros = torch.zeros(B, dtype=torch.long, device=x0.device)
     return (x0, f0, g0, S, torch.zeros_like(S), x0.new_zeros(B, history_size),
-            x0.new_ones(B, 1), active, zeros, zeros + 1, zeros)
+            x0.new_ones(B, 1), active, zeros, zeros + 1, zeros.clone())  # no aliases: a
+    # compiled graph guards on input aliasing and would recompile when they change
 
 
 def parallel_lbfgs_iterations(

@@ -132,7 +132,9 @@ def test_linear_quadratic_equals_closed_form(preview):
 
 
 @pytest.mark.parametrize("cfg", [dict(per_dof=False), dict(optimizer="torch_lbfgs",
-                                                           max_iterations=500)])
+                                                           max_iterations=500),
+                                 dict(parallel_line_search=False),
+                                 dict(parallel_line_search=False, per_dof=False)])
 def test_other_solver_paths_reach_the_closed_form(cfg):
     plant = LinearModel()
     mpc = GradientMPC(plant, MPCConfig(horizon=H, **cfg), paper_cost()).double()
@@ -172,11 +174,13 @@ def _rbf_problem(identifier, B=3, seed=0):
     return ident, x, target
 
 
+@pytest.mark.parametrize("parallel", [True, False])
 @pytest.mark.parametrize("start", ["zeros", "random", "shifted"])
-def test_rbf_lbfgs_matches_scipy_lbfgsb(identifier, start):
+def test_rbf_lbfgs_matches_scipy_lbfgsb(identifier, start, parallel):
     ident, x, target = _rbf_problem(identifier, B=1, seed=len(start))
     B = x.shape[0]
-    mpc = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(ident, MPCConfig(horizon=H, parallel_line_search=parallel),
+                      paper_cost()).double()
     targets = mpc.expand_target(x, target)
     g = torch.Generator().manual_seed(5)
     if start == "zeros":
@@ -218,14 +222,16 @@ def _episode(ident, b):
     return one
 
 
-@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+@pytest.mark.parametrize("optimizer", ["lbfgs", "lbfgs_sequential", "adam"])
 def test_batched_equals_per_episode(identifier, optimizer):
     ident, x, target = _rbf_problem(identifier, B=4, seed=2)
     g = torch.Generator().manual_seed(3)
     # Give every episode its own weights (as after some adaptive updates).
     ident.weights = ident.weights * (1.0 + 0.2 * torch.randn(ident.weights.shape, generator=g,
                                                              dtype=F64))
-    cfg = MPCConfig(horizon=H, optimizer=optimizer, max_iterations=60)
+    sequential = optimizer == "lbfgs_sequential"
+    cfg = MPCConfig(horizon=H, optimizer="lbfgs" if sequential else optimizer,
+                    max_iterations=60, parallel_line_search=not sequential)
     batched = GradientMPC(ident, cfg, paper_cost()).double()(x, target)
     for b in range(4):
         one = GradientMPC(_episode(ident, b), cfg, paper_cost()).double()

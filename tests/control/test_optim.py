@@ -1,0 +1,129 @@
+"""Tests of the parallel-line-search L-BFGS of the gradient MPC (docs/method.md §6).
+
+Reference optima: the closed-form least-squares solution on a linear plant (the MPC problem
+without active limits is then an unconstrained quadratic in ``u``), and ``torch.linalg.solve``
+on random strictly convex quadratics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from i2ris_torch.config import MPCConfig
+from i2ris_torch.control.cost import QuadraticCost
+from i2ris_torch.control.mpc import GradientMPC
+from i2ris_torch.control.optim import lbfgs_init, parallel_lbfgs, parallel_lbfgs_iterations
+from tests.helpers import LinearModel
+
+F64 = torch.float64
+Q, R, QH = 0.2, 0.6, 17.0
+
+
+def _closed_form(g: float, x0: float, r: np.ndarray) -> np.ndarray:
+    """argmin sum_k w_k (x0 + g (L u)_k - r_k)^2 + R |u|^2 with w = (Q, ..., Q, Q + Q_H)."""
+    H = r.shape[0]
+    L = np.tril(np.ones((H, H)))
+    w = np.full(H, Q)
+    w[-1] += QH
+    A = g * L
+    return np.linalg.solve(A.T @ (w[:, None] * A) + R * np.eye(H), A.T @ (w * (r - x0)))
+
+
+def _quadratics(B: int = 3, n: int = 8, seed: int = 0, spread: float = 1.0):
+    """Row objective ``X (B, T, n) -> (f (B, T), g (B, T, n))`` of B convex quadratics."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, n, n, generator=g, dtype=F64)
+    scales = torch.logspace(0, spread, B, dtype=F64).view(B, 1, 1)
+    Hm = (A @ A.transpose(1, 2) / n + torch.eye(n, dtype=F64)) * scales
+    c = torch.randn(B, n, generator=g, dtype=F64)
+
+    def fun(X):
+        Hx = torch.einsum("bij,btj->bti", Hm, X)
+        return 0.5 * (X * Hx).sum(-1) - (c.unsqueeze(1) * X).sum(-1), Hx - c.unsqueeze(1)
+
+    return fun, torch.linalg.solve(Hm, c)
+
+
+@pytest.mark.parametrize("theta", [False, True])
+@pytest.mark.parametrize("per_dof", [True, False])
+def test_parallel_path_reaches_the_closed_form(per_dof, theta):
+    """Unconstrained quadratic (no limit active): the optimum to 1e-6 relative in float64.
+
+    With ``theta`` far from the motor range the increment-only map is used (its flag stays
+    off), which must give the same optimum."""
+    H = 20
+    plant = LinearModel()
+    # Tolerances below the defaults: the optimiser's stopping tests, not the method, decide
+    # how close it gets (the defaults stop at ~2e-6 relative in u, 1e-10 in cost).
+    mpc = GradientMPC(plant, MPCConfig(horizon=H, per_dof=per_dof, tolerance_grad=1e-11,
+                                       tolerance_change=0.0, max_iterations=300),
+                      QuadraticCost(Q, R, QH)).double()
+    assert mpc.cfg.parallel_line_search  # the default path
+    x = torch.tensor([[1.0, -2.0], [4.0, 0.5]], dtype=F64)
+    target = x + torch.tensor([[0.5, -0.3], [-1.0, 0.8]], dtype=F64)
+    res = mpc(x, target, theta=torch.zeros_like(x) if theta else None)
+    targets = mpc.expand_target(x, target)
+    for b in range(2):
+        for d in range(2):
+            u_star = _closed_form(float(plant.gain[d]), float(x[b, d]), targets[b, :, d].numpy())
+            err = np.abs(res.U[b, :, d].numpy() - u_star).max()
+            assert err <= 1e-6 * np.abs(u_star).max(), (b, d, err)
+
+
+def test_rows_are_independent():
+    """A batched solve equals per-row solves: same points to rounding, same counts."""
+    fun, x_star = _quadratics(B=4, spread=3.0)
+    x0 = torch.zeros_like(x_star)
+    res = parallel_lbfgs(fun, x0, max_iterations=200, tolerance_grad=1e-10,
+                         tolerance_change=0.0)
+    torch.testing.assert_close(res.x, x_star, rtol=1e-6, atol=1e-8)
+    for b in range(4):
+        def one(X, b=b):
+            f, g = fun(X.expand(4, -1, -1))
+            return f[b:b + 1], g[b:b + 1]
+
+        r = parallel_lbfgs(one, x0[b:b + 1], max_iterations=200, tolerance_grad=1e-10,
+                           tolerance_change=0.0)
+        assert r.iterations.item() == res.iterations[b].item()
+        torch.testing.assert_close(r.x, res.x[b:b + 1], rtol=0.0, atol=1e-13)
+
+
+def test_converged_rows_stop_changing_while_others_continue():
+    fun, _ = _quadratics(B=3, spread=4.0, seed=2)
+    x0 = torch.zeros(3, 8, dtype=F64)
+    f0, g0 = fun(x0.unsqueeze(1))
+    state = lbfgs_init(x0, f0[:, 0], g0[:, 0], history_size=10, tolerance_grad=1e-9)
+    history = []
+    while bool(state[7].any()):
+        state = parallel_lbfgs_iterations(fun, state, 1, 500, 1e-9, 0.0)
+        history.append((state[0].clone(), state[7].clone(), state[8].clone()))
+    iters = state[8]
+    assert len(set(iters.tolist())) > 1  # the rows converge at different iterations
+    first = int(iters.min())
+    done = int(iters.argmin())
+    # After its last iteration the row's point, value and count never change again ...
+    for X, active, it in history[first:]:
+        assert not active[done]
+        assert torch.equal(X[done], history[first - 1][0][done])
+        assert it[done] == first
+    # ... while another row still moves.
+    other = int(iters.argmax())
+    assert not torch.equal(history[first][0][other], history[-1][0][other])
+
+
+def test_compiled_equals_eager():
+    """The compiled graphs (start, blocks, finish) give the eager numbers to rounding."""
+    H = 6
+    cfg = dict(horizon=H, iterations_per_call=2)
+    x = torch.tensor([[1.0, -2.0]], dtype=F64)
+    target = x + 0.5
+    eager = GradientMPC(LinearModel(), MPCConfig(**cfg), QuadraticCost(Q, R, QH)).double()
+    comp = GradientMPC(LinearModel(), MPCConfig(compile=True, **cfg),
+                       QuadraticCost(Q, R, QH)).double()
+    a, b = eager(x, target), comp(x, target)
+    assert comp.compiled
+    torch.testing.assert_close(b.U, a.U, rtol=0.0, atol=1e-12)
+    torch.testing.assert_close(b.cost, a.cost, rtol=1e-12, atol=0.0)
+    assert torch.equal(a.iterations, b.iterations)
