@@ -50,7 +50,15 @@ def test_every_shipped_config_runs_shortened(path, tmp_path):
                 continue
             if key == "ms_per_step" and int(row["repeat"]) >= cfg.experiment.timing_episodes:
                 continue  # only the first timing_episodes repeats are timed alone
+            if key.startswith("ratio_") and float(row["floor_" + key[6:]]) == 0.0:
+                # Undefined, reported as NaN: on the hysteresis plant a tip held exactly at
+                # 0 deg inside the play band gets no process noise (Q = c|x| = 0) in a short
+                # episode.
+                assert math.isnan(float(row[key])), (path.name, key, row)
+                continue
             assert math.isfinite(float(row[key])), (path.name, key, row)
+        for dof in ("pitch", "yaw"):
+            assert float(row[f"floor_{dof}"]) >= 0.0
     assert (res.run_dir / "results.md").read_text().startswith("# Results")
     assert load_config(res.run_dir / "config.yaml") == cfg
 
@@ -109,9 +117,9 @@ def test_determinism_same_seed_same_csv_other_seed_differs(tmp_path):
     c = table(other, "c")
     assert [r["rmse_pitch"] for r in c] != [r["rmse_pitch"] for r in a]
     # Two evaluation seeds in one run: each seed's rows equal that seed's run alone.
-    both = load_config(ROOT / "configs" / "smoke.yaml", over + ["experiment.seeds=[0, 1]"])
+    both = load_config(ROOT / "configs" / "smoke.yaml", over + ["experiment.seeds=[99, 1]"])
     d = table(both, "d")
-    assert [r for r in d if r["seed"] == "0"] == a
+    assert [r for r in d if r["seed"] == "99"] == a
     assert [r for r in d if r["seed"] == "1"] == c
 
 
