@@ -16,11 +16,11 @@ import typing
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from i2ris_torch.config import ConfigError, RunConfig, dump_config, load_config
+from i2ris_torch.config import ConfigError, MPPIConfig, RunConfig, dump_config, load_config
 from i2ris_torch.control.mppi import softmin_weights
 from i2ris_torch.models.gmr import GaussianMixtureRegression
 from i2ris_torch.models.rbf import RBFIdentifier
@@ -111,6 +111,10 @@ def valid_overrides(draw) -> dict[str, int | float]:
 @SETTINGS
 @given(valid_overrides())
 def test_valid_overrides_round_trip(tmp_path_factory, values):
+    # Cross-field rule of MPPIConfig: noise_std_min <= noise_std_max (tested in tests/control/test_mppi_search.py).
+    lo = values.get("mppi.noise_std_min", MPPIConfig().noise_std_min)
+    hi = values.get("mppi.noise_std_max", MPPIConfig().noise_std_max)
+    assume(lo <= hi)
     cfg = load_config(None, [f"{k}={v!r}" for k, v in values.items()])
     for key, value in values.items():
         got = _get(cfg, key)
