@@ -111,7 +111,8 @@ def valid_overrides(draw) -> dict[str, int | float]:
 @SETTINGS
 @given(valid_overrides())
 def test_valid_overrides_round_trip(tmp_path_factory, values):
-    # Cross-field rule of MPPIConfig: noise_std_min <= noise_std_max (tested in tests/control/test_mppi_search.py).
+    # Cross-field rule of MPPIConfig: noise_std_min <= noise_std_max (its own test is in
+    # tests/control/test_mppi_search.py).
     lo = values.get("mppi.noise_std_min", MPPIConfig().noise_std_min)
     hi = values.get("mppi.noise_std_max", MPPIConfig().noise_std_max)
     assume(lo <= hi)
