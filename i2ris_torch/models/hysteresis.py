@@ -758,12 +758,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         self.play = self.advance_play(play, self.theta)
         self._generator = generator
         m = self.mean(self.play)
-        self.model_output = m
-        self.load = self.load_term(m)
-        self.noise_variance = process_variance(m, self.noise)
-        w = self._randn(m, generator) * self.noise_variance.sqrt()
-        self.state = m + self.load + w
-        return self._measure(generator)
+        return self._start_episode(m, generator)
 
     @torch.no_grad()
     def step(self, u: Tensor, generator: torch.Generator | None = None) -> PlantStep:
@@ -776,16 +771,8 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         Returns:
             :class:`~i2ris_torch.types.PlantStep` with ``z[k+1]`` ``(B, D)`` [deg].
         """
-        if self.batch_size == 0:
-            raise ValueError("call reset(batch_size, ...) before step(u)")
-        b, d = self.theta.shape
-        if not isinstance(u, Tensor) or u.shape != (b, d):
-            shape = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
-            raise ValueError(f"u must be a tensor of shape ({b}, {d}), got {shape}")
-        if not torch.isfinite(u).all():
-            raise ValueError("u must be finite")
+        u = self._checked_increment(u)
         gen = self._generator if generator is None else generator
-        u = u.to(dtype=self.theta.dtype, device=self.theta.device)
         self.theta = (self.theta + u).clamp(self.limits.motor_min, self.limits.motor_max)
         self.play = self.advance_play(self.play, self.theta)
         m_old, m = self.model_output, self.mean(self.play)

@@ -72,6 +72,30 @@ class PlantSimulation:
     noise_variance: Tensor
     measurement: Tensor
     measurement_noise_var: Tensor
+    noise: NoiseConfig
+    load: Tensor
+    _generator: torch.Generator | None
+
+    def _checked_increment(self, u: Tensor) -> Tensor:
+        """``u (B, D)`` validated against the episode batch, in the plant's dtype/device."""
+        if self.theta.shape[0] == 0:
+            raise ValueError("call reset(batch_size, ...) before step(u)")
+        b, d = self.theta.shape
+        if not isinstance(u, Tensor) or u.shape != (b, d):
+            shape = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+            raise ValueError(f"u must be a tensor of shape ({b}, {d}), got {shape}")
+        if not torch.isfinite(u).all():
+            raise ValueError("u must be finite")
+        return u.to(dtype=self.theta.dtype, device=self.theta.device)
+
+    def _start_episode(self, m: Tensor, generator: torch.Generator | None) -> PlantStep:
+        """Output-form start at rest around the model output ``m``: ``x = m + load(m) + W``."""
+        self.model_output = m
+        self.load = self.load_term(m)
+        self.noise_variance = process_variance(m, self.noise)
+        w = self._randn(m, generator) * self.noise_variance.sqrt()
+        self.state = m + self.load + w
+        return self._measure(generator)
 
     def load_term(self, x: Tensor) -> Tensor:
         """Environmental load [deg] at tip angle ``x`` [deg] (``docs/method.md`` §2)."""
@@ -458,12 +482,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
         self.theta = theta.clamp(self.limits.motor_min, self.limits.motor_max)
         self._generator = generator
         m = self.mean(self.theta)
-        self.model_output = m
-        self.load = self.load_term(m)
-        self.noise_variance = process_variance(m, self.noise)
-        w = self._randn(m, generator) * self.noise_variance.sqrt()
-        self.state = m + self.load + w
-        return self._measure(generator)
+        return self._start_episode(m, generator)
 
     @torch.no_grad()
     def step(self, u: Tensor, generator: torch.Generator | None = None) -> PlantStep:
@@ -476,16 +495,8 @@ class I2RISPlant(PlantSimulation, nn.Module):
         Returns:
             :class:`~i2ris_torch.types.PlantStep` with ``z[k+1]`` ``(B, D)`` [deg].
         """
-        if self.batch_size == 0:
-            raise ValueError("call reset(batch_size, ...) before step(u)")
-        b, d = self.theta.shape
-        if not isinstance(u, Tensor) or u.shape != (b, d):
-            shape = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
-            raise ValueError(f"u must be a tensor of shape ({b}, {d}), got {shape}")
-        if not torch.isfinite(u).all():
-            raise ValueError("u must be finite")
+        u = self._checked_increment(u)
         gen = self._generator if generator is None else generator
-        u = u.to(dtype=self.theta.dtype, device=self.theta.device)
         self.theta = (self.theta + u).clamp(self.limits.motor_min, self.limits.motor_max)
         m_old, m = self.model_output, self.mean(self.theta)
         self.noise_variance = process_variance(m, self.noise)
