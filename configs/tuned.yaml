@@ -62,10 +62,14 @@ estimator:
 experiment:
   num_points: 200
   repeats: 5
-  # Evaluation protocol (docs/method.md §9): the settings above were chosen on seeds 0 and 1
-  # (and on these five references); they are reported on seeds 2 and 3, never used to tune.
+  # Evaluation protocol (docs/method.md §9): settings are chosen on the tuning seeds and the
+  # library's tuning suite (tune_*: neither the paper's five nor the generalization suite);
+  # they are reported on seeds 2 and 3 and on the two report sets, never used to tune.
+  # eval/tune.py optimises over exactly these tuning references and seeds.
   seeds: [2, 3]
   tuning_seeds: [0, 1]
+  tuning_references: [tune_lissajous_3cycle, tune_random_smooth_s7, tune_pentagon_sharp,
+                      tune_hold_move, tune_ellipse_slow, tune_spiral_slow]
   start: reference
   timing_episodes: 1           # one timed episode (B = 1, one thread) per reference, all
                                # of its 200 steps

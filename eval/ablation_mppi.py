@@ -9,15 +9,15 @@ A thin driver of :func:`i2ris_torch.experiment.run_experiment`: every row is
 ``configs/tuned.yaml`` plus dotted ``mppi.*`` overrides, the MPPI controller only (estimate
 feedback, preview targets, as in tuned.yaml), no timing episodes, no TensorBoard, no figures.
 
-Protocol (``docs/method.md`` §9): ``tune`` runs on the TUNING seeds (100, 101) and on
-tuning references built here (:data:`TUNING_REFERENCES`: none of them is one of the paper's
-five or of the generalization suite); settings are chosen from those numbers only. ``final``
-runs the chosen rows on the EVALUATION seeds (2, 3), never used for a choice, on the paper's
-five and on the generalization suite (``configs/generalization.yaml``'s references). ``time``
-measures the median ms of one compiled ``MPPI.forward`` at B = 1 on one CPU thread with the
-shipped identifier, all rows interleaved in one process. Results accumulate in
-``eval/results/ablation_mppi.json`` (a row already there is not rerun); ``report`` writes
-``eval/results/ablation_mppi.md``.
+Protocol (``docs/method.md`` §9): ``tune`` runs on the TUNING seeds (100, 101) and on the
+library's tuning suite (``i2ris_torch.trajectories.TUNING_SUITE``: none of them is one of
+the paper's five or of the generalization suite); settings are chosen from those numbers
+only. ``final`` runs the chosen rows on the EVALUATION seeds (2, 3), never used for a
+choice, on the paper's five and on the generalization suite
+(``configs/generalization.yaml``'s references). ``time`` measures the median ms of one
+compiled ``MPPI.forward`` at B = 1 on one CPU thread with the shipped identifier, all rows
+interleaved in one process. Results accumulate in ``eval/results/ablation_mppi.json`` (a row
+already there is not rerun); ``report`` writes ``eval/results/ablation_mppi.md``.
 
 Ratio columns: per (reference, DoF) the mean over repeats (and seeds) of RMSE / noise floor;
 "worst" is the largest of those over references and DoFs, "mean" their mean.
@@ -26,7 +26,6 @@ Ratio columns: per (reference, DoF) the mean over repeats (and seeds) of RMSE / 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import fcntl
 import json
 import statistics
@@ -45,14 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 from i2ris_torch.config import RunConfig, load_config  # noqa: E402
 from i2ris_torch.experiment import run_experiment  # noqa: E402
-from i2ris_torch.trajectories import (  # noqa: E402
-    ellipse,
-    hold_then_move,
-    lissajous,
-    random_smooth,
-    rounded_polygon,
-    spiral,
-)
+from i2ris_torch.trajectories import TUNING_NAMES  # noqa: E402
 
 OUT_JSON = ROOT / "eval" / "results" / "ablation_mppi.json"
 OUT_MD = ROOT / "eval" / "results" / "ablation_mppi.md"
@@ -63,24 +55,7 @@ EVAL_SEEDS = (2, 3)
 NUM_POINTS = 200
 
 
-def _tuning_references(n: int) -> dict[str, list[list[float]]]:
-    """Tuning-only references: slow and fast, curved and cornered, none in the report sets."""
-    refs = {
-        # Three cycles of a 1:2 Lissajous: the "several cycles per episode" case.
-        "tune_lissajous_3cycle": lissajous(n, 8.0, 6.0, 1.0, 2.0, 90.0, 3.0),
-        "tune_random_smooth_s7": random_smooth(n, 7, 3, 10.0),
-        "tune_pentagon_sharp": rounded_polygon(n, 5, 11.0, 1.0, 0.0, 1.0),
-        "tune_hold_move": hold_then_move(
-            n, ((0.0, 0.0), (-8.0, 4.0), (6.0, 6.0), (6.0, -6.0), (0.0, 0.0)), 15
-        ),
-        # Slow ones, like the paper's five: a setting must not lose there.
-        "tune_ellipse_slow": ellipse(n, 8.0, 6.0, 1.0, 45.0),
-        "tune_spiral_slow": spiral(n, 2.0, 8.0, 1.0, 90.0),
-    }
-    return {k: v.tolist() for k, v in refs.items()}
-
-
-TUNING_REFERENCES = tuple(_tuning_references(NUM_POINTS))
+TUNING_REFERENCES = TUNING_NAMES
 PAPER_FIVE = ("horizontal_oval", "vertical_oval", "horizontal_infinity", "vertical_infinity",
               "star")
 
@@ -136,13 +111,6 @@ def build_config(row: list[str], seeds: tuple[int, ...], repeats: int,
                  references: tuple[str, ...]) -> RunConfig:
     """tuned.yaml + the row's ``mppi.*`` overrides + the run's seeds and references."""
     overrides = _base_overrides(seeds, repeats, references) + [f"mppi.{o}" for o in row]
-    custom = {k: v for k, v in _tuning_references(NUM_POINTS).items() if k in references}
-    if custom:
-        # Custom points are set on the dataclass, not through a (very long) dotted override.
-        base = load_config(TUNED, [o for o in overrides if not o.startswith("experiment.ref")])
-        exp = dataclasses.replace(base.experiment, references=tuple(references),
-                                  custom_references=custom)
-        return dataclasses.replace(base, experiment=exp)
     return load_config(TUNED, overrides)
 
 

@@ -207,6 +207,14 @@ def main(argv: list[str] | None = None) -> int:
     solvers: list[Any] = [TorchSolver("MPC L-BFGS (eager)", mpc(), dtype)]
     if not args.no_compile:
         solvers.append(TorchSolver("MPC L-BFGS (compiled)", mpc(compile=True), dtype))
+        # What the default is made of: inductor's C++ wrapper (compile_mode auto) and
+        # iterations per compiled call.
+        solvers.append(TorchSolver("MPC L-BFGS (compiled, plain inductor, 1 it/call)",
+                                   mpc(compile=True, compile_mode="default",
+                                       iterations_per_call=1), dtype))
+        for ipc in (1, 2, 4):
+            solvers.append(TorchSolver(f"MPC L-BFGS (compiled, {ipc} it/call)",
+                                       mpc(compile=True, iterations_per_call=ipc), dtype))
     if not args.no_sequential:
         solvers.append(TorchSolver("MPC L-BFGS sequential LS (eager)",
                                    mpc(parallel_line_search=False), dtype))

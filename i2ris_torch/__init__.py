@@ -59,6 +59,7 @@ _LAZY = {
     "reference_trajectory": "i2ris_torch.trajectories",
     "REFERENCE_NAMES": "i2ris_torch.trajectories",
     "SUITE_NAMES": "i2ris_torch.trajectories",
+    "TUNING_NAMES": "i2ris_torch.trajectories",
     "reference_stats": "i2ris_torch.trajectories",
     "simulate": "i2ris_torch.sim",
     "SimResult": "i2ris_torch.sim",

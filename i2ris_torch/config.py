@@ -462,6 +462,7 @@ class MPCConfig(_Validated):
     in one batched call and takes the cheapest Armijo point, so that the solve runs as a
     start graph, blocks of ``iterations_per_call`` iterations (one host read each) and a
     finish graph (docs/method.md §6); False is the sequential backtracking search.
+    ``compile_mode`` as in :class:`MPPIConfig` (``auto``: inductor's C++ wrapper on CPU).
     """
 
     horizon: int = _num(20, ge=1)
@@ -477,6 +478,9 @@ class MPCConfig(_Validated):
     hold_start: bool = True
     parallel_line_search: bool = True
     iterations_per_call: int = _num(1, ge=1)
+    compile_mode: Literal[
+        "auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"
+    ] = "auto"
 
 
 @dataclass(frozen=True)

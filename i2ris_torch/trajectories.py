@@ -10,7 +10,10 @@ The paper's five (:data:`REFERENCE_NAMES`) are ovals, infinity signs and a star 
 one cycle per episode; the settings of ``configs/tuned.yaml`` were chosen on them. The
 generalization suite (:data:`GENERALIZATION_SUITE`, names :data:`SUITE_NAMES`) judges those
 settings on references they were never tuned on (``docs/method.md`` §9, evaluation
-protocol). It is built from parametrized families, each a builder with explicit parameters
+protocol). The tuning suite (:data:`TUNING_SUITE`, names :data:`TUNING_NAMES`, all
+``tune_*``) is a third, disjoint set for choosing settings (``experiment.tuning_references``,
+``eval/tune.py``, ``eval/ablation_mppi.py``): a setting is picked there and reported on the
+other two. The suites are built from parametrized families, each a builder with explicit parameters
 in degrees and cycles per episode:
 
 * :func:`lissajous` – multi-frequency Lissajous curves (frequency ratio, phase, cycles);
@@ -42,6 +45,8 @@ __all__ = [
     "REFERENCE_NAMES",
     "SUITE_NAMES",
     "GENERALIZATION_SUITE",
+    "TUNING_NAMES",
+    "TUNING_SUITE",
     "MAX_ANGLE_DEG",
     "reference_trajectory",
     "reference_stats",
@@ -487,26 +492,46 @@ Speeds are per step, so they scale with ``1 / (T - 1)``: the suite is sized for 
 
 SUITE_NAMES: tuple[str, ...] = tuple(GENERALIZATION_SUITE)
 
+TUNING_SUITE: dict[str, Callable[[int], np.ndarray]] = {
+    # Three cycles of a 1:2 Lissajous: the "several cycles per episode" case.
+    "tune_lissajous_3cycle": lambda n: lissajous(n, 8.0, 6.0, 1.0, 2.0, 90.0, 3.0),
+    "tune_random_smooth_s7": lambda n: random_smooth(n, 7, 3, 10.0),
+    "tune_pentagon_sharp": lambda n: rounded_polygon(n, 5, 11.0, 1.0, 0.0, 1.0),
+    "tune_hold_move": lambda n: hold_then_move(
+        n, ((0.0, 0.0), (-8.0, 4.0), (6.0, 6.0), (6.0, -6.0), (0.0, 0.0)), 15
+    ),
+    # Slow ones, like the paper's five: a setting must not lose there.
+    "tune_ellipse_slow": lambda n: ellipse(n, 8.0, 6.0, 1.0, 45.0),
+    "tune_spiral_slow": lambda n: spiral(n, 2.0, 8.0, 1.0, 90.0),
+}
+"""The tuning suite: slow and fast, curved and cornered, none of them in the two report
+sets (the paper's five and :data:`GENERALIZATION_SUITE`). Choose settings here and on
+``experiment.tuning_seeds``; report them on the others."""
+
+TUNING_NAMES: tuple[str, ...] = tuple(TUNING_SUITE)
+
+_SUITES: dict[str, Callable[[int], np.ndarray]] = {**GENERALIZATION_SUITE, **TUNING_SUITE}
+
 
 def reference_trajectory(name: str, num_points: int = 200) -> np.ndarray:
-    """A built-in reference: one of the paper's five or a member of the suite.
+    """A built-in reference: one of the paper's five or a member of a suite.
 
     Args:
-        name: one of :data:`REFERENCE_NAMES` or :data:`SUITE_NAMES`.
+        name: one of :data:`REFERENCE_NAMES`, :data:`SUITE_NAMES` or :data:`TUNING_NAMES`.
         num_points: T, number of points (for the paper's five the last equals the first).
 
     Returns:
         ``(T, 2)`` float64 array ``(pitch, yaw)`` in degrees.
     """
-    if name not in _BUILDERS and name not in GENERALIZATION_SUITE:
+    if name not in _BUILDERS and name not in _SUITES:
         raise ValueError(
-            f"unknown reference {name!r}; choose one of {list(REFERENCE_NAMES)} "
-            f"or {list(SUITE_NAMES)}"
+            f"unknown reference {name!r}; choose one of {list(REFERENCE_NAMES)}, "
+            f"{list(SUITE_NAMES)} or {list(TUNING_NAMES)}"
         )
     if num_points < 2:
         raise ValueError(f"num_points must be >= 2, got {num_points}")
-    if name in GENERALIZATION_SUITE:
-        return GENERALIZATION_SUITE[name](num_points)
+    if name in _SUITES:
+        return _SUITES[name](num_points)
     s = np.linspace(0.0, 1.0, num_points)
     return _BUILDERS[name](s)
 
@@ -550,13 +575,13 @@ def resolve_references(
     """Map each requested reference to its ``(T, 2)`` points.
 
     Each entry of ``names`` is a built-in name (:data:`REFERENCE_NAMES`,
-    :data:`SUITE_NAMES`), a key of ``custom`` (a list of ``[pitch, yaw]`` points given in
-    YAML) or the path of a CSV file.
+    :data:`SUITE_NAMES`, :data:`TUNING_NAMES`), a key of ``custom`` (a list of
+    ``[pitch, yaw]`` points given in YAML) or the path of a CSV file.
     """
     custom = dict(custom or {})
     out: dict[str, np.ndarray] = {}
     for name in names:
-        if name in _BUILDERS or name in GENERALIZATION_SUITE:
+        if name in _BUILDERS or name in _SUITES:
             out[name] = reference_trajectory(name, num_points)
         elif name in custom:
             out[name] = _check_points(custom[name], f"experiment.custom_references.{name}")
@@ -565,7 +590,8 @@ def resolve_references(
         else:
             raise ValueError(
                 f"unknown reference {name!r}: use one of {list(REFERENCE_NAMES)}, "
-                f"{list(SUITE_NAMES)}, a key of experiment.custom_references, or a .csv path"
+                f"{list(SUITE_NAMES)}, {list(TUNING_NAMES)}, a key of "
+                "experiment.custom_references, or a .csv path"
             )
     for key, pts in custom.items():
         if key not in out and key not in names:

@@ -14,6 +14,8 @@ from i2ris_torch.trajectories import (
     MAX_ANGLE_DEG,
     REFERENCE_NAMES,
     SUITE_NAMES,
+    TUNING_NAMES,
+    TUNING_SUITE,
     ellipse,
     hold_then_move,
     lissajous,
@@ -361,6 +363,22 @@ def test_generalization_config_runs_the_suite():
     tuned = yaml.safe_load((ROOT / "configs" / "tuned.yaml").read_text())
     for section in ("gmr", "rbf", "kalman", "cost", "mppi", "mpc"):
         assert cfg[section] == tuned[section], section
+
+
+def test_tuning_suite_is_disjoint_and_named_by_tuned_yaml():
+    assert TUNING_NAMES == tuple(TUNING_SUITE) and len(TUNING_NAMES) == 6
+    assert all(n.startswith("tune_") for n in TUNING_NAMES)
+    assert not set(TUNING_NAMES) & (set(REFERENCE_NAMES) | set(SUITE_NAMES))
+    for name in TUNING_NAMES:
+        r = reference_trajectory(name, 200)
+        assert r.shape == (200, 2) and np.isfinite(r).all() and np.abs(r).max() <= MAX_ANGLE_DEG
+        np.testing.assert_array_equal(resolve_references([name], 200)[name], r)
+    # The pentagon is the sharp rounded polygon of radius 11 deg, one lap.
+    np.testing.assert_array_equal(reference_trajectory("tune_pentagon_sharp", 200),
+                                  rounded_polygon(200, 5, 11.0, 1.0, 0.0, 1.0))
+    tuned = yaml.safe_load((ROOT / "configs" / "tuned.yaml").read_text())["experiment"]
+    assert tuple(tuned["tuning_references"]) == TUNING_NAMES
+    assert not set(tuned["tuning_references"]) & set(tuned.get("references", REFERENCE_NAMES))
 
 
 # --- User references -------------------------------------------------------------------------

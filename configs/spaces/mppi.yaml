@@ -8,3 +8,4 @@ mppi.num_samples: {choices: [256, 512, 1024]}           # M <= 1024 (~1 ms per s
 mppi.target_ess_fraction: {low: 0.02, high: 0.5, log: true}  # adaptive temperature target
 estimator.process_noise_min: {low: 0.0003, high: 0.03, log: true}
 rbf.num_basis: {choices: [10, 15, 20]}                  # other than 15: fitted per trial
+mppi.feedforward: {choices: ["off", nominal, mixture]}  # search around the model's inverse

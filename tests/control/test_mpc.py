@@ -502,5 +502,7 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     assert mpc.compiled
     with pytest.warns(RuntimeWarning, match="torch.compile failed") as record:
         res = mpc(x, x + 0.5)
-    assert len(record) == 1 and len(calls) == 1 and not mpc.compiled
+    # compile_mode auto on CPU: inductor's C++ wrapper first, then plain inductor, then eager.
+    assert len(record) == 1 and not mpc.compiled
+    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True}, None]
     assert torch.equal(res.U, ref.U) and torch.equal(res.cost, ref.cost)
