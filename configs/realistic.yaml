@@ -139,7 +139,6 @@ experiment:
   seeds: [0, 1]                 # evaluation seeds (tuning seeds 100, 101 stay disjoint)
   start: reference              # at rest on the first point, motor approached from below
   timing_episodes: 1
-  timing_steps: 60
   timing_threads: 1
   controllers:
     - {name: MPPI, type: mppi, feedback: estimate, target: preview}
