@@ -2,12 +2,19 @@
 reaches (``i2ris_torch.control.oracle.PlantOracle``, ``docs/method.md`` §10).
 
     python eval/oracle_bound.py [configs/realistic.yaml] [--repeats N] [--references a,b]
-                                [--out eval/results/oracle_realistic.json]
+                                [--diagnose N] [--out eval/results/oracle_realistic.json]
 
 Same plant, references, start, evaluation seeds, noise streams and metrics (RMSE of the true
 tip angle over the noise floor, per episode and DoF) as ``eval/run.py`` on the config; the
 controller is the oracle. Prints per reference the mean ratio over repeats and seeds per
 DoF, and the worst and mean over references and DoFs; writes JSON.
+
+``--diagnose N`` (hysteresis plant) also runs the config's first controller with its
+identifier on the first ``N`` references (first seed) and splits the identifier's one-step
+prediction error by where the step lies: in a **reversal window** (the motor has reversed
+and not yet moved ``2 r`` since, so the play state, hence the tip, stands still) or
+elsewhere. A model of ``(x, u)`` alone has no memory of the last direction and cannot tell
+the two apart.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from i2ris_torch.config import ConfigError, load_config  # noqa: E402
 from i2ris_torch.control.oracle import PlantOracle  # noqa: E402
-from i2ris_torch.factory import build_plant  # noqa: E402
+from i2ris_torch.factory import build_loop, build_model, build_plant  # noqa: E402
 from i2ris_torch.results import episode_rows  # noqa: E402
 from i2ris_torch.sim import simulate  # noqa: E402
 from i2ris_torch.trajectories import resolve_references  # noqa: E402
@@ -39,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=None,
                         help="episodes per reference and seed (default the config's)")
     parser.add_argument("--references", default=None, help="comma-separated subset")
+    parser.add_argument("--diagnose", type=int, default=0,
+                        help="identifier diagnosis on the first N references (0: off)")
     parser.add_argument("--out", default=str(ROOT / "eval" / "results" / "oracle_realistic.json"))
     args = parser.parse_args(argv)
     try:
@@ -84,15 +93,73 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {mp:.3f} | {my:.3f} |")
     worst, mean = worst_and_mean_ratio(rows)
     print(f"worst {worst:.3f}, mean {mean:.3f} ({time.perf_counter() - t0:.0f} s)")
+    diagnosis = diagnose(cfg, refs, repeats, args.diagnose) if args.diagnose > 0 else None
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
         "config": str(args.config), "seeds": list(exp.seeds), "repeats": repeats,
         "machine": platform.platform(), "torch": torch.__version__,
         "worst_ratio": worst, "mean_ratio": mean, "per_reference": per_ref,
+        "identifier_diagnosis": diagnosis,
     }, indent=2) + "\n")
     print(f"wrote {out}")
     return 0
+
+
+def reversal_window(control: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
+    """``(B, S, D)`` bool: step ``k`` lies between a reversal of the motor and the point where
+    it has moved ``width (D,)`` [rad] since (the play band ``2 r``), from increments
+    ``control (B, S, D)``."""
+    B, S, D = control.shape
+    out = torch.zeros(B, S, D, dtype=torch.bool)
+    last = torch.zeros(B, D, dtype=control.dtype)  # sign of the last move
+    moved = torch.full((B, D), float("inf"), dtype=control.dtype)  # travel since reversal
+    for k in range(S):
+        u = control[:, k]
+        sgn = torch.sign(u)
+        rev = (sgn != 0) & (last != 0) & (sgn != last)
+        moved = torch.where(rev, torch.zeros_like(moved), moved)
+        out[:, k] = moved < width
+        moved = moved + u.abs()
+        last = torch.where(sgn != 0, sgn, last)
+    return out
+
+
+def diagnose(cfg, refs, repeats: int, n: int) -> dict:  # noqa: ANN001
+    """Identifier one-step error in and outside reversal windows (module docstring)."""
+    exp = cfg.experiment
+    plant = build_plant(cfg)
+    if not hasattr(plant, "play_width"):
+        return {"skipped": "not a hysteresis plant"}
+    dtype = torch.float64 if exp.dtype == "float64" else torch.float32
+    spec = exp.controllers[0]
+    parts = build_loop(spec, cfg, build_model(cfg).to(dtype=dtype), torch.device("cpu"), dtype)
+    width = 2.0 * plant.play_width.double()
+    sums = {"window": torch.zeros(2), "other": torch.zeros(2)}
+    counts = {"window": torch.zeros(2), "other": torch.zeros(2)}
+    for name in list(refs)[:n]:
+        ref = torch.as_tensor(refs[name], dtype=dtype)
+        theta0 = plant.motor_angle_for(ref[:1].double())
+        sim = simulate(plant, parts.controller, ref.unsqueeze(0).expand(repeats, -1, -1),
+                       identifier=parts.identifier, estimator=parts.estimator,
+                       target=spec.target, feedback=spec.feedback,
+                       theta0=theta0.expand(repeats, -1),
+                       plant_generator=torch.Generator().manual_seed(exp.seeds[0] * 1000 + 1),
+                       control_generator=torch.Generator().manual_seed(exp.seeds[0] * 1000 + 2))
+        err = sim.identifier_error.double()  # (B, S, D)
+        win = reversal_window(sim.control.double()[:, : err.shape[1]], width)
+        ok = torch.isfinite(err)
+        for key, mask in (("window", win & ok), ("other", ~win & ok)):
+            sums[key] += torch.where(mask, err, torch.zeros_like(err)).square().sum((0, 1))
+            counts[key] += mask.sum((0, 1)).double()
+    rms = {k: (sums[k] / counts[k].clamp_min(1)).sqrt().tolist() for k in sums}
+    frac = (counts["window"] / (counts["window"] + counts["other"])).tolist()
+    print(f"identifier one-step error RMS [deg] (pitch, yaw), {spec.name}, first {n} "
+          f"references: in reversal windows {rms['window'][0]:.3f}, {rms['window'][1]:.3f} "
+          f"({frac[0]:.0%}, {frac[1]:.0%} of steps); elsewhere {rms['other'][0]:.3f}, "
+          f"{rms['other'][1]:.3f}")
+    return {"controller": spec.name, "references": list(refs)[:n], "rms_window_deg": rms["window"],
+            "rms_other_deg": rms["other"], "window_fraction": frac}
 
 
 if __name__ == "__main__":

@@ -462,6 +462,9 @@ class MPCConfig(_Validated):
     in one batched call and takes the cheapest Armijo point, so that the solve runs as a
     start graph, blocks of ``iterations_per_call`` iterations (one host read each) and a
     finish graph (docs/method.md §6); False is the sequential backtracking search.
+    ``iterations_per_call`` = 4: one compiled call and one host read per 4 iterations (a
+    stopped row is masked, so the iterates are those of 1 per call up to float32 rounding;
+    measured 0.62x IPOPT's time per step against 0.79x at 1, ``eval/bench_mpc.py``).
     ``compile_mode`` as in :class:`MPPIConfig` (``auto``: inductor's C++ wrapper on CPU).
     """
 
@@ -477,7 +480,7 @@ class MPCConfig(_Validated):
     compile: bool = False
     hold_start: bool = True
     parallel_line_search: bool = True
-    iterations_per_call: int = _num(1, ge=1)
+    iterations_per_call: int = _num(4, ge=1)
     compile_mode: Literal[
         "auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"
     ] = "auto"

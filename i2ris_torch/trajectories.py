@@ -497,8 +497,10 @@ TUNING_SUITE: dict[str, Callable[[int], np.ndarray]] = {
     "tune_lissajous_3cycle": lambda n: lissajous(n, 8.0, 6.0, 1.0, 2.0, 90.0, 3.0),
     "tune_random_smooth_s7": lambda n: random_smooth(n, 7, 3, 10.0),
     "tune_pentagon_sharp": lambda n: rounded_polygon(n, 5, 11.0, 1.0, 0.0, 1.0),
+    # Moves of 15 steps at T = 200, scaled with T so that shorter episodes still build.
     "tune_hold_move": lambda n: hold_then_move(
-        n, ((0.0, 0.0), (-8.0, 4.0), (6.0, 6.0), (6.0, -6.0), (0.0, 0.0)), 15
+        n, ((0.0, 0.0), (-8.0, 4.0), (6.0, 6.0), (6.0, -6.0), (0.0, 0.0)),
+        max(1, round(15 * n / 200)),
     ),
     # Slow ones, like the paper's five: a setting must not lose there.
     "tune_ellipse_slow": lambda n: ellipse(n, 8.0, 6.0, 1.0, 45.0),

@@ -373,6 +373,7 @@ def test_tuning_suite_is_disjoint_and_named_by_tuned_yaml():
         r = reference_trajectory(name, 200)
         assert r.shape == (200, 2) and np.isfinite(r).all() and np.abs(r).max() <= MAX_ANGLE_DEG
         np.testing.assert_array_equal(resolve_references([name], 200)[name], r)
+        assert reference_trajectory(name, 30).shape == (30, 2)  # shortened runs still build
     # The pentagon is the sharp rounded polygon of radius 11 deg, one lap.
     np.testing.assert_array_equal(reference_trajectory("tune_pentagon_sharp", 200),
                                   rounded_polygon(200, 5, 11.0, 1.0, 0.0, 1.0))
