@@ -25,15 +25,17 @@ refined twice around the best one, for ``rounds`` sweeps; ties go to the smaller
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..config import ControlLimits
+from ..models.hysteresis import HysteresisPlant
+from ..models.plant import I2RISPlant
 from ..types import ControlResult
 
 __all__ = ["PlantOracle"]
 
 
-class PlantOracle(nn.Module):
+class PlantOracle:
     """The one-step oracle controller (module docstring) for ``I2RISPlant`` or
     ``HysteresisPlant`` in the output form.
 
@@ -44,16 +46,18 @@ class PlantOracle(nn.Module):
         rounds: coordinate sweeps over the DoFs.
         reach: how far ``theta*`` is searched, in increment limits.
 
-    ``forward(x, target, generator=None, theta=None)`` ignores ``x`` and ``theta`` (it reads
-    the plant) and returns :class:`~i2ris_torch.types.ControlResult` with ``U (B, 1, D)``,
-    ``predicted (B, 1, D)`` the noise-free output and ``cost (B, D)`` its squared error.
+    A plain object, not an ``nn.Module``: it holds the plant without owning it (``.to()`` of
+    a module would convert the plant). ``oracle(x, target, generator=None, theta=None)``
+    ignores ``x`` and ``theta`` (it reads the plant) and returns
+    :class:`~i2ris_torch.types.ControlResult` with ``U (B, 1, D)``, ``predicted (B, 1, D)``
+    the noise-free output and ``cost (B, D)`` its squared error.
     """
 
     horizon = 1
 
-    def __init__(self, plant: nn.Module, limits: ControlLimits | None = None, grid: int = 401,
+    def __init__(self, plant: I2RISPlant | HysteresisPlant, limits: ControlLimits | None = None,
+                 grid: int = 401,
                  rounds: int = 2, reach: float = 8.0) -> None:
-        super().__init__()
         if getattr(getattr(plant, "cfg", None), "disturbance", None) != "output":
             raise ValueError("PlantOracle needs a plant in the output form "
                              "(plant.disturbance: output)")
@@ -63,7 +67,7 @@ class PlantOracle(nn.Module):
             raise ValueError(f"rounds must be >= 1, got {rounds}")
         if reach < 1.0:
             raise ValueError(f"reach must be >= 1 (increments), got {reach}")
-        self.plant = plant
+        self.plant: I2RISPlant | HysteresisPlant = plant
         self.limits = ControlLimits() if limits is None else limits
         self.grid, self.rounds, self.reach = grid, rounds, reach
 
@@ -73,13 +77,13 @@ class PlantOracle(nn.Module):
     def _output(self, theta: Tensor) -> Tensor:
         """Noise-free output ``(B, G, D)`` after moving the motors to ``theta (B, G, D)``."""
         p = self.plant
-        play = getattr(p, "play", None)
-        if play is None:  # the static plant: the output is a function of theta alone
+        if isinstance(p, I2RISPlant):  # the static plant: the output is a function of theta
             return p.noise_free_output(theta)
-        return p.noise_free_output(p.advance_play(play.unsqueeze(1).to(theta), theta))
+        return p.noise_free_output(p.advance_play(p.play.unsqueeze(1).to(theta), theta))
 
-    def forward(self, x: Tensor, target: Tensor, generator: torch.Generator | None = None,
-                theta: Tensor | None = None) -> ControlResult:
+    @torch.no_grad()
+    def __call__(self, x: Tensor, target: Tensor, generator: torch.Generator | None = None,
+                 theta: Tensor | None = None) -> ControlResult:
         """The increment whose noise-free output is closest to ``target``'s next point."""
         lim = self.limits
         th0 = self.plant.theta.double()

@@ -76,3 +76,36 @@ def test_refuses_increment_form_and_bad_settings():
     for kw, msg in (({"grid": 4}, "grid"), ({"rounds": 0}, "rounds"), ({"reach": 0.5}, "reach")):
         with pytest.raises(ValueError, match=msg):
             PlantOracle(ok, **kw)
+
+
+def _script():  # noqa: ANN202
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "eval" / "oracle_bound.py"
+    spec = importlib.util.spec_from_file_location("oracle_bound_script", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_reversal_window_marks_the_travel_after_a_reversal():
+    mod = _script()
+    u = torch.tensor([0.1, 0.1, -0.05, -0.05, -0.05, -0.05, 0.0, -0.1, 0.2], dtype=F64)
+    win = mod.reversal_window(u.view(1, -1, 1), torch.tensor([0.12], dtype=F64))[0, :, 0]
+    # Reversal at step 2; travel 0, 0.05, 0.10 < 0.12, then 0.15; a zero move keeps the
+    # direction; the reversal at step 8 opens a new window.
+    assert win.tolist() == [False, False, True, True, True, False, False, False, True]
+
+
+def test_script_rejects_bad_input(tmp_path, capsys):
+    from pathlib import Path
+
+    mod = _script()
+    smoke = str(Path(__file__).resolve().parents[2] / "configs" / "smoke.yaml")
+    assert mod.main([str(tmp_path / "missing.yaml")]) == 2
+    assert mod.main([smoke, "--repeats", "0"]) == 2
+    assert mod.main([smoke, "--references", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error:") for line in err)
+    assert "nope" in err[2]
