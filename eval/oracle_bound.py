@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from i2ris_torch.config import ConfigError, load_config  # noqa: E402
 from i2ris_torch.control.oracle import PlantOracle  # noqa: E402
+from i2ris_torch.experiment import episode_generators  # noqa: E402
 from i2ris_torch.factory import build_loop, build_model, build_plant  # noqa: E402
 from i2ris_torch.results import episode_rows  # noqa: E402
 from i2ris_torch.sim import simulate  # noqa: E402
@@ -75,11 +76,11 @@ def main(argv: list[str] | None = None) -> int:
         theta0 = (plant.motor_angle_for(ref[:1]) if exp.start == "reference"
                   else torch.zeros(1, plant.num_dofs, dtype=torch.float64))
         for seed in exp.seeds:
-            # The experiment's plant stream for this seed (experiment._generators).
+            # The experiment's plant stream for this seed.
             sim = simulate(plant, oracle, ref.unsqueeze(0).expand(repeats, -1, -1),
                            target="preview", feedback="measurement",
                            theta0=theta0.expand(repeats, -1),
-                           plant_generator=torch.Generator().manual_seed(seed * 1000 + 1))
+                           plant_generator=episode_generators(seed)["plant_generator"])
             rows += episode_rows("oracle", sim, [(name, r) for r in range(repeats)], seed,
                                  float("nan"))
     per_ref = {}
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {mp:.3f} | {my:.3f} |")
     worst, mean = worst_and_mean_ratio(rows)
     print(f"worst {worst:.3f}, mean {mean:.3f} ({time.perf_counter() - t0:.0f} s)")
-    diagnosis = diagnose(cfg, refs, repeats, args.diagnose) if args.diagnose > 0 else None
+    diagnosis = diagnose(cfg, plant, refs, repeats, args.diagnose) if args.diagnose > 0 else None
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
@@ -125,10 +126,9 @@ def reversal_window(control: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def diagnose(cfg, refs, repeats: int, n: int) -> dict:  # noqa: ANN001
+def diagnose(cfg, plant, refs, repeats: int, n: int) -> dict:  # noqa: ANN001
     """Identifier one-step error in and outside reversal windows (module docstring)."""
     exp = cfg.experiment
-    plant = build_plant(cfg)
     if not hasattr(plant, "play_width"):
         return {"skipped": "not a hysteresis plant"}
     dtype = torch.float64 if exp.dtype == "float64" else torch.float32
@@ -143,9 +143,7 @@ def diagnose(cfg, refs, repeats: int, n: int) -> dict:  # noqa: ANN001
         sim = simulate(plant, parts.controller, ref.unsqueeze(0).expand(repeats, -1, -1),
                        identifier=parts.identifier, estimator=parts.estimator,
                        target=spec.target, feedback=spec.feedback,
-                       theta0=theta0.expand(repeats, -1),
-                       plant_generator=torch.Generator().manual_seed(exp.seeds[0] * 1000 + 1),
-                       control_generator=torch.Generator().manual_seed(exp.seeds[0] * 1000 + 2))
+                       theta0=theta0.expand(repeats, -1), **episode_generators(exp.seeds[0]))
         err = sim.identifier_error.double()  # (B, S, D)
         win = reversal_window(sim.control.double()[:, : err.shape[1]], width)
         ok = torch.isfinite(err)

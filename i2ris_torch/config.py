@@ -376,6 +376,10 @@ class CostConfig(_Validated):
     terminal_weight: float = _num(17.0, ge=0.0)
 
 
+CompileMode = Literal["auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"]
+"""``torch.compile`` settings of a controller (``control/compiled.py``)."""
+
+
 @dataclass(frozen=True)
 class MPPIConfig(_Validated):
     """MPPI policy (docs/method.md §5). Defaults are the paper preset.
@@ -417,9 +421,7 @@ class MPPIConfig(_Validated):
     temperature_iterations: int = _num(12, ge=1)
     include_nominal: bool = False
     compile: bool = True
-    compile_mode: Literal[
-        "auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"
-    ] = "auto"
+    compile_mode: CompileMode = "auto"
     noise_adaptation: float = _num(0.0, ge=0.0, le=1.0)
     noise_adaptation_center: Literal["new", "old"] = "new"
     noise_std_min: float = _num(0.002, gt=0.0)
@@ -481,9 +483,7 @@ class MPCConfig(_Validated):
     hold_start: bool = True
     parallel_line_search: bool = True
     iterations_per_call: int = _num(4, ge=1)
-    compile_mode: Literal[
-        "auto", "default", "reduce-overhead", "max-autotune-no-cudagraphs"
-    ] = "auto"
+    compile_mode: CompileMode = "auto"
 
 
 @dataclass(frozen=True)

@@ -104,7 +104,8 @@ def _prepare(cfg: RunConfig) -> _Setup:
     return _Setup(plant, model, refs, theta0, dtype, device)
 
 
-def _generators(seed: int, device: torch.device) -> dict[str, torch.Generator]:
+def episode_generators(seed: int, device: torch.device | str = "cpu"
+                       ) -> dict[str, torch.Generator]:
     """One independent stream per source of randomness, fixed by the seed alone."""
     def g(offset: int) -> torch.Generator:
         return torch.Generator(device=device).manual_seed(seed * 1000 + offset)
@@ -133,7 +134,7 @@ def _loop(spec: ControllerSpec, cfg: RunConfig, setup: _Setup, parts: LoopParts,
         theta0=theta0,
         dropout_rate=cfg.experiment.dropout_rate,
         on_step=on_step,
-        **_generators(seed, setup.device),
+        **episode_generators(seed, setup.device),
     )
 
 

@@ -113,7 +113,8 @@ class CompiledFunction:
         fn: the pure function of tensors to compile.
         name: owner's name, used in the warning and as the compiled function's name.
         settings: keyword arguments bound to every call (constants of the graph).
-        mode: see :func:`compile_candidates`.
+        mode: see :func:`compile_candidates`; with ``share_with`` and no mode, that
+            instance's.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -132,7 +133,8 @@ class CompiledFunction:
         self.fn = fn
         self.name = name
         self.settings = dict(settings or {})
-        self.mode = mode
+        self.mode: str | None = (share_with.mode if share_with is not None and mode is None
+                                 else mode)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.

@@ -127,21 +127,17 @@ class GradientMPC(ControllerBase):
         super().__init__(dynamics, QuadraticCost() if cost is None else cost, cfg.horizon, limits)
         self.cfg = cfg
         self._cost_is_joint: bool | None = None
-        # One on/off state for all graphs (they fall back to eager together, one warning).
-        mode = cfg.compile_mode
+        # One on/off state and one compile mode for all graphs (they fall back to eager
+        # together, with one warning).
         self._objective_fn = CompiledFunction(self._objective, "GradientMPC", enabled=cfg.compile,
-                                              mode=mode)
+                                              mode=cfg.compile_mode)
         one = self._objective_fn
-        self._direction_fn = CompiledFunction(lbfgs_direction, "GradientMPC", mode=mode,
-                                              share_with=one)
+        self._direction_fn = CompiledFunction(lbfgs_direction, "GradientMPC", share_with=one)
         # The parallel-line-search path (docs/method.md §6): start, blocks of iterations and
         # finish, each one graph.
-        self._start_fn = CompiledFunction(self._parallel_start, "GradientMPC", mode=mode,
-                                          share_with=one)
-        self._block_fn = CompiledFunction(self._parallel_block, "GradientMPC", mode=mode,
-                                          share_with=one)
-        self._finish_fn = CompiledFunction(self._parallel_finish, "GradientMPC", mode=mode,
-                                           share_with=one)
+        self._start_fn = CompiledFunction(self._parallel_start, "GradientMPC", share_with=one)
+        self._block_fn = CompiledFunction(self._parallel_block, "GradientMPC", share_with=one)
+        self._finish_fn = CompiledFunction(self._parallel_finish, "GradientMPC", share_with=one)
 
     @property
     def compiled(self) -> bool:

@@ -323,3 +323,14 @@ def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):
     assert bad.compiled
     off = CompiledFunction(double, "Toy", settings={"k": 5.0}, enabled=False)
     assert not off.compiled and torch.equal(off(t), 5.0 * t)
+
+
+def test_shared_instance_inherits_the_compile_mode():
+    """One controller's graphs compile with one mode unless a graph names its own."""
+    def double(t):
+        return 2.0 * t
+
+    first = CompiledFunction(double, "Toy", mode="auto")
+    assert CompiledFunction(double, "Toy", share_with=first).mode == "auto"
+    assert CompiledFunction(double, "Toy", mode="default", share_with=first).mode == "default"
+    assert CompiledFunction(double, "Toy").mode is None
