@@ -547,6 +547,11 @@ class ExperimentConfig(_Validated):
     # step as the paper does (docs/method.md §8); 0 skips the timing runs.
     timing_episodes: int = _num(5, ge=0)
     timing_threads: int = _num(1, ge=1)
+    # CPU threads of the batched runs (0 keeps torch's default). One by default: on the
+    # 2-core VM the compiled controllers' OpenMP kernels ran slower on two threads than on
+    # one (MPPI, tuned.yaml: 138 vs 32 ms per step at B = 25, 880 vs 362 ms at B = 256;
+    # eval/bench_throughput.py --threads), and timing_threads then needs no switch.
+    threads: int = _num(1, ge=0)
     # Control steps per timing episode (its first ones); 0 = the whole episode. Times per
     # step do not depend on the episode length, and a slow baseline then fits a short run.
     timing_steps: int = _num(0, ge=0)

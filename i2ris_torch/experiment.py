@@ -212,7 +212,10 @@ def run_experiment(
     ran_all = True
     setup: _Setup | None = None
     layout: list[tuple[str, int]] = []
+    threads = torch.get_num_threads()
     try:
+        if exp.threads > 0 and exp.threads != threads:
+            torch.set_num_threads(exp.threads)
         setup = _prepare(cfg)
         layout, reference, theta0 = _reference_batch(setup, exp.repeats)
         tick = (lambda _k: progress(1)) if progress is not None else None
@@ -250,6 +253,8 @@ def run_experiment(
     except KeyboardInterrupt:
         result.interrupted = True
     finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
         if result.rows:
             write_results_csv(csv_path, result.rows)
     result.table = results_markdown(cfg, result.rows, interrupted=result.interrupted)

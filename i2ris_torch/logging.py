@@ -111,9 +111,16 @@ class TensorBoardLogger:
         self._writer.add_scalar(tag, float(value), global_step=step)
 
     def scalars(self, tag_values: Mapping[str, Any], step: int) -> None:
-        """Several tagged scalars at ``step``."""
-        for tag, value in tag_values.items():
-            self._writer.add_scalar(tag, float(value), global_step=step)
+        """Several tagged scalars at ``step``, written as one event.
+
+        ``add_scalar`` writes one event per value (about 90 µs each here: the tracking curves
+        of one tuned.yaml batch took 7 s); one summary holding every value of the step is
+        the same data to TensorBoard (``simple_value`` entries, as ``add_scalar`` writes)."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        summary = Summary(value=[Summary.Value(tag=tag, simple_value=float(value))
+                                 for tag, value in tag_values.items()])
+        self._writer._get_file_writer().add_summary(summary, global_step=step)
 
     def figure(self, tag: str, figure: Any, step: int = 0) -> None:
         """A matplotlib figure."""
@@ -151,42 +158,49 @@ def log_episodes(
         layout: ``(reference, repeat)`` of every episode of the batch.
         reference: ``(B, T, D)`` the references the batch tracked [deg].
     """
-    import torch
+    import numpy as np
 
-    state, meas, theta = sim.state.cpu(), sim.measurement.cpu(), sim.theta.cpu()
-    ref = reference.cpu()
+    # Plain floats up front: indexing tensors element by element cost ~90 µs per value.
+    state, meas, theta = (t.detach().cpu().double().numpy()
+                          for t in (sim.state, sim.measurement, sim.theta))
+    ref = reference.detach().cpu().double().numpy()
     for b, (ref_name, rep) in enumerate(layout):
         base = f"track/{name}/{ref_name}/rep{rep}"
+        tags = [(f"{base}/{dof}/reference", f"{base}/{dof}/state", f"{base}/{dof}/measured",
+                 f"{base}/{dof}/commanded") for dof in DOF_NAMES]
         for k in range(state.shape[1]):
-            vals: dict[str, Any] = {}
-            for d, dof in enumerate(DOF_NAMES):
-                vals[f"{base}/{dof}/reference"] = ref[b, k + 1, d]
-                vals[f"{base}/{dof}/state"] = state[b, k, d]
+            vals: dict[str, float] = {}
+            for d, (t_ref, t_state, t_meas, t_cmd) in enumerate(tags):
+                vals[t_ref] = ref[b, k + 1, d]
+                vals[t_state] = state[b, k, d]
                 m = meas[b, k, d]
-                if torch.isfinite(m):
-                    vals[f"{base}/{dof}/measured"] = m
-                vals[f"{base}/{dof}/commanded"] = theta[b, k, d]
+                if np.isfinite(m):
+                    vals[t_meas] = m
+                vals[t_cmd] = theta[b, k, d]
             logger.scalars(vals, k + 1)
-    ess = sim.ess.cpu()
-    ierr = sim.identifier_error.cpu().abs()
+    ess = sim.ess.detach().cpu().double().numpy()
+    ierr = np.abs(sim.identifier_error.detach().cpu().double().numpy())
+    solve_ms = sim.solve_time.detach().cpu().double().numpy() * 1e3
     for ref_name in sorted({n for n, _ in layout}):
         idx = [b for b, (n, _) in enumerate(layout) if n == ref_name]
+        pre = f"metrics/{name}/{ref_name}"
         for k in range(state.shape[1]):
-            vals = {f"metrics/{name}/{ref_name}/solve_ms": float(sim.solve_time[k]) * 1e3}
-            e = ess[idx, k]
-            if torch.isfinite(e).any():
-                vals[f"metrics/{name}/{ref_name}/ess"] = _nan_mean(e)
-            ie = ierr[idx, k]
-            if torch.isfinite(ie).any():
-                vals[f"metrics/{name}/{ref_name}/identifier_abs_error"] = _nan_mean(ie)
+            vals = {f"{pre}/solve_ms": float(solve_ms[k])}
+            e = _nan_mean(ess[idx, k])
+            if e is not None:
+                vals[f"{pre}/ess"] = e
+            ie = _nan_mean(ierr[idx, k])
+            if ie is not None:
+                vals[f"{pre}/identifier_abs_error"] = ie
             logger.scalars(vals, k + 1)
 
 
-def _nan_mean(t: torch.Tensor) -> float:
-    import torch
+def _nan_mean(values: Any) -> float | None:
+    """Mean of the finite entries of a numpy array; ``None`` when there is none."""
+    import numpy as np
 
-    v = t[torch.isfinite(t)]
-    return float(v.mean()) if v.numel() else float("nan")
+    v = values[np.isfinite(values)]
+    return float(v.mean()) if v.size else None
 
 
 def run_hparams(cfg: RunConfig) -> dict[str, Any]:
