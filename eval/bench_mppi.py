@@ -1,7 +1,7 @@
 """Latency of one MPPI control step (docs/method.md §5) against ``pytorch_mppi.MPPI``.
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
-                              [--out eval/results/bench_mppi.json]
+                              [--models identifier,user_mlp] [--out eval/results/bench_mppi.json]
 
 Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
 identifier, cost, softmin weights, weighted mean, predicted rollout of the result, warm
@@ -16,6 +16,10 @@ Both use Gaussian sampling around the warm-started nominal (the peer's scheme); 
 parameters otherwise (lambda = 0.01, sigma = 0.005). Every setting is measured once with
 ``torch.set_num_threads(1)`` and once with the default thread count, each in its own
 process (fresh controllers and compiled graphs per thread count).
+
+Every case runs with two dynamics (``--models``): the shipped identifier and ``user_mlp``, a
+user's own ``nn.Module`` written in this script (:class:`UserMLP`), so that the numbers show
+whether a model the library has never seen stays on the fast path.
 
 Prints a Markdown table and writes JSON (settings, medians, compile times, targets).
 """
@@ -72,6 +76,34 @@ def _identifier(batch: int, device: torch.device):  # noqa: ANN202
     return ident
 
 
+class UserMLP(torch.nn.Module):
+    """A user's own dynamics module, written here and not in the library (the fast path must
+    not depend on the shipped identifier): ``x_next = x + u · (60 + 10 g(x, u))`` with ``g`` a
+    tanh MLP ``2D -> 32 -> D`` with fixed random weights (seed 0), slope ~60 °/rad like the
+    robot. Parameters are ordinary ``nn.Linear`` parameters."""
+
+    def __init__(self, dofs: int = 2, hidden: int = 32) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.l1 = torch.nn.Linear(2 * dofs, hidden)
+        self.l2 = torch.nn.Linear(hidden, dofs)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        x, u = torch.broadcast_tensors(x, u)
+        h = torch.tanh(self.l1(torch.cat([x / 10.0, u * 10.0], dim=-1)))
+        return x + u * (60.0 + 10.0 * self.l2(h))
+
+
+MODELS = ("identifier", "user_mlp")
+
+
+def _dynamics(model: str, batch: int, device: torch.device) -> torch.nn.Module:
+    """The model of a row: the shipped identifier (per-episode weights) or :class:`UserMLP`."""
+    if model == "identifier":
+        return _identifier(batch, device)
+    return UserMLP().to(device)
+
+
 def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     x = (5.0 * torch.randn(batch, 2, generator=g)).to(device)
@@ -79,15 +111,15 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
     return x, target
 
 
-def _ours(batch: int, samples: int, horizon: int, device: torch.device, compile_: bool,
-          mode: str, args: argparse.Namespace) -> dict[str, Any]:
+def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.device,
+          compile_: bool, mode: str, args: argparse.Namespace) -> dict[str, Any]:
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mppi import MPPI
 
     cfg = MPPIConfig(num_samples=samples, horizon=horizon, temperature=LAMBDA,
                      noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode)
-    ctrl = MPPI(_identifier(batch, device), cfg, QuadraticCost(Q, R, QH),
+    ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
     x, target = _inputs(batch, device)
     g = torch.Generator(device=device).manual_seed(0)
@@ -101,16 +133,19 @@ def _ours(batch: int, samples: int, horizon: int, device: torch.device, compile_
             "compiled": ctrl.compiled if compile_ else False}
 
 
-def _peer(batch: int, samples: int, horizon: int, device: torch.device,
+def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.device,
           args: argparse.Namespace) -> dict[str, Any]:
     import pytorch_mppi
 
-    ident = _identifier(1, device)  # every episode has the same (pretrained) weights
+    # Every episode has the same weights (pretrained identifier, or the user's module).
+    dyn = _dynamics(model, 1, device)
     x, target = _inputs(batch, device)
 
     def make(xd: torch.Tensor) -> Any:
         def dynamics(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:  # (K, 2)
-            return ident(s.unsqueeze(0), a.unsqueeze(0))[0]
+            if model == "identifier":
+                return dyn(s.unsqueeze(0), a.unsqueeze(0))[0]
+            return dyn(s, a)
 
         def running_cost(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
             return Q * (s - xd).square().sum(-1) + R * a.square().sum(-1)
@@ -142,15 +177,17 @@ def _peer(batch: int, samples: int, horizon: int, device: torch.device,
 def _measure(n_threads: int, cases: list[tuple[int, ...]], modes: list[tuple[str, bool, str]],
              device: torch.device, args: argparse.Namespace) -> list[dict[str, Any]]:
     rows = []
-    for B, M, H in cases:
-        row: dict[str, Any] = {"threads": n_threads, "B": B, "M": M, "H": H}
-        for name, comp, mode in modes:
-            row[name] = _ours(B, M, H, device, comp, mode, args)
-        big_peer = device.type == "cuda" and B > 256
-        row["pytorch_mppi"] = (None if args.no_peer or big_peer
-                               else _peer(B, M, H, device, args))
-        rows.append(row)
-        print(f"done threads={n_threads} B={B} M={M} H={H}", file=sys.stderr, flush=True)
+    for model in args.models:
+        for B, M, H in cases:
+            row: dict[str, Any] = {"model": model, "threads": n_threads, "B": B, "M": M, "H": H}
+            for name, comp, mode in modes:
+                row[name] = _ours(model, B, M, H, device, comp, mode, args)
+            big_peer = device.type == "cuda" and B > 256
+            row["pytorch_mppi"] = (None if args.no_peer or big_peer
+                                   else _peer(model, B, M, H, device, args))
+            rows.append(row)
+            print(f"done {model} threads={n_threads} B={B} M={M} H={H}", file=sys.stderr,
+                  flush=True)
     return rows
 
 
@@ -169,10 +206,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", default=None,
                         help="override the cases, e.g. '1x20x20,1x4096x20' (BxMxH)")
     parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
+    parser.add_argument("--models", default=",".join(MODELS),
+                        help="comma list of dynamics: 'identifier' (the shipped RBF identifier) "
+                             "and/or 'user_mlp' (a user's own nn.Module, defined here)")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     args.min_reps, args.max_reps, args.min_time = (5, 30, 0.2) if args.quick else (20, 300, 1.0)
+    args.models = [m for m in args.models.split(",") if m]
+    unknown = [m for m in args.models if m not in MODELS]
+    if unknown or not args.models:
+        print(f"error: --models must be a comma list of {', '.join(MODELS)}, got "
+              f"{unknown or 'nothing'}", file=sys.stderr)
+        return 2
 
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -208,11 +254,12 @@ def main(argv: list[str] | None = None) -> int:
                    str(n_threads), "--out", str(part)]
             cmd += ["--quick"] if args.quick else []
             cmd += ["--no-peer"] if args.no_peer else []
+            cmd += ["--models", ",".join(args.models)]
             cmd += ["--cases", ",".join("x".join(map(str, c)) for c in cases)]
             subprocess.run(cmd, check=True)
             rows += json.loads(part.read_text())
 
-    head = ["threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
+    head = ["model", "threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
     if device.type == "cuda":
         head.append("ours CUDA graphs [µs]")
     head += ["pytorch_mppi [µs]", "speed-up vs pytorch_mppi", "compile (first call) [s]"]
@@ -221,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         peer = r["pytorch_mppi"]["us"] if r["pytorch_mppi"] else None
         best = min(r[m[0]]["us"] for m in modes[1:])
         r["speedup_vs_pytorch_mppi"] = peer / best if peer else None
-        cells = [str(r["threads"]) + (" (default)" if r["threads"] == default_threads else ""),
+        default = " (default)" if r["threads"] == default_threads else ""
+        cells = [r["model"], str(r["threads"]) + default,
                  str(r["B"]), str(r["M"]), str(r["H"]), _fmt(r["eager"]["us"]),
                  _fmt(r["compiled"]["us"]) + ("" if r["compiled"]["compiled"] else " (eager!)")]
         if device.type == "cuda":
@@ -232,21 +280,25 @@ def main(argv: list[str] | None = None) -> int:
     table = "\n".join(lines)
     print(table)
 
-    def find(B: int, M: int, t: int) -> dict[str, Any] | None:
-        return next((r for r in rows if (r["B"], r["M"], r["threads"]) == (B, M, t)), None)
+    def find(model: str, B: int, M: int, t: int) -> dict[str, Any] | None:
+        return next((r for r in rows if (r["model"], r["B"], r["M"], r["threads"])
+                     == (model, B, M, t)), None)
 
     targets = {}
-    small, large = find(1, 20, 1), find(1, 4096, 1)
-    if small:
-        targets["(1,20,20) <= 100 us on 1 thread"] = small["compiled"]["us"] <= 100
-        if small["speedup_vs_pytorch_mppi"]:
-            targets["(1,20,20) >= 10x pytorch_mppi"] = small["speedup_vs_pytorch_mppi"] >= 10
-    if large and large["speedup_vs_pytorch_mppi"]:
-        targets["(1,4096,20) >= 5x pytorch_mppi"] = large["speedup_vs_pytorch_mppi"] >= 5
-    gpu = find(4096, 1024, default_threads)
-    if gpu:
-        targets["(4096,1024,20) <= 2 ms on GPU"] = min(
-            gpu[m[0]]["us"] for m in modes[1:]) <= 2000
+    for model in args.models:
+        small, large = find(model, 1, 20, 1), find(model, 1, 4096, 1)
+        if small:
+            targets[f"{model}: (1,20,20) <= 100 us on 1 thread"] = small["compiled"]["us"] <= 100
+            if small["speedup_vs_pytorch_mppi"]:
+                targets[f"{model}: (1,20,20) >= 10x pytorch_mppi"] = (
+                    small["speedup_vs_pytorch_mppi"] >= 10)
+        if large and large["speedup_vs_pytorch_mppi"]:
+            targets[f"{model}: (1,4096,20) >= 5x pytorch_mppi"] = (
+                large["speedup_vs_pytorch_mppi"] >= 5)
+        gpu = find(model, 4096, 1024, default_threads)
+        if gpu:
+            targets[f"{model}: (4096,1024,20) <= 2 ms on GPU"] = min(
+                gpu[m[0]]["us"] for m in modes[1:]) <= 2000
     out = {
         "benchmark": "mppi_step",
         "device": str(device),
@@ -258,7 +310,8 @@ def main(argv: list[str] | None = None) -> int:
         "quick": args.quick,
         "settings": {"sampling": "gaussian", "temperature": LAMBDA, "noise_std": SIGMA,
                      "Q": Q, "R": R, "Q_H": QH, "dtype": "float32",
-                     "dynamics": "RBFIdentifier.pretrained() (N=10, D=2)"},
+                     "dynamics": {"identifier": "RBFIdentifier.pretrained() (N=10, D=2)",
+                                  "user_mlp": UserMLP.__doc__.split(".")[0]}},
         "rows": rows,
         "targets_met": targets,
         "table_markdown": table,

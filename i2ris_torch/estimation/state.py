@@ -22,7 +22,6 @@ from torch import Tensor, nn
 from ..config import EstimatorConfig, NoiseConfig
 from ..noise import measurement_variance
 from ..types import Dynamics
-from .kalman import kalman_update
 
 __all__ = ["TipAngleEstimator"]
 
@@ -87,29 +86,26 @@ class TipAngleEstimator(nn.Module):
             )
         cfg = self.cfg
         x_pred = self.dynamics(self.x, u)  # (B, D)
-        ok = torch.isfinite(z) & torch.isfinite(x_pred)
-        x_pred = torch.where(torch.isfinite(x_pred), x_pred, self.x)
+        pred_ok = torch.isfinite(x_pred)
+        ok = torch.isfinite(z) & pred_ok
+        x_pred = torch.where(pred_ok, x_pred, self.x)
         r = self.measurement_variance(x_pred)
         p_base = self.P + cfg.process_noise_min
-        innov = torch.where(ok, z - x_pred, torch.zeros_like(z))
+        innov = torch.where(ok, z - x_pred, 0.0)
         # Model-error variance: what the innovations carry beyond their expected part.
         a = cfg.innovation_decay
         ms_new = a * self.innovation_ms + (1.0 - a) * innov.square()
         ms = torch.where(ok, ms_new, self.innovation_ms)
         q_model = (ms - (r + p_base)).clamp_min(0.0)
         q = cfg.process_noise_min + q_model
-        # The scalar case (N = 1, H = 1) of the batched linear Kalman step.
-        w, P, _ = kalman_update(
-            x_pred.unsqueeze(-1),
-            self.P.unsqueeze(-1).unsqueeze(-1),
-            torch.ones_like(x_pred).unsqueeze(-1),
-            torch.where(ok, z, x_pred),
-            r,
-            q.unsqueeze(-1).unsqueeze(-1),
-            ok,
-        )
-        self.x = w.squeeze(-1)
-        self.P = P.squeeze(-1).squeeze(-1).clamp_min(1e-12)
+        # The scalar case (N = 1, H = 1) of kalman_update in closed form: a dozen eager ops
+        # instead of the batched matrix step's ~40 (this runs once per closed-loop step).
+        # Joseph form (1 - K)^2 P + K^2 r; K = 0 where the measurement is missing.
+        p_pred = self.P + q
+        gain = torch.where(ok, p_pred / (p_pred + r), 0.0)
+        self.x = torch.addcmul(x_pred, gain, innov)
+        keep = 1.0 - gain
+        self.P = torch.addcmul(keep * keep * p_pred, gain * gain, r).clamp_min(1e-12)
         self.innovation_ms = ms
         self.process_noise = q
         return self.x

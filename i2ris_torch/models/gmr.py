@@ -279,10 +279,20 @@ class GaussianMixtureRegression(nn.Module):
         s_in = (inputs - mean[:di]) / std[:di]  # (..., d_in)
         diff = s_in.unsqueeze(-2) - mu[:, :di]  # (..., K, d_in)
         precision = self._precision_in.to(dt)
-        maha = torch.einsum("...ki,kij,...kj->...k", diff, precision, diff)  # (..., K)
+        regression = self._regression.to(dt)
+        if di == 1:
+            # One input (the plant's GMRs): the quadratic form and the regression are products;
+            # an eager einsum costs ~50 µs per call at B = 1, the closed loop's plant step
+            # makes four per step.
+            d = diff.squeeze(-1)  # (..., K)
+            maha = d * d * precision[:, 0, 0]
+            reg = diff * regression[:, :, 0]  # (..., K, d_out)
+        else:
+            maha = torch.einsum("...ki,kij,...kj->...k", diff, precision, diff)  # (..., K)
+            reg = torch.einsum("koi,...ki->...ko", regression, diff)
         log_r = self._log_norm.to(dt) - 0.5 * maha  # (..., K)
         resp = torch.softmax(log_r, dim=-1)  # log-domain normalisation (logsumexp inside)
-        cond = mu[:, di:] + torch.einsum("koi,...ki->...ko", self._regression.to(dt), diff)
+        cond = mu[:, di:] + reg
         m = (resp.unsqueeze(-1) * cond).sum(-2)  # (..., d_out)
         if not want_var:
             return m, None, resp
