@@ -468,6 +468,10 @@ class MPCConfig(_Validated):
     stopped row is masked, so the iterates are those of 1 per call up to float32 rounding;
     measured 0.62x IPOPT's time per step against 0.79x at 1, ``eval/bench_mpc.py``).
     ``compile_mode`` as in :class:`MPPIConfig` (``auto``: inductor's C++ wrapper on CPU).
+    ``trial_gradients`` (parallel line search): ``accepted`` evaluates the trial steps
+    forward only and the gradient once, at the accepted point; ``all`` takes value and
+    gradient at every trial in one pass. Same iterates up to rounding; ``accepted`` halves
+    the arithmetic, which is what bounds a batch (docs/method.md §6).
     """
 
     horizon: int = _num(20, ge=1)
@@ -484,6 +488,7 @@ class MPCConfig(_Validated):
     parallel_line_search: bool = True
     iterations_per_call: int = _num(4, ge=1)
     compile_mode: CompileMode = "auto"
+    trial_gradients: Literal["accepted", "all"] = "accepted"
 
 
 @dataclass(frozen=True)

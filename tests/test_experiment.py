@@ -123,6 +123,33 @@ def test_determinism_same_seed_same_csv_other_seed_differs(tmp_path):
     assert [r for r in d if r["seed"] == "1"] == c
 
 
+@pytest.mark.parametrize("threads,batched", [(2, 2), (0, 3)])
+def test_batched_runs_use_experiment_threads(tmp_path, monkeypatch, threads, batched):
+    """Batched loops run on experiment.threads (0: the caller's count), timing loops on
+    timing_threads, and the caller's count is restored. The thread calls are recorded, not
+    made: switching threads inside the test process would slow the rest of the suite."""
+    import i2ris_torch.experiment as experiment
+
+    state = {"n": 3}
+    monkeypatch.setattr(torch, "get_num_threads", lambda: state["n"])
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: state.update(n=n))
+    seen: list[tuple[int, int]] = []
+    real_loop = experiment._loop
+
+    def loop(spec, cfg, setup, parts, reference, *args):
+        seen.append((reference.shape[0], state["n"]))
+        return real_loop(spec, cfg, setup, parts, reference, *args)
+
+    monkeypatch.setattr(experiment, "_loop", loop)
+    cfg = load_config(ROOT / "configs" / "smoke.yaml",
+                      SHORT + [f"experiment.threads={threads}", "experiment.timing_threads=1"])
+    run_experiment(cfg, make_run_dir(tmp_path, "threads"))
+    assert state["n"] == 3
+    batch = 2 * cfg.experiment.repeats
+    assert {n for b, n in seen if b == batch} == {batched}
+    assert {n for b, n in seen if b == 1} == {1}
+
+
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, str(ROOT / "eval" / "run.py"), *args],

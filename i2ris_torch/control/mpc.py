@@ -415,10 +415,17 @@ class GradientMPC(ControllerBase):
             return self._trial_value_and_grad(Xt, x, targets, theta, per_dof,
                                               None if exact else near)
 
+        def values(Xt: Tensor) -> Tensor:
+            # Forward only: nothing here needs a gradient (docs/method.md §6).
+            with torch.no_grad():
+                return self._row_values(Xt, x, targets, theta, per_dof,
+                                        None if exact else near)
+
         state = parallel_lbfgs_iterations(
             trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
             c.max_iterations, c.tolerance_grad, c.tolerance_change,
             c.max_step if c.max_step > 0 else None,
+            values=values if c.trial_gradients == "accepted" else None,
         )
         flag = torch.stack(near).any() if near else torch.zeros((), dtype=torch.bool,
                                                                 device=X.device)

@@ -52,6 +52,7 @@ __all__ = [
     "Objective",
     "PARALLEL_STEPS",
     "TrialObjective",
+    "TrialValues",
     "batched_adam",
     "batched_lbfgs",
     "inverse_reparametrize_controls",
@@ -75,6 +76,8 @@ _MAX_LINE_SEARCH = 25
 Objective = Callable[[Tensor], tuple[Tensor, Tensor]]
 #: ``X (B, T, n) -> (f (B, T), grad (B, T, n))``: ``T`` trial points per row at once.
 TrialObjective = Callable[[Tensor], tuple[Tensor, Tensor]]
+#: Values only of a :data:`TrialObjective`: ``X (B, T, n) -> f (B, T)``.
+TrialValues = Callable[[Tensor], Tensor]
 #: Row state of :func:`parallel_lbfgs_iterations`: ``(X (B, n), f (B,), g (B, n),
 #: S (B, m, n), Y (B, m, n), rho (B, m), h0 (B, 1), active (B,) bool, iterations (B,),
 #: evaluations (B,), small (B,))`` with ``small`` the count of consecutive iterations with a
@@ -334,6 +337,7 @@ def parallel_lbfgs_iterations(
     tolerance_change: float = 1e-9,
     max_step: float | None = None,
     steps: tuple[float, ...] = PARALLEL_STEPS,
+    values: TrialValues | None = None,
 ) -> LBFGSState:
     """``iterations`` L-BFGS iterations of every active row, with a parallel line search.
 
@@ -352,6 +356,12 @@ def parallel_lbfgs_iterations(
       finds no Armijo point forgets its memory and retries from steepest descent; with no
       memory left it stops.
 
+    Only the accepted point's gradient enters the update. With ``values`` (values only,
+    no gradient) the trials are evaluated forward only and the gradient once, at the
+    accepted point: the same iterates with about half the arithmetic (forward + backward
+    at T = 8 points was what bounded a batch of 25 episodes, ``docs/method.md`` §6); without
+    it, ``fun`` gives value and gradient at every trial in one call.
+
     Args:
         fun: ``X (B, T, n) -> (f (B, T), grad (B, T, n))``, rows independent.
         state: :data:`LBFGSState` from :func:`lbfgs_init` or an earlier call.
@@ -359,6 +369,7 @@ def parallel_lbfgs_iterations(
         max_iterations: iteration limit per row over all calls.
         tolerance_grad, tolerance_change, max_step: as in :func:`batched_lbfgs`.
         steps: trial fractions of the first step.
+        values: ``X (B, T, n) -> f (B, T)``, the values of ``fun``, or ``None``.
 
     Returns:
         the new :data:`LBFGSState`; ``evaluations`` counts trial points.
@@ -385,18 +396,22 @@ def parallel_lbfgs_iterations(
             cap = max_step / d.abs().amax(-1).clamp_min(tiny)
             t = torch.minimum(t, cap.unsqueeze(-1))
         Xt = X.unsqueeze(1) + t.unsqueeze(-1) * d.unsqueeze(1)  # (B, T, n)
-        ft, gt = fun(Xt)
+        if values is None:
+            ft, gt = fun(Xt)
+        else:
+            ft = values(Xt)
         ok = torch.isfinite(ft) & (ft <= f.unsqueeze(-1) + _ARMIJO * t * gtd.unsqueeze(-1))
         score = torch.where(ok, ft, torch.full_like(ft, float("inf")))
         best = score.argmin(-1, keepdim=True)  # (B, 1)
         accepted = active & ok.any(-1)
-        Xn = torch.where(accepted.unsqueeze(-1),
-                         Xt.gather(1, best.unsqueeze(-1).expand(-1, 1, X.shape[1])).squeeze(1),
-                         X)
+        pick = best.unsqueeze(-1).expand(-1, 1, X.shape[1])
+        Xn = torch.where(accepted.unsqueeze(-1), Xt.gather(1, pick).squeeze(1), X)
         fn = torch.where(accepted, ft.gather(1, best).squeeze(1), f)
-        gn = torch.where(accepted.unsqueeze(-1),
-                         gt.gather(1, best.unsqueeze(-1).expand(-1, 1, X.shape[1])).squeeze(1),
-                         g)
+        if values is None:
+            g_best = gt.gather(1, pick).squeeze(1)
+        else:
+            g_best = fun(Xn.unsqueeze(1))[1].squeeze(1)
+        gn = torch.where(accepted.unsqueeze(-1), g_best, g)
         evals = evals + T * active.long()
 
         s, y = Xn - X, gn - g
@@ -444,6 +459,7 @@ def parallel_lbfgs(
     start: tuple[Tensor, Tensor] | None = None,
     block: Callable[[LBFGSState], LBFGSState] | None = None,
     iterations_per_call: int = 1,
+    values: TrialValues | None = None,
 ) -> BatchedOptimResult:
     """Minimise ``B`` independent problems by L-BFGS with a parallel line search.
 
@@ -459,6 +475,8 @@ def parallel_lbfgs(
         block: replacement for one block with the signature ``state -> state`` (e.g. a
             compiled graph of :func:`parallel_lbfgs_iterations`), or ``None``.
         iterations_per_call: iterations per block.
+        values: values-only trials, see :func:`parallel_lbfgs_iterations` (unused with
+            ``block``, which evaluates its own trials).
 
     Returns:
         :class:`BatchedOptimResult`.
@@ -471,7 +489,8 @@ def parallel_lbfgs(
 
     def run(st: LBFGSState) -> LBFGSState:
         return parallel_lbfgs_iterations(fun, st, iterations_per_call, max_iterations,
-                                         tolerance_grad, tolerance_change, max_step)
+                                         tolerance_grad, tolerance_change, max_step,
+                                         values=values)
 
     step = run if block is None else block
     while bool(state[7].any()):

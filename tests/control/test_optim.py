@@ -90,6 +90,39 @@ def test_rows_are_independent():
         torch.testing.assert_close(r.x, res.x[b:b + 1], rtol=0.0, atol=1e-13)
 
 
+def test_values_only_trials_give_the_same_iterates():
+    """``values`` (trial values forward only, the gradient at the accepted point) takes the
+    same steps as value-and-gradient at every trial: the same iterates over the first
+    iterations (to rounding: the gradient is evaluated at one point instead of eight), the
+    closed-form minimiser at the end, and no call of ``fun`` with more than one point per
+    row. Near the tolerance the rounding may move the stopping test by one iteration."""
+    fun, x_star = _quadratics(B=4, spread=3.0)
+    x0 = torch.zeros_like(x_star)
+    widths: list[int] = []
+
+    def grad_fun(X):
+        widths.append(X.shape[1])
+        return fun(X)
+
+    def values(X):
+        return fun(X)[0]
+
+    f0, g0 = fun(x0.unsqueeze(1))
+    a = b = lbfgs_init(x0, f0[:, 0], g0[:, 0], history_size=10, tolerance_grad=1e-10)
+    for _ in range(6):
+        a = parallel_lbfgs_iterations(fun, a, 1, 200, 1e-10, 0.0)
+        b = parallel_lbfgs_iterations(grad_fun, b, 1, 200, 1e-10, 0.0, values=values)
+        torch.testing.assert_close(b[0], a[0], rtol=0.0, atol=1e-12)
+        assert torch.equal(b[8], a[8])
+    both = parallel_lbfgs(fun, x0, max_iterations=200, tolerance_grad=1e-10,
+                          tolerance_change=0.0)
+    lean = parallel_lbfgs(grad_fun, x0, max_iterations=200, tolerance_grad=1e-10,
+                          tolerance_change=0.0, values=values)
+    assert (lean.iterations - both.iterations).abs().max() <= 1
+    torch.testing.assert_close(lean.x, x_star, rtol=1e-6, atol=1e-8)
+    assert set(widths) == {1}
+
+
 def test_converged_rows_stop_changing_while_others_continue():
     fun, _ = _quadratics(B=3, spread=4.0, seed=2)
     x0 = torch.zeros(3, 8, dtype=F64)
