@@ -470,8 +470,11 @@ class MPCConfig(_Validated):
     ``compile_mode`` as in :class:`MPPIConfig` (``auto``: inductor's C++ wrapper on CPU).
     ``trial_gradients`` (parallel line search): ``accepted`` evaluates the trial steps
     forward only and the gradient once, at the accepted point; ``all`` takes value and
-    gradient at every trial in one pass. Same iterates up to rounding; ``accepted`` halves
-    the arithmetic, which is what bounds a batch (docs/method.md §6).
+    gradient at every trial in one pass. Same iterates up to rounding. ``accepted`` has less
+    arithmetic, which bounds a batch (B = 25: 23 vs 41 ms per solve on tuned.yaml), ``all``
+    one dependent pass fewer, which bounds B = 1 (14.3 vs 15.7-19.4 ms on paper.yaml);
+    ``auto`` (default) is ``all`` for one episode and ``accepted`` for a batch
+    (docs/method.md §6).
     """
 
     horizon: int = _num(20, ge=1)
@@ -488,7 +491,7 @@ class MPCConfig(_Validated):
     parallel_line_search: bool = True
     iterations_per_call: int = _num(4, ge=1)
     compile_mode: CompileMode = "auto"
-    trial_gradients: Literal["accepted", "all"] = "accepted"
+    trial_gradients: Literal["auto", "accepted", "all"] = "auto"
 
 
 @dataclass(frozen=True)

@@ -425,11 +425,18 @@ class GradientMPC(ControllerBase):
             trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
             c.max_iterations, c.tolerance_grad, c.tolerance_change,
             c.max_step if c.max_step > 0 else None,
-            values=values if c.trial_gradients == "accepted" else None,
+            values=values if self._values_only(x.shape[0]) else None,
         )
         flag = torch.stack(near).any() if near else torch.zeros((), dtype=torch.bool,
                                                                 device=X.device)
         return (*state, flag)
+
+    def _values_only(self, batch: int) -> bool:
+        """Whether the line search evaluates its trials forward only (``cfg.trial_gradients``;
+        ``auto``: for a batch, where arithmetic bounds the iteration, not for one episode,
+        where the second, dependent pass costs more than it saves)."""
+        mode = self.cfg.trial_gradients
+        return mode == "accepted" or (mode == "auto" and batch > 1)
 
     def _parallel_finish(
         self, X: Tensor, grad: Tensor, iters: Tensor, evals: Tensor, x: Tensor, targets: Tensor,

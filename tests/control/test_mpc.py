@@ -222,25 +222,27 @@ def _episode(ident, b):
     return one
 
 
-@pytest.mark.parametrize("optimizer", ["lbfgs", "lbfgs_all_trial_gradients",
-                                       "lbfgs_sequential", "adam"])
+@pytest.mark.parametrize("optimizer", ["lbfgs", "lbfgs_accepted_gradients",
+                                       "lbfgs_all_trial_gradients", "lbfgs_sequential", "adam"])
 def test_batched_equals_per_episode(identifier, optimizer):
-    """Every episode of a batch is solved as if alone: same iterations and solution. With the
-    gradient taken at the accepted trial only (the default), that evaluation has one trial
-    point per row, and ATen's reductions then accumulate in an order that depends on the
-    batch size: float64 rounding differences (measured up to 2e-11 in U, 2e-14 relative in
-    the cost, identical iteration counts); every other variant is bit-for-bit to 1e-12."""
+    """Every episode of a batch is solved as if alone: same iterations and solution. Where the
+    gradient is taken at the accepted trial only (``accepted``; the default ``auto`` does so
+    for the batch but not for one episode), that evaluation has one trial point per row, and
+    ATen's reductions then accumulate in an order that depends on the batch size: float64
+    rounding differences (measured up to 2e-11 in U, 2e-14 relative in the cost, identical
+    iteration counts); every other variant is bit-for-bit to 1e-12."""
     ident, x, target = _rbf_problem(identifier, B=4, seed=2)
     g = torch.Generator().manual_seed(3)
     # Give every episode its own weights (as after some adaptive updates).
     ident.weights = ident.weights * (1.0 + 0.2 * torch.randn(ident.weights.shape, generator=g,
                                                              dtype=F64))
     sequential = optimizer == "lbfgs_sequential"
+    trial_gradients = {"lbfgs_accepted_gradients": "accepted",
+                       "lbfgs_all_trial_gradients": "all"}.get(optimizer, "auto")
     cfg = MPCConfig(horizon=H, optimizer="adam" if optimizer == "adam" else "lbfgs",
                     max_iterations=60, parallel_line_search=not sequential,
-                    trial_gradients="all" if optimizer == "lbfgs_all_trial_gradients"
-                    else "accepted")
-    u_tol = 1e-9 if optimizer == "lbfgs" else 1e-12
+                    trial_gradients=trial_gradients)
+    u_tol = 1e-9 if optimizer in ("lbfgs", "lbfgs_accepted_gradients") else 1e-12
     batched = GradientMPC(ident, cfg, paper_cost()).double()(x, target)
     for b in range(4):
         one = GradientMPC(_episode(ident, b), cfg, paper_cost()).double()
