@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
 
     from i2ris_torch.config import ConfigError, load_config
-    from i2ris_torch.factory import build_loop, build_model, build_plant
+    from i2ris_torch.factory import build_loop, build_model, build_plant, run_dtype
     from i2ris_torch.sim import simulate
     from i2ris_torch.trajectories import reference_trajectory
 
@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     exp = cfg.experiment
-    dtype = torch.float64 if exp.dtype == "float64" else torch.float32
+    dtype = run_dtype(cfg)
     device = torch.device(exp.device)
     plant = build_plant(cfg).to(device)
     model = build_model(cfg).to(device=device, dtype=dtype)

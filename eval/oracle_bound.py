@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 from i2ris_torch.config import ConfigError, load_config  # noqa: E402
 from i2ris_torch.control.oracle import PlantOracle  # noqa: E402
 from i2ris_torch.experiment import episode_generators  # noqa: E402
-from i2ris_torch.factory import build_loop, build_model, build_plant  # noqa: E402
+from i2ris_torch.factory import build_loop, build_model, build_plant, run_dtype  # noqa: E402
 from i2ris_torch.results import episode_rows  # noqa: E402
 from i2ris_torch.sim import simulate  # noqa: E402
 from i2ris_torch.trajectories import resolve_references  # noqa: E402
@@ -131,7 +131,7 @@ def diagnose(cfg, plant, refs, repeats: int, n: int) -> dict:  # noqa: ANN001
     exp = cfg.experiment
     if not hasattr(plant, "play_width"):
         return {"skipped": "not a hysteresis plant"}
-    dtype = torch.float64 if exp.dtype == "float64" else torch.float32
+    dtype = run_dtype(cfg)
     spec = exp.controllers[0]
     parts = build_loop(spec, cfg, build_model(cfg).to(dtype=dtype), torch.device("cpu"), dtype)
     width = 2.0 * plant.play_width.double()

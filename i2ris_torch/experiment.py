@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from .config import ConfigError, ControllerSpec, RunConfig, dump_config
-from .factory import LoopParts, build_loop, build_model, build_plant
+from .factory import LoopParts, build_loop, build_model, build_plant, run_dtype
 from .logging import Logger, NullLogger, TensorBoardLogger, final_metrics, log_episodes, run_hparams
 from .metrics import timing_summary
 from .models.hysteresis import HysteresisPlant
@@ -90,7 +90,7 @@ class _Setup:
 def _prepare(cfg: RunConfig) -> _Setup:
     exp = cfg.experiment
     device = torch.device(exp.device)
-    dtype = torch.float64 if exp.dtype == "float64" else torch.float32
+    dtype = run_dtype(cfg)
     plant = build_plant(cfg).to(device)
     model = build_model(cfg).to(device=device, dtype=dtype)
     refs = resolve_references(exp.references, exp.num_points, exp.custom_references)

@@ -31,7 +31,7 @@ from .models.hysteresis import HysteresisPlant
 from .models.plant import I2RISPlant
 from .models.rbf import RBFIdentifier, RBFModel
 
-__all__ = ["build_plant", "build_model", "build_controller", "build_loop", "LoopParts"]
+__all__ = ["build_plant", "build_model", "build_controller", "build_loop", "LoopParts", "run_dtype"]
 
 # RBFConfig fields that change the fitted model (init only changes how episodes start).
 _RBF_FIT_KEYS = ("num_basis", "ridge", "kmeans_seed", "kmeans_n_init")
@@ -65,6 +65,12 @@ def _build_hysteresis_plant(cfg: RunConfig, kwargs: dict[str, Any]) -> Hysteresi
                 and meta.get("bench_data_sha256") == hashlib.sha256(csv.read_bytes()).hexdigest()):
             return HysteresisPlant.from_directory(directory, cfg.plant, **kwargs).double()
     return HysteresisPlant.fit(cfg.gmr, cfg.plant, _bench_data(cfg), **kwargs).double()
+
+
+def run_dtype(cfg: RunConfig) -> torch.dtype:
+    """The dtype of the models and controllers of a run (``experiment.dtype``); the plant
+    always runs in float64."""
+    return torch.float64 if cfg.experiment.dtype == "float64" else torch.float32
 
 
 def build_plant(cfg: RunConfig) -> I2RISPlant | HysteresisPlant:

@@ -416,10 +416,8 @@ class GradientMPC(ControllerBase):
                                               None if exact else near)
 
         def values(Xt: Tensor) -> Tensor:
-            # Forward only: nothing here needs a gradient (docs/method.md §6).
-            with torch.no_grad():
-                return self._row_values(Xt, x, targets, theta, per_dof,
-                                        None if exact else near)
+            # Forward only (the solve runs under no_grad; docs/method.md §6).
+            return self._row_values(Xt, x, targets, theta, per_dof, None if exact else near)
 
         state = parallel_lbfgs_iterations(
             trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
