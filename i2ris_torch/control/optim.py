@@ -431,9 +431,13 @@ def parallel_lbfgs_iterations(
         iters = iters + active.long()
         # The cost-change test must hold twice in a row: the cheapest trial of one iteration
         # can be a short step, and one such step stopped rows early (measured: 7e-9 relative
-        # above the optimum with 40 variables, where the gradient was still 5e-6).
-        small = torch.where(accepted & ((f - fn).abs() <= ftol * f.abs()), small + 1,
-                            torch.zeros_like(small))
+        # above the optimum with 40 variables, where the gradient was still 5e-6). "In a
+        # row" counts accepted steps only: a failed search between them changes nothing,
+        # and resetting the count there let a row at its rounding floor alternate between
+        # a failed L-BFGS step and an accepted steepest-descent step of zero cost change
+        # until the iteration limit (measured: 100 iterations where 20 had converged).
+        small = torch.where(accepted, torch.where((f - fn).abs() <= ftol * f.abs(), small + 1,
+                                                  torch.zeros_like(small)), small)
         converged = (
             (gn.abs().amax(-1) <= tolerance_grad)
             | (small >= 2)

@@ -146,6 +146,41 @@ def test_converged_rows_stop_changing_while_others_continue():
     assert not torch.equal(history[first][0][other], history[-1][0][other])
 
 
+def test_a_failed_line_search_keeps_the_count_of_small_changes():
+    """The cost-change test counts accepted steps in a row: a failed line search between
+    two accepted steps with a relative change below the tolerance neither counts nor resets.
+    Resetting it let a float32 row at its rounding floor alternate between a failed L-BFGS
+    step and an accepted steepest-descent step of zero change until the iteration limit."""
+    n, f0 = 4, 1e6
+    g = torch.full((1, n), 1e-2, dtype=F64)
+    s = torch.full((1, n), 1e-3, dtype=F64)
+    X, f = torch.zeros(1, n, dtype=F64), torch.full((1,), f0, dtype=F64)
+    S = torch.zeros(1, 3, n, dtype=F64)
+    S[:, -1] = s
+    rho = torch.zeros(1, 3, dtype=F64)
+    rho[:, -1] = 1.0 / (s * s).sum()
+    one = torch.ones(1, dtype=torch.long)
+    # One small accepted change so far, memory from it, row active.
+    state = (X, f, g, S, S.clone(), rho, torch.ones(1, 1, dtype=F64),
+             torch.ones(1, dtype=torch.bool), one * 5, one * 40, one.clone())
+    phase = ["fail"]
+
+    def fun(Xt):
+        T = Xt.shape[1]
+        if phase[0] == "fail":  # no finite trial: the line search fails
+            values = torch.full((1, T), float("inf"), dtype=F64)
+        else:  # every trial a relative decrease of 1e-9 (below tolerance_change = 1e-8)
+            values = torch.full((1, T), f0 - 1e-3, dtype=F64)
+        return values, g.unsqueeze(1).expand(1, T, n)
+
+    state = parallel_lbfgs_iterations(fun, state, 1, 100, 1e-9, 1e-8)
+    assert bool(state[7]) and int(state[10]) == 1  # retried from steepest descent, count kept
+    phase[0] = "tiny"
+    state = parallel_lbfgs_iterations(fun, state, 1, 100, 1e-9, 1e-8)
+    assert int(state[10]) == 2 and not bool(state[7])  # second small change in a row: stop
+    assert int(state[8]) == 7
+
+
 def test_compiled_equals_eager():
     """The compiled graphs (start, blocks, finish) give the eager numbers to rounding."""
     H = 6
