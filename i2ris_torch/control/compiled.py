@@ -5,19 +5,43 @@ compiled lazily per device type (``dynamic=False``: one specialised graph per in
 dtype and stride) and, if the compiler fails, the eager function is used from then on, with
 one ``RuntimeWarning``. Compiled and eager runs give the same numbers up to rounding
 (``docs/method.md`` §5, compile).
+
+By default every graph is traced ahead of time (:class:`Precompiled`, Dynamo's
+``aot_compile``) and the trace is kept on disk next to inductor's cache, so that a later
+process loads the graph in milliseconds instead of retracing it, and each call skips
+Dynamo's frame evaluation (``docs/method.md`` §5, compile cache).
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib
+import inspect
+import os
+import platform
+import sys
 import types
 import warnings
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-__all__ = ["CompiledFunction", "compile_candidates", "canonical_strides", "with_own_code"]
+__all__ = [
+    "CompiledFunction",
+    "Precompiled",
+    "compile_candidates",
+    "canonical_strides",
+    "precompile_cache_dir",
+    "with_own_code",
+]
+
+#: Environment variable: ``0`` turns ahead-of-time tracing off (plain ``torch.compile``).
+PRECOMPILE_ENV = "I2RIS_TORCH_PRECOMPILE"
+#: Environment variable: folder for the kept traces (default: inductor's cache folder).
+CACHE_DIR_ENV = "I2RIS_TORCH_CACHE_DIR"
 
 
 def compile_candidates(mode: str | None, device_type: str) -> list[dict[str, Any]]:
@@ -29,6 +53,10 @@ def compile_candidates(mode: str | None, device_type: str) -> list[dict[str, Any
     build, plain inductor is tried before giving up on compilation. ``None`` is plain
     ``torch.compile`` with its defaults.
 
+    Except with ``reduce-overhead`` (CUDA graphs are recorded per process) or with
+    ``I2RIS_TORCH_PRECOMPILE=0``, each setting is first tried ahead of time
+    (``"precompile": True``, :class:`Precompiled`), then as plain ``torch.compile``.
+
     Args:
         mode: ``"auto"``, ``None`` or a ``torch.compile`` mode (e.g. ``"reduce-overhead"``).
         device_type: ``"cpu"``, ``"cuda"``, ...
@@ -37,12 +65,14 @@ def compile_candidates(mode: str | None, device_type: str) -> list[dict[str, Any
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
     """
     if mode is None:
-        return [{}]
-    if mode == "auto":
-        if device_type == "cpu":
-            return [{"options": {"cpp_wrapper": True}}, {}]
-        return [{}]
-    return [{"mode": mode}]
+        plain: list[dict[str, Any]] = [{}]
+    elif mode == "auto":
+        plain = [{"options": {"cpp_wrapper": True}}, {}] if device_type == "cpu" else [{}]
+    else:
+        plain = [{"mode": mode}]
+    if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
+        return plain
+    return [{**plain[0], "precompile": True}, *plain]
 
 
 def canonical_strides(t: Tensor) -> Tensor:
@@ -86,6 +116,219 @@ def with_own_code(
 
     code = call.__code__.replace()  # a copy: distinct identity, same behaviour
     return types.FunctionType(code, call.__globals__, name, None, call.__closure__)
+
+
+def precompile_cache_dir() -> Path:
+    """Folder of the kept ahead-of-time traces: ``$I2RIS_TORCH_CACHE_DIR`` if set, else
+    ``i2ris_torch/`` inside inductor's cache folder (``$TORCHINDUCTOR_CACHE_DIR``, by default
+    ``/tmp/torchinductor_$USER``), so that keeping or clearing one keeps or clears both."""
+    env = os.environ.get(CACHE_DIR_ENV, "").strip()
+    if env:
+        return Path(env).expanduser()
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    return Path(cache_dir()) / "i2ris_torch"
+
+
+_PACKAGE_HASH: list[str] = []
+
+
+def _package_hash() -> str:
+    """sha256 of every source file of the package (once per process): any edit to the
+    library invalidates every kept trace, whatever the traced code read from where."""
+    if not _PACKAGE_HASH:
+        root = Path(__file__).resolve().parents[1]
+        h = hashlib.sha256()
+        for path in sorted(root.rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+        _PACKAGE_HASH.append(h.hexdigest())
+    return _PACKAGE_HASH[0]
+
+
+def _describe(value: Any) -> str:
+    """What a traced graph is specialised on, for the file name of its kept trace (the
+    guards loaded with the trace check the rest)."""
+    if isinstance(value, Tensor):
+        return (f"T{tuple(value.shape)}{value.stride()}{value.dtype}{value.device.type}"
+                f"{value.requires_grad}")
+    if isinstance(value, nn.Module):
+        parts = [type(value).__module__, type(value).__qualname__, str(value.training)]
+        for name, t in [*value.named_parameters(), *value.named_buffers()]:
+            parts.append(f"{name}:{_describe(t)}")
+        return "M(" + ",".join(parts) + ")"
+    if isinstance(value, types.MethodType):
+        return f"B({value.__func__.__qualname__},{_describe(value.__self__)})"
+    if isinstance(value, (types.FunctionType, type)):
+        return f"F({value.__module__}.{value.__qualname__})"
+    if isinstance(value, (tuple, list)):
+        return "(" + ",".join(_describe(v) for v in value) + ")"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k!r}:{_describe(v)}" for k, v in sorted(value.items())) + "}"
+    return repr(value)
+
+
+def _sources_unchanged(sources: Any) -> bool:
+    """True when every module a kept trace inlined code from still has the same source."""
+    for src in sources:
+        module = sys.modules.get(src.module) or importlib.import_module(src.module)
+        if inspect.getsource(module) != src.content:
+            return False
+    return True
+
+
+class _Entry:
+    """One ahead-of-time traced graph: its guards, closure locals and forward callable."""
+
+    __slots__ = ("aot", "check", "closure", "fn")
+
+    def __init__(self, aot: Any, closure: dict[str, Any]) -> None:
+        self.aot = aot
+        self.check = aot._artifacts.guard_manager.check
+        self.closure = closure
+        self.fn = aot.fn
+
+    def matches(self, args: tuple[Any, ...]) -> bool:
+        local = dict(self.closure)
+        local["args"] = args
+        return bool(self.check(local))
+
+
+class Precompiled:
+    """``own(*args)`` traced ahead of time per call signature, the traces kept on disk.
+
+    Each new signature (input shapes, dtypes, strides, grad mode, thread count, the modules'
+    types and attributes: whatever Dynamo's guards check) is traced once with
+    ``torch.compile(own, fullgraph=True, dynamic=False, **options).aot_compile`` and saved
+    under :func:`precompile_cache_dir`; a later process loads that file (tens of
+    milliseconds) instead of retracing (seconds per graph on small machines). A call checks
+    the guards of the graphs traced so far (~3 µs each, most recent first) and runs the
+    first that matches, without Dynamo's frame evaluation (~30-50 µs less per call).
+
+    A kept trace is used only when its torch and Python versions and CPU capability match,
+    the package's sources and those of every module it inlined code from are unchanged, and
+    its guards pass on the call's inputs; otherwise the function is traced again and the file
+    replaced. Failures to trace (graph breaks, unsupported code) raise, so that
+    :class:`CompiledFunction` falls back to plain ``torch.compile``; failures to read or
+    write the cache folder only cost the retrace.
+
+    Args:
+        own: a function ``own(*args)`` with its own code object (:func:`with_own_code`),
+            whose closure holds ``fn`` and ``kwargs``.
+        options: ``torch.compile`` keyword arguments (``options``, ``mode``).
+        name: used in the file names.
+        max_entries: traces per instance before giving up (raises, like a recompile limit).
+    """
+
+    def __init__(self, own: Callable[..., Any], options: Mapping[str, Any], name: str,
+                 max_entries: int = 16) -> None:
+        self.own = own
+        self.options = dict(options)
+        self.name = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+        self.max_entries = max_entries
+        code = own.__code__
+        cells = own.__closure__ or ()
+        self._closure = {n: c.cell_contents for n, c in zip(code.co_freevars, cells, strict=True)}
+        self.entries: list[_Entry] = []
+        self.loaded = 0  # traces read from disk (for tests and benchmarks)
+        self.traced = 0  # traces made in this process
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Without the traced graphs (guard managers do not pickle): what a pickled owner
+        (a controller in a saved trace's guard state) needs is the function, not its graphs."""
+        return {**self.__dict__, "entries": []}
+
+    def __call__(self, *args: Any) -> Any:
+        """Run the first traced graph whose guards pass, tracing (or loading) a new one."""
+        entries = self.entries
+        for i, entry in enumerate(entries):
+            if entry.matches(args):
+                if i:
+                    entries.insert(0, entries.pop(i))
+                return entry.fn(*args)
+        entry = self._entry(args)
+        entries.insert(0, entry)
+        return entry.fn(*args)
+
+    def _key(self, args: tuple[Any, ...]) -> str:
+        from torch.backends import cpu as backends_cpu
+
+        h = hashlib.sha256()
+        for part in (
+            torch.__version__, sys.version, platform.machine(),
+            backends_cpu.get_cpu_capability(), str(torch.get_num_threads()),
+            str(torch.is_grad_enabled()), str(torch.is_inference_mode_enabled()),
+            _package_hash(), self.name, repr(sorted(self.options.items())),
+            _describe(self._closure), _describe(args),
+        ):
+            h.update(part.encode())
+            h.update(b"\0")
+        return h.hexdigest()[:40]
+
+    def _entry(self, args: tuple[Any, ...]) -> _Entry:
+        if len(self.entries) >= self.max_entries:
+            raise RuntimeError(f"{self.name}: more than {self.max_entries} traced signatures")
+        try:
+            folder: Path | None = precompile_cache_dir()
+            path = folder / f"{self.name}-{self._key(args)}.bin"  # type: ignore[operator]
+        except Exception:  # noqa: BLE001 - no cache folder: trace without keeping it
+            folder = path = None
+        if path is not None and path.is_file():
+            entry = self._load(path, args)
+            if entry is not None:
+                self.loaded += 1
+                return entry
+        entry = self._trace(args)
+        self.traced += 1
+        if path is not None:
+            self._save(entry, path)
+        return entry
+
+    def _trace(self, args: tuple[Any, ...]) -> _Entry:
+        from torch._dynamo.symbolic_convert import TensorifyState
+
+        compiled = torch.compile(self.own, fullgraph=True, dynamic=False, **self.options)
+        try:
+            # A 0-d float64 buffer (a cost weight) is first traced as a symbolic float;
+            # plain torch.compile then restarts with it specialised, aot_compile raises the
+            # restart instead: trace again with the specialisation it recorded.
+            for attempt in range(4):
+                try:
+                    aot = compiled.aot_compile((args, {}))
+                    break
+                except Exception as err:
+                    if type(err).__name__ != "TensorifyScalarRestartAnalysis" or attempt == 3:
+                        raise
+        finally:
+            TensorifyState.clear()
+        return _Entry(aot, self._closure)
+
+    def _load(self, path: Path, args: tuple[Any, ...]) -> _Entry | None:
+        try:
+            from torch._guards import TracingContext, tracing
+
+            # Unpickling a guard state that names an imported module installs a guard into
+            # the current trace (torch 2.13); a throwaway context takes it (the same guard
+            # is rebuilt from the state).
+            with path.open("rb") as fh, tracing(TracingContext(None)):
+                aot = torch.compiler.load_compiled_function(
+                    fh, external_data=self._closure)
+            if not _sources_unchanged(aot.source_info().inlined_sources):
+                return None
+            entry = _Entry(aot, self._closure)
+            return entry if entry.matches(args) else None
+        except Exception:  # noqa: BLE001 - a stale or unreadable trace is traced again
+            return None
+
+    def _save(self, entry: _Entry, path: Path) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            data = type(entry.aot).serialize(entry.aot, self._closure).serialized_data
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        except Exception:  # noqa: BLE001 - not kept: the next process traces again
+            return
 
 
 def _clone(out: Any) -> Any:
@@ -141,6 +384,10 @@ class CompiledFunction:
         self._compiled: dict[str, tuple[int, Callable[..., Any]]] = {}
         self._device_arg = 0  # position of the first tensor argument (found on first use)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Without the compiled functions (they do not pickle; a copy compiles its own)."""
+        return {**self.__dict__, "_compiled": {}}
+
     @property
     def failed(self) -> bool:
         """True when compilation is disabled or has failed (here or in a shared instance)."""
@@ -159,7 +406,12 @@ class CompiledFunction:
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)
-        fn = torch.compile(own, dynamic=False, **candidates[start])
+        options = dict(candidates[start])
+        fn: Callable[..., Any]
+        if options.pop("precompile", False):
+            fn = Precompiled(own, options, f"{self.name}-{own.__name__}")
+        else:
+            fn = torch.compile(own, dynamic=False, **options)
         self._compiled[device_type] = (start, fn)
         return fn
 

@@ -19,7 +19,11 @@ __all__ = ["QuadraticCost"]
 class QuadraticCost(nn.Module):
     """Per-DoF quadratic tracking cost.
 
-    Weights are scalars or ``(D,)`` tensors (one per DoF) and are kept as buffers.
+    Weights are scalars or ``(D,)`` tensors (one per DoF) and are kept as float64 buffers of
+    shape ``(1,)`` (a scalar) or ``(D,)``. Not 0-d: ``torch.compile`` reads a 0-d float64
+    tensor as a Python float, guarded by an ``.item()`` on every call of the compiled step
+    (~10 µs at M = 20, ``docs/method.md`` §5, compile); a 0-d weight of an older state dict
+    loads into the ``(1,)`` buffer.
 
     Args:
         state_weight: Q, stage weight on the tracking error [1/deg^2].
@@ -50,7 +54,15 @@ class QuadraticCost(nn.Module):
                 raise ValueError(
                     f"{name} must be a finite non-negative scalar or (D,) tensor, got {value!r}"
                 )
-            self.register_buffer(name, t.clone())
+            self.register_buffer(name, t.reshape(-1).clone())
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[no-untyped-def]
+        for name in ("state_weight", "control_weight", "terminal_weight"):
+            key = prefix + name
+            value = state_dict.get(key)
+            if isinstance(value, Tensor) and value.ndim == 0:  # saved before weights were (1,)
+                state_dict[key] = value.reshape(1)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @classmethod
     def from_config(cls, cfg: CostConfig) -> QuadraticCost:
@@ -77,7 +89,10 @@ class QuadraticCost(nn.Module):
 
     def extra_repr(self) -> str:
         """The three weights."""
+        def show(t: Tensor) -> str:
+            return str(t.item()) if t.numel() == 1 else str(t.tolist())
+
         return (
-            f"Q={self.state_weight.tolist()}, R={self.control_weight.tolist()}, "
-            f"Q_H={self.terminal_weight.tolist()}"
+            f"Q={show(self.state_weight)}, R={show(self.control_weight)}, "
+            f"Q_H={show(self.terminal_weight)}"
         )

@@ -280,11 +280,17 @@ def test_with_own_code_is_a_distinct_function_with_bound_settings():
     assert g1(1.0, 1.0) == 3.0 and g2(1.0, 1.0) == 4.0
 
 
-def test_compile_candidates():
-    assert compile_candidates("auto", "cpu") == [{"options": {"cpp_wrapper": True}}, {}]
+def test_compile_candidates(monkeypatch):
+    cpp = {"options": {"cpp_wrapper": True}}
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
+    assert compile_candidates("auto", "cpu") == [{**cpp, "precompile": True}, cpp, {}]
+    assert compile_candidates("auto", "cuda") == [{"precompile": True}, {}]
+    assert compile_candidates(None, "cpu") == [{"precompile": True}, {}]
+    assert compile_candidates("reduce-overhead", "cuda") == [{"mode": "reduce-overhead"}]
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    assert compile_candidates("auto", "cpu") == [cpp, {}]
     assert compile_candidates("auto", "cuda") == [{}]
     assert compile_candidates(None, "cpu") == [{}]
-    assert compile_candidates("reduce-overhead", "cuda") == [{"mode": "reduce-overhead"}]
 
 
 def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):
@@ -299,6 +305,7 @@ def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):
         return run
 
     monkeypatch.setattr(torch, "compile", broken_compile)
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
 
     def double(t, *, k):
         return k * t
@@ -308,11 +315,13 @@ def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):
     t = torch.ones(3)
     with pytest.warns(RuntimeWarning, match="Toy: torch.compile failed"):
         assert torch.equal(fn(t), 2.0 * t)
-    assert len(calls) == 2 and not fn.compiled and not other.compiled
+    # ahead of time with the C++ wrapper, then plain torch.compile with and without it
+    assert len(calls) == 3 and not fn.compiled and not other.compiled
+    assert calls[0]["fullgraph"] and "fullgraph" not in calls[1]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert torch.equal(fn(t), 2.0 * t) and torch.equal(other(t), 3.0 * t)
-    assert len(calls) == 2  # never compiled again, the shared instance included
+    assert len(calls) == 3  # never compiled again, the shared instance included
 
     def user_error(t):
         raise ValueError("bad model")

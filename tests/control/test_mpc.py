@@ -507,13 +507,16 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
         return run
 
     monkeypatch.setattr(torch, "compile", broken_compile)
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
     ref = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()(x, x + 0.5)
     mpc = GradientMPC(LinearModel(), MPCConfig(horizon=H, compile=True), paper_cost()).double()
     assert mpc.compiled
     with pytest.warns(RuntimeWarning, match="torch.compile failed") as record:
         res = mpc(x, x + 0.5)
-    # compile_mode auto on CPU: inductor's C++ wrapper first, then plain inductor, then eager.
+    # compile_mode auto on CPU: inductor's C++ wrapper ahead of time, then as plain
+    # torch.compile, then plain inductor, then eager.
     assert len(record) == 1 and not mpc.compiled
-    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True}, None]
+    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True}] * 2 + [None]
+    assert [c.get("fullgraph", False) for c in calls] == [True, False, False]
     assert torch.equal(res.U, ref.U) and torch.equal(res.cost, ref.cost)

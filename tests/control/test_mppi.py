@@ -591,12 +591,14 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
         return run
 
     monkeypatch.setattr(torch, "compile", broken_compile)
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
     x, target = _inputs(2, "cpu", torch.float64)
     ctrl = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=True), QuadraticCost())
     ref = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=False), QuadraticCost())
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         r = ctrl(x, target, generator=torch.Generator().manual_seed(0))
-    assert not ctrl.compiled and len(calls) == 2  # C++-wrapper inductor, then plain
+    # C++-wrapper inductor ahead of time, then as plain torch.compile, then plain inductor
+    assert not ctrl.compiled and len(calls) == 3
     torch.testing.assert_close(r.U, ref(x, target, generator=torch.Generator().manual_seed(0)).U)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -1,0 +1,125 @@
+"""Ahead-of-time traced graphs kept on disk (``control/compiled.py``, ``Precompiled``)."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from torch import nn
+
+from i2ris_torch.control import compiled
+from i2ris_torch.control.compiled import CompiledFunction, Precompiled
+
+
+class Gain(nn.Module):
+    """A buffer (a graph input) and a Python float (a constant Dynamo guards on)."""
+
+    def __init__(self, gain: float = 2.0) -> None:
+        super().__init__()
+        self.gain = gain
+        self.register_buffer("w", torch.tensor([1.0, 3.0]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.gain * x * self.w
+
+
+def affine(m: nn.Module, x: torch.Tensor, *, k: float) -> torch.Tensor:
+    return m(x) + k
+
+
+def with_break(x: torch.Tensor) -> torch.Tensor:
+    y = x + 1.0
+    torch._dynamo.graph_break()
+    return 2.0 * y
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("I2RIS_TORCH_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
+    return tmp_path
+
+
+def _pre(fn: CompiledFunction) -> Precompiled:
+    index, impl = fn._compiled["cpu"]
+    assert index == 0 and isinstance(impl, Precompiled)
+    return impl
+
+
+def test_a_kept_trace_is_loaded_by_a_new_instance_and_reads_current_buffers(cache):
+    m, x = Gain(), torch.ones(4, 2)
+    first = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    assert torch.equal(first(m, x), affine(m, x, k=1.0))
+    assert (_pre(first).traced, _pre(first).loaded) == (1, 0)
+    assert len(list(cache.glob("*.bin"))) == 1
+
+    second = CompiledFunction(affine, "Toy", settings={"k": 1.0})  # as in a new process
+    m.w.mul_(10.0)  # buffers are inputs of the graph, not baked-in constants
+    assert torch.equal(second(m, x), affine(m, x, k=1.0))
+    assert (_pre(second).traced, _pre(second).loaded) == (0, 1)
+
+    # Another shape is another signature: traced once, then both are served from memory.
+    y = torch.ones(3, 2)
+    assert torch.equal(second(m, y), affine(m, y, k=1.0))
+    assert torch.equal(second(m, x), affine(m, x, k=1.0))
+    assert _pre(second).traced == 1 and len(_pre(second).entries) == 2
+
+
+def test_settings_and_python_attributes_are_never_taken_from_a_stale_trace(cache):
+    x = torch.ones(4, 2)
+    a = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    assert torch.equal(a(Gain(2.0), x), affine(Gain(2.0), x, k=1.0))
+    b = CompiledFunction(affine, "Toy", settings={"k": 5.0})  # other settings: other file
+    assert torch.equal(b(Gain(2.0), x), affine(Gain(2.0), x, k=5.0))
+    assert _pre(b).traced == 1
+    # Same file name (buffers and settings alike), another constant: the loaded trace's
+    # guards fail, so it is traced again (and the file replaced), never run.
+    c = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    assert torch.equal(c(Gain(7.0), x), affine(Gain(7.0), x, k=1.0))
+    assert (_pre(c).traced, _pre(c).loaded) == (1, 0)
+    # The same instance sees the attribute change too (guards are checked on every call).
+    m = Gain(7.0)
+    assert torch.equal(c(m, x), affine(m, x, k=1.0))
+    m.gain = 3.0
+    assert torch.equal(c(m, x), affine(m, x, k=1.0))
+    assert _pre(c).traced == 2
+
+
+def test_an_unreadable_or_outdated_trace_is_traced_again(cache, monkeypatch):
+    m, x = Gain(), torch.ones(4, 2)
+    CompiledFunction(affine, "Toy", settings={"k": 1.0})(m, x)
+    (path,) = cache.glob("*.bin")
+    path.write_bytes(b"not a trace")
+    fresh = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    assert torch.equal(fresh(m, x), affine(m, x, k=1.0))
+    assert (_pre(fresh).traced, _pre(fresh).loaded) == (1, 0)
+    # The replaced file loads again, unless a traced module's source has changed.
+    again = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    again(m, x)
+    assert _pre(again).loaded == 1
+    monkeypatch.setattr(compiled, "_sources_unchanged", lambda sources: False)
+    edited = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    assert torch.equal(edited(m, x), affine(m, x, k=1.0))
+    assert (_pre(edited).traced, _pre(edited).loaded) == (1, 0)
+
+
+def test_a_graph_break_falls_back_to_plain_compile_without_a_warning(cache):
+    fn = CompiledFunction(with_break, "Toy")
+    x = torch.arange(3.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert torch.equal(fn(x), with_break(x))
+    index, impl = fn._compiled["cpu"]
+    assert index == 1 and not isinstance(impl, Precompiled) and fn.compiled
+    assert not list(cache.glob("*.bin"))
+
+
+def test_off_switch_uses_plain_compile(monkeypatch, tmp_path):
+    monkeypatch.setenv("I2RIS_TORCH_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    fn = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    m, x = Gain(), torch.ones(2, 2)
+    assert torch.equal(fn(m, x), affine(m, x, k=1.0))
+    assert not isinstance(fn._compiled["cpu"][1], Precompiled)
+    assert not list(tmp_path.glob("*.bin"))
