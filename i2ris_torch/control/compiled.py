@@ -287,7 +287,8 @@ class Precompiled:
     def _trace(self, args: tuple[Any, ...]) -> _Entry:
         from torch._dynamo.symbolic_convert import TensorifyState
 
-        compiled = torch.compile(self.own, fullgraph=True, dynamic=False, **self.options)
+        compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False,
+                                      **self.options)
         try:
             # A 0-d float64 buffer (a cost weight) is first traced as a symbolic float;
             # plain torch.compile then restarts with it specialised, aot_compile raises the
@@ -311,7 +312,7 @@ class Precompiled:
             # the current trace (torch 2.13); a throwaway context takes it (the same guard
             # is rebuilt from the state).
             with path.open("rb") as fh, tracing(TracingContext(None)):
-                aot = torch.compiler.load_compiled_function(
+                aot: Any = torch.compiler.load_compiled_function(
                     fh, external_data=self._closure)
             if not _sources_unchanged(aot.source_info().inlined_sources):
                 return None

@@ -8,6 +8,8 @@ controllers broadcast it over the DoFs (:func:`~i2ris_torch.control.base.per_dof
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 
@@ -56,7 +58,8 @@ class QuadraticCost(nn.Module):
                 )
             self.register_buffer(name, t.reshape(-1).clone())
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[no-untyped-def]
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any,
+                              **kwargs: Any) -> None:
         for name in ("state_weight", "control_weight", "terminal_weight"):
             key = prefix + name
             value = state_dict.get(key)
