@@ -14,6 +14,7 @@ Dynamo's frame evaluation (``docs/method.md`` §5, compile cache).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib
 import inspect
@@ -75,25 +76,31 @@ def compile_candidates(mode: str | None, device_type: str) -> list[dict[str, Any
     return [{**plain[0], "precompile": True}, *plain]
 
 
+@functools.lru_cache(maxsize=256)
+def _row_major(shape: tuple[int, ...]) -> tuple[int, ...]:
+    strides, acc = [], 1
+    for size in reversed(shape):
+        strides.append(acc)
+        acc *= size
+    return tuple(reversed(strides))
+
+
 def canonical_strides(t: Tensor) -> Tensor:
     """Row-major strides, also on size-1 dims (a view, no copy, when already contiguous).
 
     A graph compiled with ``dynamic=False`` is specialised on input strides; a ``(1, D)``
     tensor counts as contiguous whatever its first stride, and graph outputs fed back as the
     next step's input (MPPI's ``u_prev``) came with stride ``H·D`` there, which forced a
-    recompile at every second step.
+    recompile at every second step. Called on every input of every step, hence the cached
+    stride tuples (~0.5 µs per call).
     """
     if not t.is_contiguous():
         return t.contiguous()
     shape = t.shape
     if 1 not in shape:  # contiguous without size-1 dims: strides are already row-major
         return t
-    expected, acc = [], 1
-    for size in reversed(shape):
-        expected.append(acc)
-        acc *= size
-    expected.reverse()
-    if t.stride() != tuple(expected):
+    expected = _row_major(tuple(shape))
+    if t.stride() != expected:
         t = t.as_strided(shape, expected)
     return t
 

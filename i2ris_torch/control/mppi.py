@@ -345,11 +345,16 @@ class MPPI(ControllerBase):
             sigma = canonical_strides(sigma)
         if theta is not None:
             theta = canonical_strides(theta.detach().to(x))
-        target = target.detach()
-        if target.dtype != x.dtype or target.device != x.device:  # .to() costs ~1 µs as a no-op
+        # .detach() and a no-op .to() cost ~1 µs each, which M = 20 notices: only when needed
+        # (a graph is specialised on requires_grad, so inputs must not carry it).
+        if target.requires_grad:
+            target = target.detach()
+        if target.dtype != x.dtype or target.device != x.device:
             target = target.to(x)
+        if x.requires_grad:
+            x = x.detach()
         with torch.no_grad():
-            out = self._step(self.dynamics, self.cost, canonical_strides(x.detach()),
+            out = self._step(self.dynamics, self.cost, canonical_strides(x),
                              canonical_strides(target), eps, canonical_strides(U),
                              canonical_strides(u_prev), theta, sigma)
         result = ControlResult(
