@@ -297,16 +297,22 @@ class Precompiled:
         compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False,
                                       **self.options)
         try:
-            # A 0-d float64 buffer (a cost weight) is first traced as a symbolic float;
-            # plain torch.compile then restarts with it specialised, aot_compile raises the
-            # restart instead: trace again with the specialisation it recorded.
-            for attempt in range(4):
-                try:
-                    aot = compiled.aot_compile((args, {}))
-                    break
-                except Exception as err:
-                    if type(err).__name__ != "TensorifyScalarRestartAnalysis" or attempt == 3:
-                        raise
+            with warnings.catch_warnings():
+                # torch 2.13's ahead-of-time path imports a module that uses the deprecated
+                # torch.jit.script_method: not the caller's concern.
+                warnings.filterwarnings("ignore", category=DeprecationWarning,
+                                        module=r"torch\.jit")
+                # A 0-d float64 buffer (a cost weight) is first traced as a symbolic float;
+                # plain torch.compile then restarts with it specialised, aot_compile raises
+                # the restart instead: trace again with the specialisation it recorded.
+                for attempt in range(4):
+                    try:
+                        aot = compiled.aot_compile((args, {}))
+                        break
+                    except Exception as err:
+                        if (type(err).__name__ != "TensorifyScalarRestartAnalysis"
+                                or attempt == 3):
+                            raise
         finally:
             TensorifyState.clear()
         return _Entry(aot, self._closure)

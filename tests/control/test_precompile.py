@@ -123,3 +123,28 @@ def test_off_switch_uses_plain_compile(monkeypatch, tmp_path):
     assert torch.equal(fn(m, x), affine(m, x, k=1.0))
     assert not isinstance(fn._compiled["cpu"][1], Precompiled)
     assert not list(tmp_path.glob("*.bin"))
+
+
+def old_style_cost() -> nn.Module:
+    """The quadratic cost with 0-d float64 weights (as before they were ``(1,)``): Dynamo
+    traces such a tensor as a symbolic float and restarts to specialise it."""
+    from i2ris_torch.control.cost import QuadraticCost
+
+    cost = QuadraticCost()
+    for name in ("state_weight", "control_weight", "terminal_weight"):
+        cost._buffers[name] = cost._buffers[name].reshape(())
+    return cost
+
+
+def evaluate(cost: nn.Module, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+    return cost(states, controls, torch.zeros_like(states)).sum(-1)
+
+
+def test_0d_float64_buffers_are_traced_ahead_of_time_and_their_values_guarded(cache):
+    fn = CompiledFunction(evaluate, "Toy")
+    cost = old_style_cost()
+    states, controls = torch.randn(4, 5, 2), torch.randn(4, 5, 2)
+    torch.testing.assert_close(fn(cost, states, controls), evaluate(cost, states, controls))
+    cost.terminal_weight.fill_(3.0)
+    torch.testing.assert_close(fn(cost, states, controls), evaluate(cost, states, controls))
+    assert 1 <= _pre(fn).traced <= 2
