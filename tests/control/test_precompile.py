@@ -148,3 +148,23 @@ def test_0d_float64_buffers_are_traced_ahead_of_time_and_their_values_guarded(ca
     cost.terminal_weight.fill_(3.0)
     torch.testing.assert_close(fn(cost, states, controls), evaluate(cost, states, controls))
     assert 1 <= _pre(fn).traced <= 2
+
+
+def test_the_controllers_graphs_are_traced_ahead_of_time(monkeypatch):
+    """MPPI's step and the MPC's start, block and finish take the ahead-of-time path: a graph
+    break introduced in their code would silently cost the trace cache (and ~40 µs a call)."""
+    from i2ris_torch.config import MPCConfig, MPPIConfig
+    from i2ris_torch.control.mpc import GradientMPC
+    from i2ris_torch.control.mppi import MPPI
+    from i2ris_torch.models.rbf import RBFIdentifier
+
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
+    ident = RBFIdentifier.pretrained()
+    ident.reset(1)
+    x, target = torch.zeros(1, 2), torch.full((1, 2), 0.1)
+    mppi = MPPI(ident, MPPIConfig(num_samples=8, horizon=5, sampling="gaussian"))
+    mppi(x, target, generator=torch.Generator().manual_seed(0))
+    mpc = GradientMPC(ident, MPCConfig(horizon=5, compile=True))
+    mpc(x, target)
+    for fn in (mppi._step, mpc._start_fn, mpc._block_fn, mpc._finish_fn):
+        _pre(fn)
