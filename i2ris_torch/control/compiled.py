@@ -277,7 +277,8 @@ class Precompiled:
             raise RuntimeError(f"{self.name}: more than {self.max_entries} traced signatures")
         try:
             folder: Path | None = precompile_cache_dir()
-            path = folder / f"{self.name}-{self._key(args)}.bin"  # type: ignore[operator]
+            name = f"{self.name}-{_package_hash()[:12]}-{self._key(args)}.bin"
+            path = folder / name  # type: ignore[operator]
         except Exception:  # noqa: BLE001 - no cache folder: trace without keeping it
             folder = path = None
         if path is not None and path.is_file():
@@ -342,6 +343,19 @@ class Precompiled:
             tmp.write_bytes(data)
             os.replace(tmp, path)
         except Exception:  # noqa: BLE001 - not kept: the next process traces again
+            return
+        self._prune(path)
+
+    def _prune(self, path: Path) -> None:
+        """Delete this function's traces made from other package sources: an edit of the
+        package invalidates them all, and each is ~1 MB."""
+        current = _package_hash()[:12]
+        try:
+            for old in path.parent.glob(f"{self.name}-*.bin"):
+                parts = old.stem.rsplit("-", 2)
+                if len(parts) == 3 and parts[0] == self.name and parts[1] != current:
+                    old.unlink(missing_ok=True)
+        except OSError:
             return
 
 

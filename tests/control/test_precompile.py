@@ -104,6 +104,17 @@ def test_an_unreadable_or_outdated_trace_is_traced_again(cache, monkeypatch):
     assert (_pre(edited).traced, _pre(edited).loaded) == (1, 0)
 
 
+def test_traces_of_other_package_sources_are_deleted_on_save(cache):
+    stale = cache / "Toy-affine-0123456789ab-deadbeef.bin"
+    other = cache / "Other-fn-0123456789ab-deadbeef.bin"
+    stale.write_bytes(b"old")
+    other.write_bytes(b"old")
+    CompiledFunction(affine, "Toy", settings={"k": 1.0})(Gain(), torch.ones(2, 2))
+    assert not stale.exists() and other.exists()
+    (kept,) = cache.glob("Toy-affine-*.bin")
+    assert kept.stem.split("-")[2] == compiled._package_hash()[:12]
+
+
 def test_a_graph_break_falls_back_to_plain_compile_without_a_warning(cache):
     fn = CompiledFunction(with_break, "Toy")
     x = torch.arange(3.0)
