@@ -343,3 +343,17 @@ def test_shared_instance_inherits_the_compile_mode():
     assert CompiledFunction(double, "Toy", share_with=first).mode == "auto"
     assert CompiledFunction(double, "Toy", mode="default", share_with=first).mode == "default"
     assert CompiledFunction(double, "Toy").mode is None
+
+
+def test_cost_weights_are_1d_buffers_and_old_0d_state_dicts_load():
+    """Scalar weights are (1,) buffers (a 0-d float64 buffer is an .item() guard per compiled
+    call); a state dict saved with 0-d weights still loads, and the cost is the same."""
+    cost = QuadraticCost(0.3, 0.7, 11.0)
+    assert cost.state_weight.shape == (1,) and cost.terminal_weight.dtype == torch.float64
+    old = {k: v.reshape(()) for k, v in cost.state_dict().items()}
+    loaded = QuadraticCost()
+    loaded.load_state_dict(old)
+    states, controls = torch.randn(3, 5, 2), torch.randn(3, 5, 2)
+    targets = torch.zeros(3, 5, 2)
+    assert torch.equal(loaded(states, controls, targets), cost(states, controls, targets))
+    assert repr(loaded) == "QuadraticCost(Q=0.3, R=0.7, Q_H=11.0)"
