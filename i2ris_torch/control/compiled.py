@@ -281,6 +281,8 @@ class Precompiled:
             path = folder / name  # type: ignore[operator]
         except Exception:  # noqa: BLE001 - no cache folder: trace without keeping it
             folder = path = None
+        if folder is not None:
+            _prime_vec_isa(folder)
         if path is not None and path.is_file():
             entry = self._load(path, args)
             if entry is not None:
@@ -477,3 +479,51 @@ class CompiledFunction:
                 out = _clone(out)
             return out
         return self.fn(*args, **self.settings)
+
+
+def _prime_vec_isa(folder: Path) -> None:
+    """Skip inductor's SIMD probe where an earlier process saw every instruction set pass.
+
+    Before it loads or builds a CPU kernel, inductor checks each SIMD instruction set the
+    CPU reports: it compiles a test library and ``dlopen``s it in a child Python, ~140 ms
+    per set, 1.4 s of every process on the project's 2-core VM. The verdict is kept beside
+    the traces, keyed by the torch build, the Python, the C++ compiler and the CPU's flags.
+    When every reported set passed last time, torch's cached list of usable sets is filled
+    under torch's own switch for a known verdict (``cpp.vec_isa_ok``); otherwise torch
+    probes as usual and the verdict is kept only if all passed. A user's own
+    ``vec_isa_ok``, a list already filled in this process, another architecture or any
+    error leave torch to probe. (Imports are local: lines above the traced wrapper stay put,
+    so inductor's cache keys, which hold traced source lines, do not change.)
+    """
+    import json
+
+    try:
+        from torch._inductor import config as inductor_config
+        from torch._inductor import cpu_vec_isa
+
+        if (inductor_config.cpp.vec_isa_ok is not None
+                or platform.machine() not in ("x86_64", "AMD64")
+                or cpu_vec_isa.valid_vec_isa_list.cache_info().currsize):
+            return
+        flags = cpu_vec_isa.x86_isa_checker()
+        reported = [str(isa) for isa in cpu_vec_isa.supported_vec_isa_list
+                    if all(flag in flags for flag in str(isa).split())]
+        h = hashlib.sha256()
+        for part in (torch.__version__, str(Path(torch.__file__).resolve()), sys.executable,
+                     sys.version, os.environ.get("CXX", ""), repr(inductor_config.cpp.cxx),
+                     repr(sorted(flags)), repr(reported)):
+            h.update(part.encode())
+            h.update(b"\0")
+        marker = folder / f"vec_isa-{h.hexdigest()[:16]}.json"
+        if marker.is_file() and json.loads(marker.read_text()) == reported:
+            with inductor_config.patch({"cpp.vec_isa_ok": True}):
+                cpu_vec_isa.valid_vec_isa_list()
+            return
+        valid = [str(isa) for isa in cpu_vec_isa.valid_vec_isa_list()]  # torch's probe
+        if valid == reported:
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = marker.with_name(f"{marker.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(reported))
+            os.replace(tmp, marker)
+    except Exception:  # noqa: BLE001 - torch probes as it always does
+        return

@@ -179,3 +179,45 @@ def test_the_controllers_graphs_are_traced_ahead_of_time(monkeypatch):
     mpc(x, target)
     for fn in (mppi._step, mpc._start_fn, mpc._block_fn, mpc._finish_fn):
         _pre(fn)
+
+
+_PROBE_SPY = """
+import json, sys
+from pathlib import Path
+from torch._inductor import cpu_vec_isa
+from i2ris_torch.control.compiled import _prime_vec_isa
+calls = []
+probe = cpu_vec_isa.VecISA._probe_load
+def spy(self, path):
+    calls.append(str(self))
+    return probe(self, path)
+cpu_vec_isa.VecISA._probe_load = spy
+_prime_vec_isa(Path(sys.argv[1]))
+print(json.dumps({"calls": calls, "valid": [str(i) for i in cpu_vec_isa.valid_vec_isa_list()]}))
+"""
+
+
+@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"),
+                    reason="the kept SIMD verdict is used on x86 only")
+def test_simd_probe_verdict_is_kept_and_a_changed_one_is_probed_again(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    def run() -> dict:
+        out = subprocess.run([sys.executable, "-c", _PROBE_SPY, str(tmp_path)],
+                             capture_output=True, text=True, check=True, timeout=300)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert first["calls"], "a process without a kept verdict runs torch's probe"
+    markers = list(tmp_path.glob("vec_isa-*.json"))
+    if not markers:  # some instruction set failed its probe here: nothing is kept
+        assert run()["calls"] == first["calls"]
+        return
+    assert json.loads(markers[0].read_text()) == first["valid"]
+    second = run()
+    assert second["valid"] == first["valid"]  # the same instruction sets, unprobed
+    assert len(second["calls"]) < len(first["calls"])
+    markers[0].write_text(json.dumps(first["valid"][1:]))  # a verdict that no longer fits
+    assert run()["calls"] == first["calls"]
