@@ -481,19 +481,20 @@ class CompiledFunction:
         return self.fn(*args, **self.settings)
 
 
+
 def _prime_vec_isa(folder: Path) -> None:
-    """Skip inductor's SIMD probe where an earlier process saw every instruction set pass.
+    """Replay inductor's SIMD checks from an earlier process instead of running them again.
 
     Before it loads or builds a CPU kernel, inductor checks each SIMD instruction set the
-    CPU reports: it compiles a test library and ``dlopen``s it in a child Python, ~140 ms
-    per set, 1.4 s of every process on the project's 2-core VM. The verdict is kept beside
-    the traces, keyed by the torch build, the Python, the C++ compiler and the CPU's flags.
-    When every reported set passed last time, torch's cached list of usable sets is filled
-    under torch's own switch for a known verdict (``cpp.vec_isa_ok``); otherwise torch
-    probes as usual and the verdict is kept only if all passed. A user's own
-    ``vec_isa_ok``, a list already filled in this process, another architecture or any
-    error leave torch to probe. (Imports are local: lines above the traced wrapper stay put,
-    so inductor's cache keys, which hold traced source lines, do not change.)
+    CPU reports (and extensions such as AVX-512 bf16 or AMX): it compiles a test library and
+    ``dlopen``s it in a child Python, ~140 ms per check, 1.4 s of every process on the
+    project's 2-core VM. The verdict of every check is kept beside the traces, in a file
+    keyed by the torch build, the Python, the C++ compiler and the CPU's flags; a later
+    process fills torch's once-per-process list of usable instruction sets with those
+    verdicts, and a check without a kept verdict runs as usual. A user's own
+    ``cpp.vec_isa_ok``, a list already filled in this process, another architecture or any
+    error leave torch to check as it always does. (Imports are local so that the lines
+    above stay where they are.)
     """
     import json
 
@@ -505,25 +506,37 @@ def _prime_vec_isa(folder: Path) -> None:
                 or platform.machine() not in ("x86_64", "AMD64")
                 or cpu_vec_isa.valid_vec_isa_list.cache_info().currsize):
             return
-        flags = cpu_vec_isa.x86_isa_checker()
-        reported = [str(isa) for isa in cpu_vec_isa.supported_vec_isa_list
-                    if all(flag in flags for flag in str(isa).split())]
+        flags = sorted(cpu_vec_isa.x86_isa_checker())
         h = hashlib.sha256()
         for part in (torch.__version__, str(Path(torch.__file__).resolve()), sys.executable,
                      sys.version, os.environ.get("CXX", ""), repr(inductor_config.cpp.cxx),
-                     repr(sorted(flags)), repr(reported)):
+                     repr(flags)):
             h.update(part.encode())
             h.update(b"\0")
         marker = folder / f"vec_isa-{h.hexdigest()[:16]}.json"
-        if marker.is_file() and json.loads(marker.read_text()) == reported:
-            with inductor_config.patch({"cpp.vec_isa_ok": True}):
-                cpu_vec_isa.valid_vec_isa_list()
-            return
-        valid = [str(isa) for isa in cpu_vec_isa.valid_vec_isa_list()]  # torch's probe
-        if valid == reported:
+        kept: dict[str, bool] = {}
+        if marker.is_file():
+            kept = {str(k): bool(v) for k, v in json.loads(marker.read_text()).items()}
+        new: dict[str, bool] = {}
+        check = cpu_vec_isa.VecISA.check_build
+
+        def replay(isa: Any, code: str) -> bool:
+            key = (f"{isa}|{isa.build_arch_flags()}|"
+                   f"{hashlib.sha256(code.encode()).hexdigest()[:16]}")
+            if key in kept:
+                return kept[key]
+            new[key] = ok = bool(check(isa, code))
+            return ok
+
+        cpu_vec_isa.VecISA.check_build = replay  # type: ignore[method-assign,assignment]
+        try:
+            cpu_vec_isa.valid_vec_isa_list()
+        finally:
+            cpu_vec_isa.VecISA.check_build = check  # type: ignore[method-assign]
+        if new:
             folder.mkdir(parents=True, exist_ok=True)
             tmp = marker.with_name(f"{marker.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(reported))
+            tmp.write_text(json.dumps({**kept, **new}, indent=0, sort_keys=True))
             os.replace(tmp, marker)
-    except Exception:  # noqa: BLE001 - torch probes as it always does
+    except Exception:  # noqa: BLE001 - torch checks as it always does
         return

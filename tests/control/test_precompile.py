@@ -181,6 +181,7 @@ def test_the_controllers_graphs_are_traced_ahead_of_time(monkeypatch):
         _pre(fn)
 
 
+
 _PROBE_SPY = """
 import json, sys
 from pathlib import Path
@@ -193,13 +194,15 @@ def spy(self, path):
     return probe(self, path)
 cpu_vec_isa.VecISA._probe_load = spy
 _prime_vec_isa(Path(sys.argv[1]))
-print(json.dumps({"calls": calls, "valid": [str(i) for i in cpu_vec_isa.valid_vec_isa_list()]}))
+isas = cpu_vec_isa.valid_vec_isa_list()
+print(json.dumps({"calls": calls, "valid": [str(i) for i in isas],
+                  "flags": [i.build_arch_flags() for i in isas]}))
 """
 
 
 @pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"),
-                    reason="the kept SIMD verdict is used on x86 only")
-def test_simd_probe_verdict_is_kept_and_a_changed_one_is_probed_again(tmp_path):
+                    reason="inductor's SIMD checks are replayed on x86 only")
+def test_simd_check_verdicts_are_kept_and_replayed_and_a_missing_one_is_run(tmp_path):
     import json
     import subprocess
     import sys
@@ -210,14 +213,16 @@ def test_simd_probe_verdict_is_kept_and_a_changed_one_is_probed_again(tmp_path):
         return json.loads(out.stdout.strip().splitlines()[-1])
 
     first = run()
-    assert first["calls"], "a process without a kept verdict runs torch's probe"
-    markers = list(tmp_path.glob("vec_isa-*.json"))
-    if not markers:  # some instruction set failed its probe here: nothing is kept
-        assert run()["calls"] == first["calls"]
-        return
-    assert json.loads(markers[0].read_text()) == first["valid"]
+    assert first["calls"], "a process without kept verdicts runs torch's checks"
+    (marker,) = tmp_path.glob("vec_isa-*.json")
+    verdicts = json.loads(marker.read_text())
+    assert len(verdicts) == len(first["calls"])
     second = run()
-    assert second["valid"] == first["valid"]  # the same instruction sets, unprobed
-    assert len(second["calls"]) < len(first["calls"])
-    markers[0].write_text(json.dumps(first["valid"][1:]))  # a verdict that no longer fits
-    assert run()["calls"] == first["calls"]
+    assert second["calls"] == []  # every check replayed
+    assert (second["valid"], second["flags"]) == (first["valid"], first["flags"])
+    dropped = sorted(verdicts)[0]
+    del verdicts[dropped]
+    marker.write_text(json.dumps(verdicts))
+    third = run()  # the one verdict not kept is checked again, and kept
+    assert len(third["calls"]) == 1 and third["valid"] == first["valid"]
+    assert dropped in json.loads(marker.read_text())
