@@ -17,6 +17,10 @@ parameters otherwise (lambda = 0.01, sigma = 0.005). Every setting is measured o
 ``torch.set_num_threads(1)`` and once with the default thread count, each in its own
 process (fresh controllers and compiled graphs per thread count).
 
+A last column times the model's rollout alone (the ``H`` dynamics calls on the step's
+``(B, M, H, D)`` samples, compiled the same way): the part of a step that the model itself
+sets, which no controller on that model can undercut.
+
 Every case runs with two dynamics (``--models``): the shipped identifier and ``user_mlp``, a
 user's own ``nn.Module`` written in this script (:class:`UserMLP`), so that the numbers show
 whether a model the library has never seen stays on the fast path.
@@ -133,6 +137,32 @@ def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.devi
             "compiled": ctrl.compiled if compile_ else False}
 
 
+def rollout_only(dynamics: torch.nn.Module, x: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
+    """The model's part of a step: ``H`` calls of the dynamics on ``(B, M, D)``, nothing else."""
+    from i2ris_torch.control.base import rollout
+
+    return rollout(dynamics, x, U)
+
+
+def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.device,
+           args: argparse.Namespace) -> dict[str, Any]:
+    """Median µs of the model's rollout alone on one step's ``(B, M, H, D)`` samples, compiled
+    through the same :class:`CompiledFunction` as the step (no noise draw, sampling, cost,
+    weights or second rollout). A step cannot be faster than this: the model sets it."""
+    from i2ris_torch.control.compiled import CompiledFunction
+
+    dyn = _dynamics(model, batch, device)
+    x, _ = _inputs(batch, device)
+    g = torch.Generator().manual_seed(1)
+    U = (SIGMA * torch.randn(batch, samples, horizon, 2, generator=g)).to(device)
+    fn = CompiledFunction(rollout_only, f"bench-rollout-{model}")
+    with torch.no_grad():
+        fn(dyn, x, U)
+        median, reps = _median_us(lambda: fn(dyn, x, U), device, args.min_reps,
+                                  args.max_reps, args.min_time)
+    return {"us": median, "reps": reps, "compiled": fn.compiled}
+
+
 def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.device,
           args: argparse.Namespace) -> dict[str, Any]:
     import pytorch_mppi
@@ -182,6 +212,7 @@ def _measure(n_threads: int, cases: list[tuple[int, ...]], modes: list[tuple[str
             row: dict[str, Any] = {"model": model, "threads": n_threads, "B": B, "M": M, "H": H}
             for name, comp, mode in modes:
                 row[name] = _ours(model, B, M, H, device, comp, mode, args)
+            row["rollout_alone"] = _floor(model, B, M, H, device, args)
             big_peer = device.type == "cuda" and B > 256
             row["pytorch_mppi"] = (None if args.no_peer or big_peer
                                    else _peer(model, B, M, H, device, args))
@@ -262,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     head = ["model", "threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
     if device.type == "cuda":
         head.append("ours CUDA graphs [µs]")
-    head += ["pytorch_mppi [µs]", "speed-up vs pytorch_mppi", "compile (first call) [s]"]
+    head += ["model's rollout alone [µs]", "pytorch_mppi [µs]", "speed-up vs pytorch_mppi",
+             "compile (first call) [s]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         peer = r["pytorch_mppi"]["us"] if r["pytorch_mppi"] else None
@@ -274,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
                  _fmt(r["compiled"]["us"]) + ("" if r["compiled"]["compiled"] else " (eager!)")]
         if device.type == "cuda":
             cells.append(_fmt(r["cuda_graphs"]["us"]))
-        cells += [_fmt(peer), f"{r['speedup_vs_pytorch_mppi']:.1f}x" if peer else "n/a",
+        cells += [_fmt(r["rollout_alone"]["us"]), _fmt(peer),
+                  f"{r['speedup_vs_pytorch_mppi']:.1f}x" if peer else "n/a",
                   f"{r['compiled']['first_call_s']:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     table = "\n".join(lines)

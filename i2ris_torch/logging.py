@@ -164,35 +164,40 @@ def log_episodes(
     state, meas, theta = (t.detach().cpu().double().numpy()
                           for t in (sim.state, sim.measurement, sim.theta))
     ref = reference.detach().cpu().double().numpy()
-    for b, (ref_name, rep) in enumerate(layout):
-        base = f"track/{name}/{ref_name}/rep{rep}"
-        tags = [(f"{base}/{dof}/reference", f"{base}/{dof}/state", f"{base}/{dof}/measured",
-                 f"{base}/{dof}/commanded") for dof in DOF_NAMES]
-        for k in range(state.shape[1]):
-            vals: dict[str, float] = {}
-            for d, (t_ref, t_state, t_meas, t_cmd) in enumerate(tags):
+    tags = [[(f"{base}/{dof}/reference", f"{base}/{dof}/state", f"{base}/{dof}/measured",
+              f"{base}/{dof}/commanded") for dof in DOF_NAMES]
+            for base in (f"track/{name}/{ref_name}/rep{rep}" for ref_name, rep in layout)]
+    finite_meas = np.isfinite(meas)
+    # One event per step holding every episode's values: the same (tag, step, value) data
+    # to TensorBoard as one event per episode and step, in 25x fewer events for a batch of
+    # 25 (each event costs ~100 µs in the writer, which then stalled the loop).
+    for k in range(state.shape[1]):
+        vals: dict[str, float] = {}
+        for b, episode_tags in enumerate(tags):
+            for d, (t_ref, t_state, t_meas, t_cmd) in enumerate(episode_tags):
                 vals[t_ref] = ref[b, k + 1, d]
                 vals[t_state] = state[b, k, d]
-                m = meas[b, k, d]
-                if np.isfinite(m):
-                    vals[t_meas] = m
+                if finite_meas[b, k, d]:
+                    vals[t_meas] = meas[b, k, d]
                 vals[t_cmd] = theta[b, k, d]
-            logger.scalars(vals, k + 1)
+        logger.scalars(vals, k + 1)
     ess = sim.ess.detach().cpu().double().numpy()
     ierr = np.abs(sim.identifier_error.detach().cpu().double().numpy())
     solve_ms = sim.solve_time.detach().cpu().double().numpy() * 1e3
-    for ref_name in sorted({n for n, _ in layout}):
-        idx = [b for b, (n, _) in enumerate(layout) if n == ref_name]
-        pre = f"metrics/{name}/{ref_name}"
-        for k in range(state.shape[1]):
-            vals = {f"{pre}/solve_ms": float(solve_ms[k])}
+    groups = [(f"metrics/{name}/{ref_name}", [b for b, (n, _) in enumerate(layout)
+                                              if n == ref_name])
+              for ref_name in sorted({n for n, _ in layout})]
+    for k in range(state.shape[1]):
+        vals = {}
+        for pre, idx in groups:
+            vals[f"{pre}/solve_ms"] = float(solve_ms[k])
             e = _nan_mean(ess[idx, k])
             if e is not None:
                 vals[f"{pre}/ess"] = e
             ie = _nan_mean(ierr[idx, k])
             if ie is not None:
                 vals[f"{pre}/identifier_abs_error"] = ie
-            logger.scalars(vals, k + 1)
+        logger.scalars(vals, k + 1)
 
 
 def _nan_mean(values: Any) -> float | None:

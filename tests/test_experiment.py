@@ -101,6 +101,17 @@ def test_tensorboard_tags_and_values(smoke_run):
     )
     ref = acc.Scalars(f"{base}/yaw/reference")
     assert ref[0].value == pytest.approx(float(sim.target[0, 0, 1]), abs=1e-5)
+    # Every episode of the batch, not only the first (one event per step holds them all).
+    last = sim.state.shape[0] - 1
+    name, rep = divmod(last, cfg.experiment.repeats)
+    last_base = f"track/MPPI/{list(cfg.experiment.references)[name]}/rep{rep}"
+    ev = acc.Scalars(f"{last_base}/yaw/state")
+    assert [e.step for e in ev] == list(range(1, sim.state.shape[1] + 1))
+    torch.testing.assert_close(torch.tensor([e.value for e in ev]),
+                               sim.state[last, :, 1].float(), rtol=1e-5, atol=1e-5)
+    solve = acc.Scalars("metrics/MPPI/star/solve_ms")
+    torch.testing.assert_close(torch.tensor([e.value for e in solve]),
+                               (sim.solve_time * 1e3).float(), rtol=1e-5, atol=1e-6)
 
 
 def test_determinism_same_seed_same_csv_other_seed_differs(tmp_path):
