@@ -153,6 +153,10 @@ def _package_hash() -> str:
     return _PACKAGE_HASH[0]
 
 
+#: Graphs traced per kind in this process (see ``Precompiled._trace``).
+_GRAPH_NAMES: dict[str, int] = {}
+
+
 def _describe(value: Any) -> str:
     """What a traced graph is specialised on, for the file name of its kept trace (the
     guards loaded with the trace check the rest)."""
@@ -257,7 +261,9 @@ class Precompiled:
         entries.insert(0, entry)
         return entry.fn(*args)
 
-    def _key(self, args: tuple[Any, ...]) -> str:
+    def _key(self, args: tuple[Any, ...], package: bool = True) -> str:
+        """What the trace is specialised on; ``package=False`` leaves out the package's
+        sources (the name of the graph in inductor's caches, see :meth:`_trace`)."""
         from torch.backends import cpu as backends_cpu
 
         h = hashlib.sha256()
@@ -265,8 +271,8 @@ class Precompiled:
             torch.__version__, sys.version, platform.machine(),
             backends_cpu.get_cpu_capability(), str(torch.get_num_threads()),
             str(torch.is_grad_enabled()), str(torch.is_inference_mode_enabled()),
-            _package_hash(), self.name, repr(sorted(self.options.items())),
-            _describe(self._closure), _describe(args),
+            _package_hash() if package else "", self.name,
+            repr(sorted(self.options.items())), _describe(self._closure), _describe(args),
         ):
             h.update(part.encode())
             h.update(b"\0")
@@ -295,12 +301,37 @@ class Precompiled:
         return entry
 
     def _trace(self, args: tuple[Any, ...]) -> _Entry:
+        from unittest import mock
+
+        from torch._dynamo import output_graph
         from torch._dynamo.symbolic_convert import TensorifyState
+
+        # Dynamo names each graph "__compiled_fn_<process counter>_<uuid4>", and AOTAutograd's
+        # cache key holds that name: every ahead-of-time trace missed inductor's cache, which
+        # lowered and generated the code of all kernels again (~37 s per controller graph on
+        # the 2-core VM, ~5 min for tuned.yaml after any edit of the package). A name fixed by
+        # what the graph is specialised on, and by how many graphs of that kind this process
+        # made before (names must stay unique in a process), lets an unchanged graph hit.
+        # The graph itself is part of the key, so a changed graph never does.
+        kind = self._key(args, package=False)[:24]
+        unique_id = output_graph.unique_id
+
+        def stable_unique_id(name: str, with_uuid: bool = False) -> str:
+            if name != "__compiled_fn":
+                return unique_id(name, with_uuid)
+            # Dynamo installs the graph under this name in this module's globals (the traced
+            # wrapper's): a retried trace, or another graph of the same kind, takes the next.
+            n = _GRAPH_NAMES.get(kind, 0)
+            while f"__compiled_fn_{kind}_{n}" in globals():
+                n += 1
+            _GRAPH_NAMES[kind] = n + 1
+            return f"__compiled_fn_{kind}_{n}"
 
         compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False,
                                       **self.options)
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), mock.patch.object(output_graph, "unique_id",
+                                                              stable_unique_id):
                 # torch 2.13's ahead-of-time path imports a module that uses the deprecated
                 # torch.jit.script_method: not the caller's concern.
                 warnings.filterwarnings("ignore", category=DeprecationWarning,

@@ -226,3 +226,23 @@ def test_simd_check_verdicts_are_kept_and_replayed_and_a_missing_one_is_run(tmp_
     third = run()  # the one verdict not kept is checked again, and kept
     assert len(third["calls"]) == 1 and third["valid"] == first["valid"]
     assert dropped in json.loads(marker.read_text())
+
+
+def test_an_unchanged_graph_traced_again_reuses_inductors_compiled_graph(cache, monkeypatch):
+    from torch._dynamo.utils import counters
+
+    m, x = Gain(), torch.ones(4, 2)
+    first = CompiledFunction(affine, "Reuse", settings={"k": 1.0})
+    first(m, x)
+    # A new process after an edit elsewhere in the package: the kept trace no longer applies
+    # and the function is traced again, but its graph is the one inductor already compiled.
+    monkeypatch.setattr(compiled, "_PACKAGE_HASH", ["0" * 64])
+    monkeypatch.setattr(compiled, "_GRAPH_NAMES", {})
+    for name in [n for n in vars(compiled) if n.startswith("__compiled_fn_")]:
+        monkeypatch.delitem(vars(compiled), name)
+    counters.clear()
+    second = CompiledFunction(affine, "Reuse", settings={"k": 1.0})
+    assert torch.equal(second(m, x), affine(m, x, k=1.0))
+    assert (_pre(second).traced, _pre(second).loaded) == (1, 0)
+    assert counters["aot_autograd"]["autograd_cache_hit"] == 1
+    assert counters["aot_autograd"]["autograd_cache_miss"] == 0
