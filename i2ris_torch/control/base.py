@@ -141,7 +141,7 @@ def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tens
         return torch.randn(shape, device=like.device, dtype=like.dtype)
     if isinstance(generator, torch.Generator):
         eps = torch.randn(shape, generator=generator, device=generator.device, dtype=like.dtype)
-        return eps.to(like.device)
+        return eps if eps.device == like.device else eps.to(like.device)  # a no-op .to: ~1 µs
     if len(generator) != shape[0]:
         raise ValueError(
             f"generator must be one torch.Generator or B={shape[0]} generators, "
@@ -234,7 +234,7 @@ class ControllerBase(nn.Module, ABC):
         of another shape is an error naming the fix.
         """
         B, D = x.shape
-        U = self.U
+        U = self._buffers["U"]  # a dict read: nn.Module.__getattr__ costs ~0.4 µs per call
         if U.shape != (B, self.horizon, D):
             if U.numel() != 0 or U.shape[0] not in (0, B) or U.shape[-1] not in (0, D):
                 raise ValueError(
