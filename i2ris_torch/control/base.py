@@ -234,7 +234,7 @@ class ControllerBase(nn.Module, ABC):
         of another shape is an error naming the fix.
         """
         B, D = x.shape
-        U = self._buffers["U"]  # a dict read: nn.Module.__getattr__ costs ~0.4 µs per call
+        U: Tensor = self._buffers["U"]  # type: ignore[assignment]  # dict read: ~0.4 µs less
         if U.shape != (B, self.horizon, D):
             if U.numel() != 0 or U.shape[0] not in (0, B) or U.shape[-1] not in (0, D):
                 raise ValueError(

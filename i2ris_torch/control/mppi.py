@@ -327,7 +327,7 @@ class MPPI(ControllerBase):
         """``target`` is ``(B, D)`` (held) or ``(B, H, D)`` (preview), passed as is."""
         B, D = x.shape
         U = self._nominal(x)
-        u_prev = self._buffers["u_prev"]  # dict reads, as in _nominal
+        u_prev: Tensor = self._buffers["u_prev"]  # type: ignore[assignment]  # as in _nominal
         if u_prev.dtype != x.dtype or u_prev.device != x.device:
             u_prev = u_prev.to(x)
         # One draw per step; several MPPI iterations get one fresh block each, drawn here
@@ -337,7 +337,7 @@ class MPPI(ControllerBase):
         eps = standard_normal(shape if iters == 1 else (B, iters) + shape[1:], generator, x)
         sigma = None
         if self.cfg.noise_adaptation > 0.0:
-            sigma = self._buffers["sigma"]
+            sigma = self.sigma
             if sigma.shape != (B, D):  # a state dict from before the buffer existed
                 sigma = x.new_full((B, D), self.cfg.noise_std)
             elif sigma.dtype != x.dtype or sigma.device != x.device:
