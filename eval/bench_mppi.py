@@ -137,25 +137,19 @@ def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.devi
             "compiled": ctrl.compiled if compile_ else False}
 
 
-def rollout_only(dynamics: torch.nn.Module, x: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
-    """The model's part of a step: ``H`` calls of the dynamics on ``(B, M, D)``, nothing else."""
-    from i2ris_torch.control.base import rollout
-
-    return rollout(dynamics, x, U)
-
-
 def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.device,
            args: argparse.Namespace) -> dict[str, Any]:
     """Median µs of the model's rollout alone on one step's ``(B, M, H, D)`` samples, compiled
     through the same :class:`CompiledFunction` as the step (no noise draw, sampling, cost,
     weights or second rollout). A step cannot be faster than this: the model sets it."""
+    from i2ris_torch.control.base import rollout
     from i2ris_torch.control.compiled import CompiledFunction
 
     dyn = _dynamics(model, batch, device)
     x, _ = _inputs(batch, device)
     g = torch.Generator().manual_seed(1)
     U = (SIGMA * torch.randn(batch, samples, horizon, 2, generator=g)).to(device)
-    fn = CompiledFunction(rollout_only, f"bench-rollout-{model}")
+    fn = CompiledFunction(rollout, f"bench-rollout-{model}")
     with torch.no_grad():
         fn(dyn, x, U)
         median, reps = _median_us(lambda: fn(dyn, x, U), device, args.min_reps,

@@ -512,7 +512,6 @@ class CompiledFunction:
         return self.fn(*args, **self.settings)
 
 
-
 def _prime_vec_isa(folder: Path) -> None:
     """Replay inductor's SIMD checks from an earlier process instead of running them again.
 
@@ -524,8 +523,7 @@ def _prime_vec_isa(folder: Path) -> None:
     process fills torch's once-per-process list of usable instruction sets with those
     verdicts, and a check without a kept verdict runs as usual. A user's own
     ``cpp.vec_isa_ok``, a list already filled in this process, another architecture or any
-    error leave torch to check as it always does. (Imports are local so that the lines
-    above stay where they are.)
+    error leave torch to check as it always does.
     """
     import json
 
