@@ -409,6 +409,14 @@ class MPPIConfig(_Validated):
       one's weighted mean with fresh noise.
     - ``noise_smoothing`` (beta, 0 = white): AR(1) noise along the horizon,
       ``eps_k = beta eps_{k-1} + sqrt(1 - beta^2) n_k`` (same marginal std).
+
+    ``samples_innermost``: the memory layout of the samples handed to the rollout
+    (docs/method.md §5). ``always`` stores the ``(B, M, H, D)`` samples with ``M`` contiguous,
+    so a model whose per-sample arithmetic is elementwise is vectorised along the samples;
+    ``never`` keeps them row-major; ``auto`` (default) does it where the dynamics module
+    declares ``samples_innermost = True`` (the shipped RBF identifier does) and
+    ``M >= 64``, below which the extra transpose costs more than it saves (measured: 5 µs
+    at M = 20). Values agree to rounding across layouts; the random numbers are the same.
     """
 
     num_samples: int = _num(20, ge=1)
@@ -431,6 +439,7 @@ class MPPIConfig(_Validated):
     feedforward_blend: float = _num(1.0, ge=0.0, le=1.0)
     iterations: int = _num(1, ge=1)
     noise_smoothing: float = _num(0.0, ge=0.0, lt=1.0)
+    samples_innermost: Literal["auto", "always", "never"] = "auto"
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -68,7 +68,9 @@ from .weights import adaptive_temperature, softmin_weights
 
 __all__ = [
     "MPPI",
+    "SAMPLES_INNERMOST_MIN",
     "mppi_step",
+    "uses_samples_innermost",
     "softmin_weights",
     "adaptive_temperature",
     "ar1_noise",
@@ -103,6 +105,7 @@ def mppi_step(
     feedforward_blend: float = 1.0,
     mppi_iterations: int = 1,
     noise_smoothing: float = 0.0,
+    samples_innermost: bool = False,
 ) -> dict[str, Tensor]:
     """One MPPI step as a pure function of tensors (what ``torch.compile`` compiles).
 
@@ -126,6 +129,8 @@ def mppi_step(
         iterations: bisection steps of the adaptive temperature
             (``MPPIConfig.temperature_iterations``).
         mppi_iterations: MPPI iterations per step (``MPPIConfig.iterations``).
+        samples_innermost: store the projected samples with ``M`` contiguous in memory
+            before the rollout (``MPPIConfig.samples_innermost``, resolved).
 
     Returns:
         dict with ``u (B, D)`` (contiguous copy of ``U[:, 0]``), ``U (B, H, D)`` (new
@@ -179,6 +184,10 @@ def mppi_step(
         if ff is not None and feedforward == "sample":
             samples = torch.cat([samples[:, :-1], ff[:, None]], dim=1)
         samples = project_controls(samples, limits, theta)  # (B, M, H, D), feasible
+        if samples_innermost:
+            # Same values, memory (B, H, D, M): the rollout's u_k is (B, M, D) with M
+            # contiguous, which an elementwise model vectorises along (docs/method.md §5).
+            samples = samples.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
 
         states = rollout(dynamics, x, samples)  # (B, M, H, D)
         sample_costs = per_dof_cost(cost(states, samples, targets[:, None]),
@@ -225,6 +234,21 @@ def mppi_step(
         "sigma": sig,
         "inputs_finite": inputs_finite,
     }
+
+
+#: Fewest samples for which ``samples_innermost: auto`` lays the samples out with ``M``
+#: contiguous: at M = 20 the transpose cost 5 µs more than it saved (docs/method.md §5).
+SAMPLES_INNERMOST_MIN = 64
+
+
+def uses_samples_innermost(cfg: MPPIConfig, dynamics: nn.Module) -> bool:
+    """Whether an MPPI with ``cfg`` on ``dynamics`` stores its samples with ``M`` contiguous:
+    ``cfg.samples_innermost`` resolved (``auto``: the module's ``samples_innermost``
+    attribute and ``M >= SAMPLES_INNERMOST_MIN``)."""
+    if cfg.samples_innermost != "auto":
+        return cfg.samples_innermost == "always"
+    return (bool(getattr(dynamics, "samples_innermost", False))
+            and cfg.num_samples >= SAMPLES_INNERMOST_MIN)
 
 
 class MPPI(ControllerBase):
@@ -300,6 +324,7 @@ class MPPI(ControllerBase):
             feedforward_blend=cfg.feedforward_blend,
             mppi_iterations=cfg.iterations,
             noise_smoothing=cfg.noise_smoothing,
+            samples_innermost=uses_samples_innermost(cfg, dynamics),
         )
         self._step = CompiledFunction(mppi_step, "MPPI", settings=settings,
                                       mode=cfg.compile_mode, enabled=cfg.compile)

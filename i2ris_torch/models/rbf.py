@@ -105,6 +105,10 @@ class RBFModel(nn.Module):
     _x_shift: Tensor
     _u_scale: Tensor
     _u_shift: Tensor
+    _x_scale_n: Tensor
+    _x_shift_n: Tensor
+    _u_scale_n: Tensor
+    _u_shift_n: Tensor
 
     def __init__(self, num_dofs: int = 2, num_basis: int = 10) -> None:
         super().__init__()
@@ -128,6 +132,10 @@ class RBFModel(nn.Module):
         self.register_buffer("_x_shift", torch.zeros(D, N), persistent=False)
         self.register_buffer("_u_scale", torch.ones(D, N), persistent=False)
         self.register_buffer("_u_shift", torch.zeros(D, N), persistent=False)
+        # The same constants as (N, 1, D, 1), basis slowest: the layout of the samples-
+        # innermost path of f_hat (see _f_hat_samples_innermost).
+        for name in ("_x_scale", "_x_shift", "_u_scale", "_u_shift"):
+            self.register_buffer(name + "_n", torch.zeros(N, 1, D, 1), persistent=False)
         self._refresh()
         self.register_load_state_dict_post_hook(_refresh_after_load)
 
@@ -159,6 +167,9 @@ class RBFModel(nn.Module):
         self._x_shift.copy_(-(mean[:, :1] / std[:, :1] + self.centers[..., 0]) / denom)
         self._u_scale.copy_(1.0 / (denom * std[:, 1:]))
         self._u_shift.copy_(-(mean[:, 1:] / std[:, 1:] + self.centers[..., 1]) / denom)
+        for name in ("_x_scale", "_x_shift", "_u_scale", "_u_shift"):
+            src = getattr(self, name)  # (D, N)
+            getattr(self, name + "_n").copy_(src.T.reshape(src.shape[1], 1, src.shape[0], 1))
 
     def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
         out = super()._apply(fn, recurse)
@@ -185,7 +196,41 @@ class RBFModel(nn.Module):
                 ``(..., D, N)``; ``None`` uses ``prior_weights``.
         """
         w = self.prior_weights if weights is None else weights
+        if self._samples_innermost(x, u, w):
+            return self._f_hat_samples_innermost(x, u, w)
         return (self.features(x, u) * w).sum(-1)
+
+    #: Whether :meth:`f_hat` may take the samples-innermost path (the decoupled features only).
+    _has_samples_innermost_path = True
+
+    @property
+    def samples_innermost(self) -> bool:
+        """Layout hint for sampling controllers (``MPPIConfig.samples_innermost``): True
+        where :meth:`f_hat` has its samples-innermost path."""
+        return self._has_samples_innermost_path
+
+    def _samples_innermost(self, x: Tensor, u: Tensor, w: Tensor) -> bool:
+        """Whether ``u (B, M, D)`` is laid out with the samples contiguous (the layout of
+        MPPI's samples) and the weights are ``(D, N)`` or ``(B, 1, D, N)``."""
+        return (self._has_samples_innermost_path and u.ndim == 3 and x.ndim == 3
+                and u.shape[1] > 1 and u.stride(1) == 1 and u.stride(2) != 1
+                and (w.ndim == 2 or (w.ndim == 4 and w.shape[1] == 1)))
+
+    def _f_hat_samples_innermost(self, x: Tensor, u: Tensor, w: Tensor) -> Tensor:
+        """:meth:`f_hat` for samples-innermost ``(B, M, D)`` inputs, computed as ``(N, B, D,
+        M)`` with the basis sum as the outer loop, so that inductor vectorises along the
+        samples (16 of 16 lanes) instead of along the N = 10 basis functions with a
+        horizontal reduction per element (measured: the (1, 4096, 20) rollout in 1.4 ms
+        instead of 2.5 ms). The same sum, in another order (equal to rounding)."""
+        xt, ut = x.transpose(-1, -2), u.transpose(-1, -2)  # (B, D, M), M contiguous
+        if w.ndim == 2:
+            wt = w.T[:, None, :, None]  # (N, 1, D, 1)
+        else:
+            wt = w.movedim(-1, 0).transpose(-1, -2)  # (B, 1, D, N) -> (N, B, D, 1)
+        dx = torch.addcmul(self._x_shift_n, xt, self._x_scale_n)  # (N, B, D, M)
+        du = torch.addcmul(self._u_shift_n, ut, self._u_scale_n)
+        f = (torch.exp(-torch.addcmul(dx * dx, du, du)) * wt).sum(0)  # (B, D, M)
+        return f.transpose(-1, -2)
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         """Predicted next state ``x + f_hat(x, u) · u`` with the prior weights.
@@ -482,6 +527,7 @@ class CoupledRBFModel(RBFModel):
 
     _scale: Tensor
     _shift: Tensor
+    _has_samples_innermost_path = False  # joint features: the generic path only
 
     def __init__(self, num_dofs: int = 2, num_basis: int = 10) -> None:
         nn.Module.__init__(self)
@@ -712,6 +758,12 @@ class RBFIdentifier(nn.Module):
     def num_basis(self) -> int:
         """``N``."""
         return self.model.num_basis
+
+    @property
+    def samples_innermost(self) -> bool:
+        """Layout hint for sampling controllers (``MPPIConfig.samples_innermost``): True
+        where :meth:`f_hat` has its samples-innermost path (the decoupled model)."""
+        return self.model.samples_innermost
 
     @property
     def batch_size(self) -> int:

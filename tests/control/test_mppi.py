@@ -577,6 +577,48 @@ def test_runs_with_the_shipped_identifier():
         theta = theta + r.u
 
 
+def test_samples_innermost_layout_gives_the_same_step():
+    """``samples_innermost`` (docs/method.md §5) changes only where the samples live in
+    memory: with the shipped identifier in float64, ``always`` and ``never`` give the same
+    step to rounding from the same noise, ``auto`` picks the layout from the module's hint
+    and ``M``, and the identifier's samples-innermost path is what the rollout runs."""
+    rbf = pytest.importorskip("i2ris_torch.models.rbf")
+    from i2ris_torch.control.mppi import SAMPLES_INNERMOST_MIN, uses_samples_innermost
+
+    ident = rbf.RBFIdentifier.pretrained().double()
+    ident.reset(2)
+    ident.weights.add_(0.3 * torch.randn(ident.weights.shape, generator=torch.Generator()
+                                         .manual_seed(4), dtype=torch.float64))
+    M = SAMPLES_INNERMOST_MIN
+    assert uses_samples_innermost(_cfg(num_samples=M, samples_innermost="auto"), ident)
+    assert not uses_samples_innermost(_cfg(num_samples=M - 1, samples_innermost="auto"), ident)
+    assert not uses_samples_innermost(_cfg(num_samples=M, samples_innermost="auto"), RBFForm(2))
+    assert uses_samples_innermost(_cfg(num_samples=8, samples_innermost="always"), RBFForm(2))
+    assert not uses_samples_innermost(_cfg(num_samples=M, samples_innermost="never"), ident)
+    x, target = _inputs(2, "cpu", torch.float64)
+    theta = torch.tensor([[0.1, 3.45], [-3.45, 0.0]], dtype=torch.float64)
+    results = {}
+    for layout in ("never", "always"):
+        ctrl = MPPI(ident, _cfg(num_samples=M, samples_innermost=layout, sampling="random_walk",
+                                adaptive_temperature=True)).double()
+        g = torch.Generator().manual_seed(0)
+        results[layout] = [ctrl(x, target, generator=g, theta=theta) for _ in range(3)]
+    for a, b in zip(results["never"], results["always"], strict=True):
+        for name in ("u", "U", "cost", "predicted", "sample_costs", "weights", "ess"):
+            torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-10,
+                                       atol=1e-12, msg=name)
+        assert a.extras["samples"].is_contiguous()
+        assert b.extras["samples"].stride(1) == 1  # M contiguous
+    called = []
+    original = ident.model._f_hat_samples_innermost
+    ident.model._f_hat_samples_innermost = lambda *a: called.append(1) or original(*a)
+    try:
+        MPPI(ident, _cfg(num_samples=M)).double()(x, target, generator=torch.Generator())
+    finally:
+        del ident.model._f_hat_samples_innermost
+    assert len(called) == H  # every rollout step of the samples; not the result's rollout
+
+
 def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     """A failing compiler: every setting is tried, then one RuntimeWarning and eager steps
     with the same numbers; a user error still propagates."""

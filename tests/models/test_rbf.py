@@ -132,6 +132,68 @@ def test_forward_matches_literal_formula_float64(toy_model):
     torch.testing.assert_close(m.model.features(x, u), phi, rtol=1e-12, atol=1e-12)
 
 
+def _samples_innermost(t: torch.Tensor) -> torch.Tensor:
+    """``t (B, M, D)`` with the same values, stored with ``M`` contiguous (MPPI's layout)."""
+    return t.transpose(1, 2).contiguous().transpose(1, 2)
+
+
+def test_samples_innermost_path_matches_the_literal_formula_float64(toy_model):
+    """The samples-innermost path of ``f_hat`` (docs/method.md §5) gives the literal formula
+    of §3 with each episode's weights, with the prior weights and with one broadcast set, for
+    a state broadcast over the samples and for a state with its own samples, and the same
+    gradients as the row-major path; it is taken only for that layout."""
+    m = copy.deepcopy(toy_model).to(torch.float64)
+    g = torch.Generator().manual_seed(11)
+    m.reset(3)
+    m.weights.add_(torch.randn(3, 2, 10, generator=g, dtype=torch.float64))
+    x = 15 * torch.randn(3, 40, 2, generator=g, dtype=torch.float64)
+    u = _samples_innermost(0.1 * torch.randn(3, 40, 2, generator=g, dtype=torch.float64))
+    assert u.stride(1) == 1 and m.model._samples_innermost(x, u, m.model.prior_weights)
+    assert not m.model._samples_innermost(x, u.contiguous(), m.model.prior_weights)
+    for xs in (x, _samples_innermost(x), x[:, :1].expand(3, 40, 2)):
+        f = _naive_f_hat(m.model, xs, u, m.weights[:, None])
+        torch.testing.assert_close(m.f_hat(xs, u), f, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(m(xs, u), xs + f * u, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(m.model.f_hat(xs, u),
+                                   _naive_f_hat(m.model, xs, u, m.model.prior_weights),
+                                   rtol=1e-12, atol=1e-12)
+    m.reset(1)  # one set of weights broadcast over every episode
+    torch.testing.assert_close(m.f_hat(x, u), _naive_f_hat(m.model, x, u, m.weights[0]),
+                               rtol=1e-12, atol=1e-12)
+    called = []
+    original = m.model._f_hat_samples_innermost
+    m.model._f_hat_samples_innermost = lambda *a: called.append(1) or original(*a)
+    m(x, u)
+    m(x, u.contiguous())
+    assert called == [1]
+    del m.model._f_hat_samples_innermost
+    # gradients with respect to x and u equal the row-major path's
+    xa = x.clone().requires_grad_(True)
+    ua = u.clone().requires_grad_(True)
+    m(xa, ua).square().sum().backward()
+    xb = x.clone().requires_grad_(True)
+    ub = u.contiguous().requires_grad_(True)
+    m(xb, ub).square().sum().backward()
+    torch.testing.assert_close(xa.grad, xb.grad, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(ua.grad, ub.grad, rtol=1e-12, atol=1e-12)
+    assert m.samples_innermost and m.model.samples_innermost
+
+
+def test_samples_innermost_path_compiles_and_matches_float32(toy_model):
+    """Compiled (fullgraph) and eager, the samples-innermost path agrees with the row-major
+    path to float32 rounding (the basis sum runs in another order)."""
+    m = _fresh(toy_model)
+    m.reset(2)
+    m.weights.add_(0.5)
+    g = torch.Generator().manual_seed(2)
+    x = 10 * torch.randn(2, 64, 2, generator=g)
+    u = _samples_innermost(0.1 * torch.randn(2, 64, 2, generator=g))
+    ref = m(x, u.contiguous())
+    torch.testing.assert_close(m(x, u), ref, rtol=1e-6, atol=1e-5)
+    compiled = torch.compile(m, fullgraph=True, dynamic=False)
+    torch.testing.assert_close(compiled(x, u), ref, rtol=1e-6, atol=1e-5)
+
+
 def test_slope_of_toy_envelope(toy_model):
     """Pretrained on tanh(20 theta / 45) data: f_hat near the centre ~ 20 deg/rad
     (docs/method.md §2).

@@ -51,6 +51,12 @@ def test_coupled_features_closed_form():
     want = torch.exp(-((s - m.centers) ** 2).sum(-1) / (2 * m.widths**2))
     torch.testing.assert_close(m.features(x, u), want, rtol=1e-12, atol=1e-14)
     assert m.features(x[:, None].expand(5, 7, 2), u[:, None]).shape == (5, 7, 2, 3)
+    # No samples-innermost path for the joint basis (docs/method.md §5): MPPI keeps the
+    # row-major layout under `auto`, and a samples-innermost input takes the generic path.
+    assert not m.samples_innermost
+    us = torch.randn(5, 7, 2, generator=g, dtype=F64).transpose(1, 2).contiguous().transpose(1, 2)
+    xs = x[:, None].expand(5, 7, 2)
+    torch.testing.assert_close(m.f_hat(xs, us), m.f_hat(xs, us.contiguous()), rtol=0, atol=0)
 
 
 def test_coupled_basis_reduces_to_the_decoupled_one_without_cross_terms():
