@@ -139,16 +139,22 @@ def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.devi
 
 def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.device,
            args: argparse.Namespace) -> dict[str, Any]:
-    """Median µs of the model's rollout alone on one step's ``(B, M, H, D)`` samples, compiled
-    through the same :class:`CompiledFunction` as the step (no noise draw, sampling, cost,
-    weights or second rollout). A step cannot be faster than this: the model sets it."""
+    """Median µs of the model's rollout alone on one step's ``(B, M, H, D)`` samples, in the
+    memory layout the step uses (``samples_innermost: auto``), compiled through the same
+    :class:`CompiledFunction` as the step (no noise draw, sampling, cost, weights or second
+    rollout). A step cannot be faster than this: the model sets it."""
+    from i2ris_torch.config import MPPIConfig
     from i2ris_torch.control.base import rollout
     from i2ris_torch.control.compiled import CompiledFunction
+    from i2ris_torch.control.mppi import uses_samples_innermost
 
     dyn = _dynamics(model, batch, device)
     x, _ = _inputs(batch, device)
     g = torch.Generator().manual_seed(1)
     U = (SIGMA * torch.randn(batch, samples, horizon, 2, generator=g)).to(device)
+    if uses_samples_innermost(MPPIConfig(num_samples=samples, horizon=horizon), dyn):
+        # The layout the step hands to the model (MPPIConfig.samples_innermost: auto).
+        U = U.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
     fn = CompiledFunction(rollout, f"bench-rollout-{model}")
     with torch.no_grad():
         fn(dyn, x, U)
