@@ -71,6 +71,7 @@ def test_unknown_top_level_section(tmp_path):
         ("mppi.num_samples=2.5", "mppi.num_samples"),
         ("mppi.compile=3", "mppi.compile"),
         ("mppi.sampling=gausian", "mppi.sampling"),
+        ("mppi.samples_innermost=true", "mppi.samples_innermost"),
         ("limits.max_increment=0", "limits.max_increment"),
         ("experiment.seeds=[-1]", "experiment.seeds"),
         ("experiment.seeds=[]", "experiment.seeds"),
