@@ -277,8 +277,10 @@ class MPPI(ControllerBase):
     ``U`` only as sample 0 when ``include_nominal`` is set (and as the fallback below).
     ``forward(x, target, generator=None, theta=None)`` returns a
     :class:`~i2ris_torch.types.ControlResult`; ``extras`` holds ``samples (B, M, H, D)``
-    (the projected sample sequences), ``all_invalid (B, D)`` (True where every sample
-    cost was non-finite: the previous nominal is kept there, its weights and ESS are 0) and
+    (the projected sample sequences; with the samples-innermost layout,
+    ``MPPIConfig.samples_innermost``, a permuted view of ``(B, H, D, M)`` memory),
+    ``all_invalid (B, D)`` (True where every sample cost was non-finite: the previous
+    nominal is kept there, its weights and ESS are 0) and
     ``noise_std (B, D)`` (the sampling std of the next step). With ``cfg.iterations > 1``
     samples, costs, weights, ESS and temperature are the last iteration's.
     The finiteness of ``x`` and ``target`` is checked inside the step and read back once
@@ -378,10 +380,19 @@ class MPPI(ControllerBase):
             target = target.to(x)
         if x.requires_grad:
             x = x.detach()
-        with torch.no_grad():
+        # Grad mode off for the step (its graph is traced without autograd). A bare toggle,
+        # not `with torch.no_grad()`, whose Python context manager costs ~2 µs per step,
+        # which M = 20 notices; nothing to do under an outer no_grad / inference mode.
+        grad = torch.is_grad_enabled()
+        if grad:
+            torch._C._set_grad_enabled(False)
+        try:
             out = self._step(self.dynamics, self.cost, canonical_strides(x),
                              canonical_strides(target), eps, canonical_strides(U),
                              canonical_strides(u_prev), theta, sigma)
+        finally:
+            if grad:
+                torch._C._set_grad_enabled(True)
         result = ControlResult(
             u=out["u"],
             U=out["U"],

@@ -504,6 +504,15 @@ def test_no_growth_and_no_graph_over_1000_calls():
     del r
     after = _live_tensors()
     assert after <= before, (before, after)
+    # The step turns grad mode off only for itself and restores it, also when it raises.
+    assert torch.is_grad_enabled()
+    with torch.no_grad():
+        ctrl(x, target, generator=g)
+        assert not torch.is_grad_enabled()
+    assert torch.is_grad_enabled()
+    with pytest.raises(ValueError, match="x contains NaN"):
+        ctrl(torch.full_like(x, float("nan")), target, generator=g)
+    assert torch.is_grad_enabled()
 
 
 def test_validation_errors_and_no_update_on_bad_input():
