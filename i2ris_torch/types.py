@@ -49,7 +49,9 @@ class Dynamics(Protocol):
     ``x`` and ``u`` have shape ``(..., D)`` (for MPPI rollouts ``(B, M, D)``); the result has the
     same shape as ``x``. Implementations must be differentiable in ``u`` so that gradient-based
     MPC can backpropagate through them, and must broadcast any per-episode parameters over
-    the extra sample dimension.
+    the extra sample dimension. Inputs need not be contiguous: a module with the optional
+    attribute ``samples_innermost = True`` gets MPPI's ``(B, M, D)`` samples as views with
+    ``M`` contiguous (``MPPIConfig.samples_innermost``, docs/method.md §5).
     """
 
     def __call__(self, x: Tensor, u: Tensor) -> Tensor:
