@@ -414,9 +414,10 @@ class MPPIConfig(_Validated):
     (docs/method.md §5). ``always`` stores the ``(B, M, H, D)`` samples with ``M`` contiguous,
     so a model whose per-sample arithmetic is elementwise is vectorised along the samples;
     ``never`` keeps them row-major; ``auto`` (default) does it where the dynamics module
-    declares ``samples_innermost = True`` (the shipped RBF identifier does) and
-    ``M >= 64``, below which the extra transpose costs more than it saves (measured: 5 µs
-    at M = 20). Values agree to rounding across layouts; the random numbers are the same.
+    declares ``samples_innermost = True`` (the shipped RBF identifier does), ``M >= 64``
+    (below, the extra transpose costs more than it saves: 5 µs at M = 20) and torch runs on
+    one thread (with two, the layout's kernels ran 2.3-2.9x slower at B = 1; checked at
+    every call). Values agree to rounding across layouts; the random numbers are the same.
     """
 
     num_samples: int = _num(20, ge=1)

@@ -241,14 +241,18 @@ def mppi_step(
 SAMPLES_INNERMOST_MIN = 64
 
 
-def uses_samples_innermost(cfg: MPPIConfig, dynamics: nn.Module) -> bool:
-    """Whether an MPPI with ``cfg`` on ``dynamics`` stores its samples with ``M`` contiguous:
-    ``cfg.samples_innermost`` resolved (``auto``: the module's ``samples_innermost``
-    attribute and ``M >= SAMPLES_INNERMOST_MIN``)."""
+def uses_samples_innermost(cfg: MPPIConfig, dynamics: nn.Module,
+                           threads: int | None = None) -> bool:
+    """Whether an MPPI with ``cfg`` on ``dynamics`` stores its samples with ``M`` contiguous
+    when torch runs on ``threads`` threads (default: ``torch.get_num_threads()``):
+    ``cfg.samples_innermost`` resolved. ``auto``: the module's ``samples_innermost``
+    attribute, ``M >= SAMPLES_INNERMOST_MIN`` and one thread (with two threads the layout's
+    kernels ran 2.3-2.9x slower at B = 1, docs/method.md §5)."""
     if cfg.samples_innermost != "auto":
         return cfg.samples_innermost == "always"
+    n = torch.get_num_threads() if threads is None else threads
     return (bool(getattr(dynamics, "samples_innermost", False))
-            and cfg.num_samples >= SAMPLES_INNERMOST_MIN)
+            and cfg.num_samples >= SAMPLES_INNERMOST_MIN and n == 1)
 
 
 class MPPI(ControllerBase):
@@ -326,10 +330,18 @@ class MPPI(ControllerBase):
             feedforward_blend=cfg.feedforward_blend,
             mppi_iterations=cfg.iterations,
             noise_smoothing=cfg.noise_smoothing,
-            samples_innermost=uses_samples_innermost(cfg, dynamics),
         )
-        self._step = CompiledFunction(mppi_step, "MPPI", settings=settings,
+        layout = uses_samples_innermost(cfg, dynamics, threads=1)
+        self._step = CompiledFunction(mppi_step, "MPPI",
+                                      settings={**settings, "samples_innermost": layout},
                                       mode=cfg.compile_mode, enabled=cfg.compile)
+        # `auto` on several threads keeps the row-major step (docs/method.md §5): chosen per
+        # call, since the thread count can change after construction.
+        self._step_threads = self._step
+        if layout and cfg.samples_innermost == "auto":
+            self._step_threads = CompiledFunction(
+                mppi_step, "MPPI", settings={**settings, "samples_innermost": False},
+                mode=cfg.compile_mode, share_with=self._step)
 
     def reset(self, batch_size: int, num_dofs: int = 2) -> None:
         """Zero the nominal sequence and the previous control, and set the per-DoF sampling
@@ -387,7 +399,10 @@ class MPPI(ControllerBase):
         if grad:
             torch._C._set_grad_enabled(False)
         try:
-            out = self._step(self.dynamics, self.cost, canonical_strides(x),
+            step = self._step
+            if step is not self._step_threads and torch.get_num_threads() != 1:
+                step = self._step_threads
+            out = step(self.dynamics, self.cost, canonical_strides(x),
                              canonical_strides(target), eps, canonical_strides(U),
                              canonical_strides(u_prev), theta, sigma)
         finally:

@@ -599,7 +599,8 @@ def test_samples_innermost_layout_gives_the_same_step():
     ident.weights.add_(0.3 * torch.randn(ident.weights.shape, generator=torch.Generator()
                                          .manual_seed(4), dtype=torch.float64))
     M = SAMPLES_INNERMOST_MIN
-    assert uses_samples_innermost(_cfg(num_samples=M, samples_innermost="auto"), ident)
+    assert uses_samples_innermost(_cfg(num_samples=M, samples_innermost="auto"), ident, 1)
+    assert not uses_samples_innermost(_cfg(num_samples=M, samples_innermost="auto"), ident, 2)
     assert not uses_samples_innermost(_cfg(num_samples=M - 1, samples_innermost="auto"), ident)
     assert not uses_samples_innermost(_cfg(num_samples=M, samples_innermost="auto"), RBFForm(2))
     assert uses_samples_innermost(_cfg(num_samples=8, samples_innermost="always"), RBFForm(2))
@@ -621,11 +622,18 @@ def test_samples_innermost_layout_gives_the_same_step():
     called = []
     original = ident.model._f_hat_samples_innermost
     ident.model._f_hat_samples_innermost = lambda *a: called.append(1) or original(*a)
+    threads = torch.get_num_threads()
+    ctrl = MPPI(ident, _cfg(num_samples=M)).double()
     try:
-        MPPI(ident, _cfg(num_samples=M)).double()(x, target, generator=torch.Generator())
+        torch.set_num_threads(1)
+        ctrl(x, target, generator=torch.Generator())
+        assert len(called) == H  # every rollout step of the samples; not the result's rollout
+        torch.set_num_threads(2)  # `auto` keeps the row-major step on several threads
+        ctrl(x, target, generator=torch.Generator())
+        assert len(called) == H
     finally:
+        torch.set_num_threads(threads)
         del ident.model._f_hat_samples_innermost
-    assert len(called) == H  # every rollout step of the samples; not the result's rollout
 
 
 def test_compile_failure_falls_back_to_eager_once(monkeypatch):
