@@ -146,7 +146,7 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
     from i2ris_torch.config import MPPIConfig
     from i2ris_torch.control.base import rollout
     from i2ris_torch.control.compiled import CompiledFunction
-    from i2ris_torch.control.mppi import uses_samples_innermost
+    from i2ris_torch.control.mppi import samples_innermost_layout, uses_samples_innermost
 
     dyn = _dynamics(model, batch, device)
     x, _ = _inputs(batch, device)
@@ -154,7 +154,7 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
     U = (SIGMA * torch.randn(batch, samples, horizon, 2, generator=g)).to(device)
     if uses_samples_innermost(MPPIConfig(num_samples=samples, horizon=horizon), dyn):
         # The layout the step hands to the model (MPPIConfig.samples_innermost: auto).
-        U = U.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+        U = samples_innermost_layout(U)
     fn = CompiledFunction(rollout, f"bench-rollout-{model}")
     with torch.no_grad():
         fn(dyn, x, U)

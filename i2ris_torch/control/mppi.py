@@ -70,6 +70,7 @@ __all__ = [
     "MPPI",
     "SAMPLES_INNERMOST_MIN",
     "mppi_step",
+    "samples_innermost_layout",
     "uses_samples_innermost",
     "softmin_weights",
     "adaptive_temperature",
@@ -187,7 +188,7 @@ def mppi_step(
         if samples_innermost:
             # Same values, memory (B, H, D, M): the rollout's u_k is (B, M, D) with M
             # contiguous, which an elementwise model vectorises along (docs/method.md §5).
-            samples = samples.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+            samples = samples_innermost_layout(samples)
 
         states = rollout(dynamics, x, samples)  # (B, M, H, D)
         sample_costs = per_dof_cost(cost(states, samples, targets[:, None]),
@@ -239,6 +240,12 @@ def mppi_step(
 #: Fewest samples for which ``samples_innermost: auto`` lays the samples out with ``M``
 #: contiguous: at M = 20 the transpose cost 5 µs more than it saved (docs/method.md §5).
 SAMPLES_INNERMOST_MIN = 64
+
+
+def samples_innermost_layout(samples: Tensor) -> Tensor:
+    """``samples (B, M, H, D)`` with the same values, stored as ``(B, H, D, M)`` in memory
+    (a permuted view of a contiguous copy)."""
+    return samples.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
 
 
 def uses_samples_innermost(cfg: MPPIConfig, dynamics: nn.Module,
@@ -393,8 +400,8 @@ class MPPI(ControllerBase):
         if x.requires_grad:
             x = x.detach()
         # Grad mode off for the step (its graph is traced without autograd). A bare toggle,
-        # not `with torch.no_grad()`, whose Python context manager costs ~2 µs per step,
-        # which M = 20 notices; nothing to do under an outer no_grad / inference mode.
+        # not `with torch.no_grad()`, whose context manager cost ~7 µs per step (measured at
+        # M = 20); nothing to do under an outer no_grad / inference mode.
         grad = torch.is_grad_enabled()
         if grad:
             torch._C._set_grad_enabled(False)
@@ -403,8 +410,8 @@ class MPPI(ControllerBase):
             if step is not self._step_threads and torch.get_num_threads() != 1:
                 step = self._step_threads
             out = step(self.dynamics, self.cost, canonical_strides(x),
-                             canonical_strides(target), eps, canonical_strides(U),
-                             canonical_strides(u_prev), theta, sigma)
+                       canonical_strides(target), eps, canonical_strides(U),
+                       canonical_strides(u_prev), theta, sigma)
         finally:
             if grad:
                 torch._C._set_grad_enabled(True)

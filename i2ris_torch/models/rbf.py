@@ -200,19 +200,14 @@ class RBFModel(nn.Module):
             return self._f_hat_samples_innermost(x, u, w)
         return (self.features(x, u) * w).sum(-1)
 
-    #: Whether :meth:`f_hat` may take the samples-innermost path (the decoupled features only).
-    _has_samples_innermost_path = True
-
-    @property
-    def samples_innermost(self) -> bool:
-        """Layout hint for sampling controllers (``MPPIConfig.samples_innermost``): True
-        where :meth:`f_hat` has its samples-innermost path."""
-        return self._has_samples_innermost_path
+    #: Layout hint for sampling controllers (``MPPIConfig.samples_innermost``): :meth:`f_hat`
+    #: has a samples-innermost path (the decoupled features only).
+    samples_innermost = True
 
     def _samples_innermost(self, x: Tensor, u: Tensor, w: Tensor) -> bool:
         """Whether ``u (B, M, D)`` is laid out with the samples contiguous (the layout of
         MPPI's samples) and the weights are ``(D, N)`` or ``(B, 1, D, N)``."""
-        return (self._has_samples_innermost_path and u.ndim == 3 and x.ndim == 3
+        return (self.samples_innermost and u.ndim == 3 and x.ndim == 3
                 and u.shape[1] > 1 and u.stride(1) == 1 and u.stride(2) != 1
                 and (w.ndim == 2 or (w.ndim == 4 and w.shape[1] == 1)))
 
@@ -527,7 +522,7 @@ class CoupledRBFModel(RBFModel):
 
     _scale: Tensor
     _shift: Tensor
-    _has_samples_innermost_path = False  # joint features: the generic path only
+    samples_innermost = False  # joint features: the generic path only
 
     def __init__(self, num_dofs: int = 2, num_basis: int = 10) -> None:
         nn.Module.__init__(self)
