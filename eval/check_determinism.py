@@ -1,0 +1,133 @@
+"""Run-to-run determinism of compiled graphs on CPU (docs/method.md §11, trap 15).
+
+    python eval/check_determinism.py [--calls 200] [--batch 5] [--horizon 10]
+                                     [--config configs/tuned.yaml]
+                                     [--out eval/results/determinism.json]
+
+Calls each compiled function ``--calls`` times on the same inputs, with a few allocations
+of varying size in between (so that inductor's buffers land at other addresses), and counts
+the distinct results bit for bit. A deterministic graph gives 1. Cases:
+
+* ``pattern``: the gradient of ``sum(sin(diff(P, prepend=0)) · W)`` for ``P (B, 1, H, 2)``,
+  the sine map of the gradient MPC in its smallest form, compiled with inductor's defaults
+  and with ``cpp.enable_loop_tail_vec`` off;
+* ``mpc_start``: the gradient MPC's compiled start graph (value and gradient of the warm and
+  hold starts) on the identifier of ``--config`` (its ``rbf`` section, e.g. 15 basis
+  functions for ``tuned.yaml``; the shipped 10-basis identifier without it), with the motor
+  angle ``theta`` (the exact map, what the experiments run) and without it (the
+  increment-only map ``u = a·sin(v)``).
+
+Everything runs on one thread. Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import platform
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "determinism.json"
+
+
+def distinct(fn: Callable[[], torch.Tensor], calls: int) -> int:
+    """Distinct results (bit for bit) of ``fn()`` over ``calls`` calls."""
+    seen = set()
+    for i in range(calls):
+        # Live allocations of varying size move the buffers of the next call.
+        junk = [torch.empty(1000 * (1 + i % 7)).fill_(float(i)) for _ in range(3)]
+        seen.add(hashlib.sha1(fn().numpy().tobytes()).hexdigest())
+        del junk
+    return len(seen)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=200)
+    parser.add_argument("--batch", type=int, default=5)
+    parser.add_argument("--horizon", type=int, default=10)
+    parser.add_argument("--config", default=None, help="run config whose identifier to use")
+    parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
+    args = parser.parse_args(argv)
+    for name in ("calls", "batch", "horizon"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+
+    from i2ris_torch.config import MPCConfig
+    from i2ris_torch.control.cost import QuadraticCost
+    from i2ris_torch.control.mpc import GradientMPC
+    from i2ris_torch.models.rbf import RBFIdentifier
+
+    torch.set_num_threads(1)
+    B, H = args.batch, args.horizon
+    g = torch.Generator().manual_seed(0)
+    P = (0.05 * torch.randn(B, 1, H, 2, generator=g)).cumsum(2)
+    W = torch.randn(B, 1, H, 2, generator=g)
+
+    def objective(P: torch.Tensor) -> torch.Tensor:
+        V = torch.diff(P, dim=2, prepend=torch.zeros_like(P[:, :, :1]))
+        return (torch.sin(V) * W).sum()
+
+    rows = []
+    for tail in (True, False):
+        grad = torch.compile(torch.func.grad(objective), fullgraph=True, dynamic=False,
+                             options={"cpp.enable_loop_tail_vec": tail})
+        rows.append({"case": "pattern", "setting": f"enable_loop_tail_vec={tail}",
+                     "distinct": distinct(lambda grad=grad: grad(P), args.calls)})
+
+    if args.config is None:
+        ident = RBFIdentifier.pretrained().float()
+    else:
+        from i2ris_torch.config import load_config
+        from i2ris_torch.factory import build_model
+
+        cfg = load_config(args.config)
+        ident = RBFIdentifier(build_model(cfg), cfg.kalman, cfg.rbf.init, cfg.noise).float()
+    ident.reset(B)
+    mpc = GradientMPC(ident, MPCConfig(horizon=H, compile=True), QuadraticCost(0.2, 0.6, 17.0))
+    mpc.reset(B)
+    x = 5.0 * torch.randn(B, 2, generator=g)
+    targets = mpc.expand_target(x, x + 1.0).contiguous()
+    U0 = 0.05 * torch.randn(B, H, 2, generator=g)
+    theta = 0.3 * torch.randn(B, 2, generator=g)
+    with torch.no_grad():
+        for label, th in (("theta given (exact map)", theta), ("theta=None", None)):
+            def start(th: torch.Tensor | None = th) -> torch.Tensor:
+                return mpc._start_fn(U0, x, targets, th, True)[2]  # the gradient rows
+            rows.append({"case": "mpc_start", "setting": label,
+                         "distinct": distinct(start, args.calls)})
+
+    lines = ["| case | setting | distinct results |", "|---|---|---|"]
+    lines += [f"| {r['case']} | {r['setting']} | {r['distinct']} of {args.calls} calls |"
+              for r in rows]
+    table = "\n".join(lines)
+    print(f"B = {B}, H = {H}, N = {ident.num_basis} basis functions, float32, "
+          f"torch.set_num_threads(1), torch {torch.__version__}\n")
+    print(table)
+    out = {"benchmark": "determinism", "torch": torch.__version__,
+           "python": platform.python_version(),
+           "device_name": platform.processor() or platform.machine(),
+           "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": 1,
+           "settings": {"calls": args.calls, "B": B, "H": H, "config": args.config,
+                        "num_basis": ident.num_basis}, "rows": rows,
+           "table_markdown": table}
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except (ImportError, FileNotFoundError, ValueError, RuntimeError) as err:
+        print(f"error: {type(err).__name__}: {err}", file=sys.stderr)
+        sys.exit(1)

@@ -1,0 +1,35 @@
+"""``eval/check_determinism.py``: its counter and its argument checks (the compiled cases
+themselves are measured by running the script, docs/method.md §11 trap 15)."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+from pathlib import Path
+
+import pytest
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[1] / "eval" / "check_determinism.py"
+
+
+@pytest.fixture(scope="module")
+def script():
+    spec = importlib.util.spec_from_file_location("check_determinism", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_distinct_counts_bit_patterns(script):
+    x = torch.linspace(0.0, 1.0, 7)
+    assert script.distinct(lambda: x * 3.0, 20) == 1
+    flip = itertools.cycle([0.0, 1e-7])  # a 1-ulp-scale change is a new result
+    assert script.distinct(lambda: x + next(flip), 20) == 2
+
+
+@pytest.mark.parametrize("flag", ["--calls", "--batch", "--horizon"])
+def test_bad_counts_name_the_argument(script, flag):
+    with pytest.raises(ValueError, match=flag):
+        script.main([flag, "0"])
