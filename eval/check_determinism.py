@@ -11,11 +11,18 @@ the distinct results bit for bit. A deterministic graph gives 1. Cases:
 * ``pattern``: the gradient of ``sum(sin(diff(P, prepend=0)) · W)`` for ``P (B, 1, H, 2)``,
   the sine map of the gradient MPC in its smallest form, compiled with inductor's defaults
   and with ``cpp.enable_loop_tail_vec`` off;
+* ``pattern, rolled``: the same with ``diff`` written as ``P - where(k > 0, roll(P), 0)``
+  (``control/mpc.py``, what the MPC uses without ``theta``);
 * ``mpc_start``: the gradient MPC's compiled start graph (value and gradient of the warm and
   hold starts) on the identifier of ``--config`` (its ``rbf`` section, e.g. 15 basis
   functions for ``tuned.yaml``; the shipped 10-basis identifier without it), with the motor
   angle ``theta`` (the exact map, what the experiments run) and without it (the
-  increment-only map ``u = a·sin(v)``).
+  increment-only map ``u = a·sin(v)``);
+* ``mpc_solve``: a whole compiled solve (start, iteration blocks, finish) from the same
+  reset state, with and without ``theta``.
+
+The over-read lanes hold whatever lies next to the buffers, so a run can miss a case that
+another run shows: a count above 1 proves the nondeterminism, a count of 1 only bounds it.
 
 Everything runs on one thread. Prints a table and writes JSON.
 """
@@ -39,8 +46,12 @@ def distinct(fn: Callable[[], torch.Tensor], calls: int) -> int:
     """Distinct results (bit for bit) of ``fn()`` over ``calls`` calls."""
     seen = set()
     for i in range(calls):
-        # Live allocations of varying size move the buffers of the next call.
+        # Live allocations of varying size move the buffers of the next call, and freed
+        # blocks that hold large values (where a vector cos takes its other path) are what
+        # an over-read may find next to them.
         junk = [torch.empty(1000 * (1 + i % 7)).fill_(float(i)) for _ in range(3)]
+        freed = [torch.full((16 * (1 + (i + j) % 9),), 1e6) for j in range(8)]
+        del freed
         seen.add(hashlib.sha1(fn().numpy().tobytes()).hexdigest())
         del junk
     return len(seen)
@@ -60,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from i2ris_torch.config import MPCConfig
     from i2ris_torch.control.cost import QuadraticCost
-    from i2ris_torch.control.mpc import GradientMPC
+    from i2ris_torch.control.mpc import GradientMPC, _increments
     from i2ris_torch.models.rbf import RBFIdentifier
 
     torch.set_num_threads(1)
@@ -69,15 +80,18 @@ def main(argv: list[str] | None = None) -> int:
     P = (0.05 * torch.randn(B, 1, H, 2, generator=g)).cumsum(2)
     W = torch.randn(B, 1, H, 2, generator=g)
 
-    def objective(P: torch.Tensor) -> torch.Tensor:
-        V = torch.diff(P, dim=2, prepend=torch.zeros_like(P[:, :, :1]))
+    def objective(P: torch.Tensor, rolled: bool = False) -> torch.Tensor:
+        V = (_increments(P, 2, True) if rolled
+             else torch.diff(P, dim=2, prepend=torch.zeros_like(P[:, :, :1])))
         return (torch.sin(V) * W).sum()
 
     rows = []
-    for tail in (True, False):
-        grad = torch.compile(torch.func.grad(objective), fullgraph=True, dynamic=False,
+    for name, rolled, tail in (("pattern", False, True), ("pattern", False, False),
+                               ("pattern, rolled", True, True)):
+        grad = torch.compile(torch.func.grad(lambda P, r=rolled: objective(P, r)),
+                             fullgraph=True, dynamic=False,
                              options={"cpp.enable_loop_tail_vec": tail})
-        rows.append({"case": "pattern", "setting": f"enable_loop_tail_vec={tail}",
+        rows.append({"case": name, "setting": f"enable_loop_tail_vec={tail}",
                      "distinct": distinct(lambda grad=grad: grad(P), args.calls)})
 
     if args.config is None:
@@ -101,6 +115,13 @@ def main(argv: list[str] | None = None) -> int:
                 return mpc._start_fn(U0, x, targets, th, True)[2]  # the gradient rows
             rows.append({"case": "mpc_start", "setting": label,
                          "distinct": distinct(start, args.calls)})
+        target = x + 1.0
+        for label, th in (("theta given", theta), ("theta=None", None)):
+            def solve(th: torch.Tensor | None = th) -> torch.Tensor:
+                mpc.reset(B)  # the same warm start at every call
+                return mpc(x, target, theta=th).U
+            rows.append({"case": "mpc_solve", "setting": label,
+                         "distinct": distinct(solve, args.calls)})
 
     lines = ["| case | setting | distinct results |", "|---|---|---|"]
     lines += [f"| {r['case']} | {r['setting']} | {r['distinct']} of {args.calls} calls |"

@@ -81,6 +81,27 @@ from .optim import (
 __all__ = ["GradientMPC"]
 
 
+def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
+    """``V = diff(P)`` along ``dim`` with ``V_0 = P_0`` (the inverse of ``cumsum``).
+
+    ``by_roll`` writes it as ``P - where(k > 0, roll(P, 1), 0)``, the same values bit for
+    bit. The usual ``diff(P, prepend=0)`` gave compiled gradients that changed by an ulp
+    from call to call on the increment-only map (``theta=None``): inductor loads the
+    backward's ``k >= 1 ? .. : 0`` in a masked tail loop with all 16 lanes, and the lanes
+    past the data pass through the vector ``cos`` (``docs/method.md`` §11, trap 15). The
+    rolled form has no index-conditional load. With ``theta`` (the exact map, which the
+    experiments run and which measured bit-reproducible) ``diff`` is kept, so that its
+    graphs and numbers stay as they were.
+    """
+    if not by_roll:
+        first = P[(slice(None),) * dim + (slice(0, 1),)]  # P[:, :1] or P[:, :, :1]
+        return torch.diff(P, dim=dim, prepend=torch.zeros_like(first))
+    H = P.shape[dim]
+    later = (torch.arange(H, device=P.device) > 0).view(H, *([1] * (P.ndim - dim - 1)))
+    return P - torch.where(later, torch.roll(P, 1, dims=dim), torch.zeros((), dtype=P.dtype,
+                                                                          device=P.device))
+
+
 class GradientMPC(ControllerBase):
     """Gradient-based MPC over the control sequence ``U (B, H, D)`` (``docs/method.md`` §6).
 
@@ -166,8 +187,7 @@ class GradientMPC(ControllerBase):
 
     def _controls(self, P: Tensor, theta: Tensor | None) -> Tensor:
         """``U (B, H, D)`` from the optimiser's variable ``P = cumsum(V)`` (module docstring)."""
-        V = torch.diff(P, dim=1, prepend=torch.zeros_like(P[:, :1]))
-        return reparametrize_controls(V, self.limits, theta)
+        return reparametrize_controls(_increments(P, 1, theta is None), self.limits, theta)
 
     def _solve(
         self, x: Tensor, target: Tensor, generator: GeneratorLike, theta: Tensor | None
@@ -311,7 +331,7 @@ class GradientMPC(ControllerBase):
         lies within ``max_increment`` of the motor range, where the exact map differs.
         """
         B, T, H, D = P.shape
-        V = torch.diff(P, dim=2, prepend=torch.zeros_like(P[:, :, :1]))
+        V = _increments(P, 2, theta is None)
         if theta is None:
             return reparametrize_controls(V, self.limits, None)
         if near is not None:

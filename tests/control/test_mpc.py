@@ -520,3 +520,22 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     assert [c.get("options") for c in calls] == [{"cpp_wrapper": True}] * 2 + [None]
     assert [c.get("fullgraph", False) for c in calls] == [True, False, False]
     assert torch.equal(res.U, ref.U) and torch.equal(res.cost, ref.cost)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("shape,dim", [((3, 10, 2), 1), ((3, 4, 20, 2), 2), ((2, 1, 1, 2), 2)])
+def test_rolled_increments_equal_diff_bit_for_bit(shape, dim, dtype):
+    """The rolled form of ``V = diff(P, prepend=0)`` (``control/mpc.py``, used without
+    ``theta``; docs/method.md §11 trap 15) gives the same values and gradients, bit for bit."""
+    from i2ris_torch.control.mpc import _increments
+
+    g = torch.Generator().manual_seed(1)
+    P = torch.randn(*shape, generator=g, dtype=F64).to(dtype).requires_grad_(True)
+    W = torch.randn(*shape, generator=g, dtype=F64).to(dtype)
+    rolled, plain = _increments(P, dim, True), _increments(P, dim, False)
+    assert torch.equal(rolled, plain)
+    assert torch.equal(plain, torch.diff(P, dim=dim,
+                                         prepend=torch.zeros_like(P.narrow(dim, 0, 1))))
+    (g_rolled,) = torch.autograd.grad((torch.sin(rolled) * W).sum(), P)
+    (g_plain,) = torch.autograd.grad((torch.sin(plain) * W).sum(), P)
+    assert torch.equal(g_rolled, g_plain)
