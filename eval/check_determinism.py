@@ -19,10 +19,13 @@ the distinct results bit for bit. A deterministic graph gives 1. Cases:
   angle ``theta`` (the exact map, what the experiments run) and without it (the
   increment-only map ``u = a·sin(v)``);
 * ``mpc_solve``: a whole compiled solve (start, iteration blocks, finish) from the same
-  reset state, with and without ``theta``.
+  reset state, with and without ``theta``;
+* ``mppi_step``: one compiled MPPI step from the same reset state and generator seed, with
+  ``--config``'s MPPI settings (the paper preset without it).
 
-The over-read lanes hold whatever lies next to the buffers, so a run can miss a case that
-another run shows: a count above 1 proves the nondeterminism, a count of 1 only bounds it.
+Every input lies in a buffer followed by zeros at even calls and by 1e6 at odd ones (what
+an over-read of the input meets). Over-reads of inductor's own buffers meet whatever lies
+next to them, so a count above 1 proves the nondeterminism and a count of 1 only bounds it.
 
 Everything runs on one thread. Prints a table and writes JSON.
 """
@@ -30,6 +33,7 @@ Everything runs on one thread. Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import platform
@@ -42,8 +46,17 @@ import torch
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "determinism.json"
 
 
-def distinct(fn: Callable[[], torch.Tensor], calls: int) -> int:
-    """Distinct results (bit for bit) of ``fn()`` over ``calls`` calls."""
+def padded(t: torch.Tensor, fill: float) -> torch.Tensor:
+    """``t``'s values in a buffer followed by 64 elements of ``fill`` (what an over-read of
+    ``t`` meets)."""
+    big = torch.full((t.numel() + 64,), fill, dtype=t.dtype)
+    view = big[:t.numel()].view(t.shape)
+    view.copy_(t)
+    return view
+
+
+def distinct(fn: Callable[[int], torch.Tensor], calls: int) -> int:
+    """Distinct results (bit for bit) of ``fn(i)`` over calls ``i = 0 .. calls - 1``."""
     seen = set()
     for i in range(calls):
         # Live allocations of varying size move the buffers of the next call, and freed
@@ -52,7 +65,7 @@ def distinct(fn: Callable[[], torch.Tensor], calls: int) -> int:
         junk = [torch.empty(1000 * (1 + i % 7)).fill_(float(i)) for _ in range(3)]
         freed = [torch.full((16 * (1 + (i + j) % 9),), 1e6) for j in range(8)]
         del freed
-        seen.add(hashlib.sha1(fn().numpy().tobytes()).hexdigest())
+        seen.add(hashlib.sha1(fn(i).numpy().tobytes()).hexdigest())
         del junk
     return len(seen)
 
@@ -69,9 +82,10 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
 
-    from i2ris_torch.config import MPCConfig
+    from i2ris_torch.config import MPCConfig, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC, _increments
+    from i2ris_torch.control.mppi import MPPI
     from i2ris_torch.models.rbf import RBFIdentifier
 
     torch.set_num_threads(1)
@@ -92,8 +106,10 @@ def main(argv: list[str] | None = None) -> int:
                              fullgraph=True, dynamic=False,
                              options={"cpp.enable_loop_tail_vec": tail})
         rows.append({"case": name, "setting": f"enable_loop_tail_vec={tail}",
-                     "distinct": distinct(lambda grad=grad: grad(P), args.calls)})
+                     "distinct": distinct(lambda i, grad=grad: grad(padded(P, 1e6 * (i % 2))),
+                                          args.calls)})
 
+    mppi_cfg = MPPIConfig(compile=True)
     if args.config is None:
         ident = RBFIdentifier.pretrained().float()
     else:
@@ -102,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
 
         cfg = load_config(args.config)
         ident = RBFIdentifier(build_model(cfg), cfg.kalman, cfg.rbf.init, cfg.noise).float()
+        mppi_cfg = dataclasses.replace(cfg.mppi, compile=True)
     ident.reset(B)
     mpc = GradientMPC(ident, MPCConfig(horizon=H, compile=True), QuadraticCost(0.2, 0.6, 17.0))
     mpc.reset(B)
@@ -111,17 +128,32 @@ def main(argv: list[str] | None = None) -> int:
     theta = 0.3 * torch.randn(B, 2, generator=g)
     with torch.no_grad():
         for label, th in (("theta given (exact map)", theta), ("theta=None", None)):
-            def start(th: torch.Tensor | None = th) -> torch.Tensor:
-                return mpc._start_fn(U0, x, targets, th, True)[2]  # the gradient rows
+            def start(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
+                f = 1e6 * (i % 2)
+                return mpc._start_fn(padded(U0, f), padded(x, f), padded(targets, f), th,
+                                     True)[2]  # the gradient rows
             rows.append({"case": "mpc_start", "setting": label,
                          "distinct": distinct(start, args.calls)})
         target = x + 1.0
         for label, th in (("theta given", theta), ("theta=None", None)):
-            def solve(th: torch.Tensor | None = th) -> torch.Tensor:
+            def solve(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
                 mpc.reset(B)  # the same warm start at every call
-                return mpc(x, target, theta=th).U
+                return mpc(padded(x, 1e6 * (i % 2)), padded(target, 1e6 * (i % 2)),
+                           theta=th).U
             rows.append({"case": "mpc_solve", "setting": label,
                          "distinct": distinct(solve, args.calls)})
+        mppi = MPPI(ident, mppi_cfg, QuadraticCost(0.2, 0.6, 17.0))
+        preview = mpc.expand_target(x, target).contiguous()
+        for label, th in (("theta given", theta), ("theta=None", None)):
+            def step(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
+                mppi.reset(B)
+                gen = torch.Generator().manual_seed(1)
+                return mppi(padded(x, 1e6 * (i % 2)), padded(preview, 1e6 * (i % 2)),
+                            generator=gen, theta=th).U
+            rows.append({"case": "mppi_step",
+                         "setting": f"{label}, M = {mppi_cfg.num_samples}, "
+                                    f"H = {mppi_cfg.horizon}",
+                         "distinct": distinct(step, args.calls)})
 
     lines = ["| case | setting | distinct results |", "|---|---|---|"]
     lines += [f"| {r['case']} | {r['setting']} | {r['distinct']} of {args.calls} calls |"

@@ -24,9 +24,17 @@ def script():
 
 def test_distinct_counts_bit_patterns(script):
     x = torch.linspace(0.0, 1.0, 7)
-    assert script.distinct(lambda: x * 3.0, 20) == 1
+    assert script.distinct(lambda i: x * 3.0, 20) == 1
     flip = itertools.cycle([0.0, 1e-7])  # a 1-ulp-scale change is a new result
-    assert script.distinct(lambda: x + next(flip), 20) == 2
+    assert script.distinct(lambda i: x + next(flip), 20) == 2
+
+
+def test_padded_keeps_values_and_fills_behind(script):
+    x = torch.arange(6.0).view(2, 3)
+    v = script.padded(x, 1e6)
+    assert torch.equal(v, x) and v.shape == x.shape
+    whole = torch.empty(0).set_(v.untyped_storage(), 0, (6 + 64,), (1,))
+    assert whole[6:].eq(1e6).all()
 
 
 @pytest.mark.parametrize("flag", ["--calls", "--batch", "--horizon"])
