@@ -4,7 +4,7 @@ rbf: {init: pretrained}
 kalman: {preset: default}
 mppi: {num_samples: 64, horizon: 10, adaptive_temperature: true, sampling: gaussian,
        noise_std: 0.02, compile: false}
-mpc: {horizon: 10, max_iterations: 10}
+mpc: {horizon: 10, max_iterations: 10, compile: false}
 experiment:
   references: [horizontal_oval, star]
   num_points: 30

@@ -196,9 +196,11 @@ def main(argv: list[str] | None = None) -> int:
     ident.reset(1)
     ident64 = copy.deepcopy(ident).double()  # the scorer: same weights, float64
     limits = ControlLimits()  # the run's RunConfig.limits default, shared by every solver
-    scorer = GradientMPC(ident64, MPCConfig(horizon=H), cost, limits=limits).double()
+    scorer = GradientMPC(ident64, MPCConfig(horizon=H, compile=False), cost,
+                         limits=limits).double()
 
     def mpc(**kw: Any) -> Callable[[], GradientMPC]:
+        kw.setdefault("compile", False)  # eager unless the row says compiled
         return lambda: GradientMPC(ident, MPCConfig(horizon=H, **kw), cost,
                                    limits=limits).to(dtype)
 

@@ -465,9 +465,12 @@ class MPCConfig(_Validated):
     (measured: 33 iterations on average, at most 47, on a 50-step closed loop). ``per_dof``
     optimises every (episode, DoF) as its own problem (the DoFs are decoupled, docs/method.md §1); a
     cost returning one joint ``(B,)`` value, or ``per_dof=False`` for a model that couples
-    the DoFs, makes every episode one problem. ``compile`` runs the cost-and-gradient
-    evaluation and the L-BFGS direction through ``torch.compile`` (same numbers to rounding;
-    the first call of each shape compiles for tens of seconds). ``hold_start`` starts every
+    the DoFs, makes every episode one problem. ``compile`` (default on, as for MPPI) runs the
+    solver's graphs through ``torch.compile``: the same numbers to rounding, ~20x faster per
+    step than eager (6.6 vs 139 ms at B = 1, H = 20, ``eval/bench_mpc.py``), with an eager
+    fallback if compilation fails. The first call of each shape compiles for minutes on a
+    small machine; later processes load it from the compile cache (docs/method.md §11);
+    ``compile=False`` for a few calls only. ``hold_start`` starts every
     problem from the cheaper of the shifted warm start and ``u = 0`` (hold the motor), which
     frees a solver that the warm start keeps in a spurious minimum at the increment limit.
     ``parallel_line_search`` (``lbfgs`` only) evaluates all trial steps of the line search
@@ -496,7 +499,7 @@ class MPCConfig(_Validated):
     history_size: int = _num(10, ge=1)
     max_step: float = _num(0.5, ge=0.0)
     per_dof: bool = True
-    compile: bool = False
+    compile: bool = True
     hold_start: bool = True
     parallel_line_search: bool = True
     iterations_per_call: int = _num(4, ge=1)

@@ -932,7 +932,16 @@ def _work(setup: StudySetup, stop_at: float | None,
 
                 def run(trial: optuna.Trial) -> Any:
                     lock.release()  # the trial exists now: other workers may count it
-                    return objective(trial)
+                    try:
+                        return objective(trial)
+                    except Exception:
+                        if not interrupts.seen:
+                            raise
+                        # A Ctrl-C inside a storage commit surfaces as the storage's error
+                        # (measured: StorageInternalError, recorded as the trial's error);
+                        # it is an interrupt, and study.csv says so.
+                        _mark_interrupted(study, setup, trial)
+                        raise KeyboardInterrupt from None
 
                 try:
                     with _quiet_optuna():
@@ -955,6 +964,16 @@ def _work(setup: StudySetup, stop_at: float | None,
                     raise KeyboardInterrupt  # swallowed inside a trial: stop all the same
             finally:
                 lock.release()
+
+
+def _mark_interrupted(study: optuna.Study, setup: StudySetup, trial: optuna.Trial) -> None:
+    """Record ``error: interrupted`` on ``trial``, through a fresh connection if the study's
+    session is what the interrupt broke."""
+    for target in (study, None):
+        with contextlib.suppress(Exception):
+            storage = (target or _load(setup, fresh=True))._storage
+            storage.set_trial_user_attr(trial._trial_id, "error", "interrupted")
+            return
 
 
 def _fail_last(study: optuna.Study, setup: StudySetup) -> None:

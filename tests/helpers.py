@@ -7,10 +7,12 @@ systems are defined once.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
+from i2ris_torch.config import MPCConfig
 from i2ris_torch.types import PlantStep
 
 __all__ = ["LinearModel", "LinearPlant"]
@@ -67,3 +69,9 @@ class LinearPlant:
         w = torch.randn(self.x.shape, generator=self.gen, dtype=torch.float64) * self.q**0.5
         self.x = self.x + self.gain * u + w
         return self._out()
+
+
+def eager_cfg(**kw: Any) -> MPCConfig:
+    """``MPCConfig(compile=False, **kw)``. The compiled solver is the default; the tests of the
+    method run eagerly, and the compiled graphs are checked against the eager numbers."""
+    return MPCConfig(compile=False, **kw)

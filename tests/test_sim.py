@@ -8,13 +8,13 @@ import math
 import pytest
 import torch
 
-from i2ris_torch.config import MPCConfig, MPPIConfig
+from i2ris_torch.config import MPPIConfig
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mpc import GradientMPC
 from i2ris_torch.control.mppi import MPPI
 from i2ris_torch.sim import preview_targets, simulate
 from i2ris_torch.types import Plant
-from tests.helpers import LinearModel, LinearPlant
+from tests.helpers import LinearModel, LinearPlant, eager_cfg
 
 GAIN = (20.0, 18.0)
 
@@ -39,7 +39,7 @@ def _controller(kind: str, horizon: int = 5):
         cfg = MPPIConfig(num_samples=512, horizon=horizon, sampling="gaussian", noise_std=0.005,
                          adaptive_temperature=True, include_nominal=True, compile=False)
         return MPPI(model, cfg, cost).double()
-    return GradientMPC(model, MPCConfig(horizon=horizon, max_iterations=50), cost).double()
+    return GradientMPC(model, eager_cfg(horizon=horizon, max_iterations=50), cost).double()
 
 
 def test_plain_plant_satisfies_the_protocol():

@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch import nn
 
-from i2ris_torch.config import ControlLimits, MPCConfig, MPPIConfig
+from i2ris_torch.config import ControlLimits, MPPIConfig
 from i2ris_torch.control.base import (
     ControllerBase,
     finite_flags,
@@ -33,7 +33,7 @@ from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mpc import GradientMPC
 from i2ris_torch.control.mppi import MPPI
 from i2ris_torch.types import ControlResult
-from tests.helpers import LinearModel
+from tests.helpers import LinearModel, eager_cfg
 
 H, D = 5, 2
 F64 = torch.float64
@@ -73,7 +73,7 @@ class HoldController(ControllerBase):
 @pytest.mark.parametrize("make", [
     lambda: HoldController(),
     lambda: MPPI(LinearModel(), MPPIConfig(horizon=H, num_samples=8, compile=False)),
-    lambda: GradientMPC(LinearModel(), MPCConfig(horizon=H, max_iterations=5)),
+    lambda: GradientMPC(LinearModel(), eager_cfg(horizon=H, max_iterations=5)),
 ], ids=["base", "mppi", "mpc"])
 def test_validation_errors_name_the_argument_and_shape(make):
     ctrl = make()

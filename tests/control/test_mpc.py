@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from i2ris_torch.config import ControlLimits, MPCConfig
+from i2ris_torch.control.base import project_controls
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mpc import GradientMPC
 from i2ris_torch.control.optim import (
@@ -26,7 +27,7 @@ from i2ris_torch.control.optim import (
     reparametrize_controls,
     torch_lbfgs,
 )
-from tests.helpers import LinearModel
+from tests.helpers import LinearModel, eager_cfg
 
 H = 20
 Q, R, QH = 0.2, 0.6, 17.0
@@ -94,6 +95,14 @@ def _scipy_reference(mpc, x, targets, U0, theta=None, constrained=False):
                           bounds=[(-a, a)] * n, constraints=cons,
                           options=dict(ftol=1e-14, maxiter=2000))
     U = torch.tensor(res.x.reshape(1, H, -1), dtype=F64)
+    if constrained:
+        # SLSQP meets its inequalities only to its own tolerance: SciPy 1.17's answer ran
+        # 4.6e-5 rad past motor_max and so cost 2.6e-4 less than any feasible sequence. The
+        # reference is its answer clipped onto the limits, step by step.
+        angle = theta.unsqueeze(1) + U.cumsum(1)
+        assert angle.max() <= mpc.limits.motor_max + 1e-3
+        assert angle.min() >= mpc.limits.motor_min - 1e-3
+        U = project_controls(U, mpc.limits, theta)
     return U, mpc.evaluate(x, U, targets)[0].item()
 
 
@@ -105,7 +114,7 @@ def _scipy_reference(mpc, x, targets, U0, theta=None, constrained=False):
 @pytest.mark.parametrize("preview", [False, True])
 def test_linear_quadratic_equals_closed_form(preview):
     plant = LinearModel()
-    mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H), paper_cost()).double()
     x = torch.tensor([[1.0, -2.0], [4.0, 0.5]], dtype=F64)
     if preview:
         k = torch.arange(1, H + 1, dtype=F64)
@@ -137,7 +146,7 @@ def test_linear_quadratic_equals_closed_form(preview):
                                  dict(parallel_line_search=False, per_dof=False)])
 def test_other_solver_paths_reach_the_closed_form(cfg):
     plant = LinearModel()
-    mpc = GradientMPC(plant, MPCConfig(horizon=H, **cfg), paper_cost()).double()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H, **cfg), paper_cost()).double()
     x = torch.tensor([[1.0, -2.0], [4.0, 0.5]], dtype=F64)
     target = x + torch.tensor([[0.5, -0.3], [-1.0, 0.8]], dtype=F64)
     res = mpc(x, target)
@@ -151,7 +160,7 @@ def test_other_solver_paths_reach_the_closed_form(cfg):
 
 def test_regulation_equals_lqr_riccati():
     plant = LinearModel()
-    mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H), paper_cost()).double()
     x = torch.tensor([[2.0, -3.0]], dtype=F64)
     res = mpc(x, torch.zeros_like(x))
     for d in range(2):
@@ -179,7 +188,7 @@ def _rbf_problem(identifier, B=3, seed=0):
 def test_rbf_lbfgs_matches_scipy_lbfgsb(identifier, start, parallel):
     ident, x, target = _rbf_problem(identifier, B=1, seed=len(start))
     B = x.shape[0]
-    mpc = GradientMPC(ident, MPCConfig(horizon=H, parallel_line_search=parallel),
+    mpc = GradientMPC(ident, eager_cfg(horizon=H, parallel_line_search=parallel),
                       paper_cost()).double()
     targets = mpc.expand_target(x, target)
     g = torch.Generator().manual_seed(5)
@@ -196,18 +205,18 @@ def test_rbf_lbfgs_matches_scipy_lbfgsb(identifier, start, parallel):
     res = mpc(x, target)
     for b in range(B):
         _, J_ref = _scipy_reference(
-            GradientMPC(_episode(ident, b), MPCConfig(horizon=H), paper_cost()).double(),
+            GradientMPC(_episode(ident, b), eager_cfg(horizon=H), paper_cost()).double(),
             x[b : b + 1], targets[b : b + 1], U0[b : b + 1],
         )
         J = res.cost[b].sum().item()
         assert abs(J - J_ref) <= 1e-4 * J_ref, (b, J, J_ref)
-    assert (res.iterations <= MPCConfig().max_iterations).all()
+    assert (res.iterations <= eager_cfg().max_iterations).all()
 
 
 def test_rbf_adam_reaches_the_optimum(identifier):
     ident, x, target = _rbf_problem(identifier, B=1, seed=1)
-    lb = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()
-    ad = GradientMPC(ident, MPCConfig(horizon=H, optimizer="adam", max_iterations=1500,
+    lb = GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).double()
+    ad = GradientMPC(ident, eager_cfg(horizon=H, optimizer="adam", max_iterations=1500,
                                       learning_rate=0.01), paper_cost()).double()
     J_lb = lb(x, target).cost.sum(-1)
     J_ad = ad(x, target).cost.sum(-1)
@@ -239,7 +248,7 @@ def test_batched_equals_per_episode(identifier, optimizer):
     sequential = optimizer == "lbfgs_sequential"
     trial_gradients = {"lbfgs_accepted_gradients": "accepted",
                        "lbfgs_all_trial_gradients": "all"}.get(optimizer, "auto")
-    cfg = MPCConfig(horizon=H, optimizer="adam" if optimizer == "adam" else "lbfgs",
+    cfg = eager_cfg(horizon=H, optimizer="adam" if optimizer == "adam" else "lbfgs",
                     max_iterations=60, parallel_line_search=not sequential,
                     trial_gradients=trial_gradients)
     u_tol = 1e-9 if optimizer in ("lbfgs", "lbfgs_accepted_gradients") else 1e-12
@@ -264,10 +273,10 @@ def test_hold_start_escapes_a_spurious_minimum_at_the_limit(identifier):
     stuck[..., 0] = 0.2
     costs = {}
     for hold in (False, True):
-        mpc = GradientMPC(ident, MPCConfig(horizon=H, hold_start=hold), paper_cost()).double()
+        mpc = GradientMPC(ident, eager_cfg(horizon=H, hold_start=hold), paper_cost()).double()
         mpc.warm_start(stuck)
         costs[hold] = mpc(x, target).cost[0, 0].item()
-    cold = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    cold = GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).double()(x, target)
     assert costs[False] > 100 * costs[True]
     assert costs[True] == pytest.approx(cold.cost[0, 0].item(), rel=1e-6)
 
@@ -280,7 +289,7 @@ def test_hold_start_escapes_a_spurious_minimum_at_the_limit(identifier):
 def test_increment_limit_holds_and_matches_lbfgsb():
     plant = LinearModel()
     # Active limits converge slowly in P (module docstring): ~800 iterations to 1e-7 here.
-    mpc = GradientMPC(plant, MPCConfig(horizon=H, max_iterations=1000), paper_cost()).double()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H, max_iterations=1000), paper_cost()).double()
     a = mpc.limits.max_increment
     x = torch.tensor([[0.0, 0.0]], dtype=F64)
     target = torch.tensor([[30.0, -25.0]], dtype=F64)  # needs ~1.5 rad: several steps at |u| = a
@@ -297,7 +306,7 @@ def test_increment_limit_holds_and_matches_lbfgsb():
 def test_motor_range_holds_and_matches_slsqp():
     plant = LinearModel()
     limits = ControlLimits(max_increment=0.2, motor_min=-3.5, motor_max=3.5)
-    mpc = GradientMPC(plant, MPCConfig(horizon=H, max_iterations=1000), paper_cost(),
+    mpc = GradientMPC(plant, eager_cfg(horizon=H, max_iterations=1000), paper_cost(),
                       limits=limits).double()
     x = torch.tensor([[40.0, -40.0]], dtype=F64)
     theta = torch.tensor([[3.3, -3.4]], dtype=F64)
@@ -335,8 +344,8 @@ def test_reparametrisation_round_trip_and_feasibility():
 
 def test_deterministic(identifier):
     ident, x, target = _rbf_problem(identifier, B=2, seed=4)
-    a = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
-    b = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    a = GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).double()(x, target)
+    b = GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).double()(x, target)
     assert torch.equal(a.U, b.U) and torch.equal(a.cost, b.cost)
     assert torch.equal(a.iterations, b.iterations)
 
@@ -345,10 +354,10 @@ def test_deterministic(identifier):
 def test_works_without_grad_and_leaves_model_untouched(mode):
     # A learnable gain on purpose: the controller must never write .grad to the model.
     plant = LinearModel(learnable=True)
-    mpc = GradientMPC(plant, MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H), paper_cost()).double()
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
     target = x + 0.5
-    ref = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    ref = GradientMPC(LinearModel(), eager_cfg(horizon=H), paper_cost()).double()(x, target)
     ctx = torch.no_grad() if mode == "no_grad" else torch.inference_mode()
     with ctx:
         res = mpc(x, target)
@@ -364,16 +373,16 @@ def test_works_without_grad_and_leaves_model_untouched(mode):
 def test_identifier_state_unchanged(identifier):
     ident, x, target = _rbf_problem(identifier, B=2)
     before = {k: v.clone() for k, v in ident.state_dict().items()}
-    GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).double()(x, target)
+    GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).double()(x, target)
     for k, v in ident.state_dict().items():
         assert torch.equal(v, before[k]), k
 
 
 def test_dtype_and_device(identifier, device, dtype):
     ident64, x64, target64 = _rbf_problem(identifier, B=2, seed=6)
-    J64 = GradientMPC(ident64, MPCConfig(horizon=H), paper_cost()).double()(x64, target64).cost
+    J64 = GradientMPC(ident64, eager_cfg(horizon=H), paper_cost()).double()(x64, target64).cost
     ident = copy.deepcopy(ident64).to(device=device, dtype=dtype)
-    mpc = GradientMPC(ident, MPCConfig(horizon=H), paper_cost()).to(device=device, dtype=dtype)
+    mpc = GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).to(device=device, dtype=dtype)
     res = mpc(x64.to(device, dtype), target64.to(device, dtype))
     for t in (res.u, res.U, res.cost, res.predicted):
         assert t.dtype == dtype and t.device.type == device.type
@@ -383,7 +392,7 @@ def test_dtype_and_device(identifier, device, dtype):
     torch.testing.assert_close(res.predicted, states_own, rtol=0, atol=0)
     torch.testing.assert_close(res.cost, cost_own, rtol=0, atol=0)
     assert torch.equal(res.u, res.U[:, 0])
-    assert ((res.iterations >= 1) & (res.iterations <= MPCConfig().max_iterations)).all()
+    assert ((res.iterations >= 1) & (res.iterations <= eager_cfg().max_iterations)).all()
     # Cost of the float32 solution evaluated in float64, against the float64 optimum.
     J = mpc.double().evaluate(x64.to(device), res.U.double(), mpc.expand_target(
         x64, target64).to(device))[1].cpu()
@@ -392,7 +401,7 @@ def test_dtype_and_device(identifier, device, dtype):
 
 
 def test_warm_start_is_the_shifted_solution():
-    mpc = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(LinearModel(), eager_cfg(horizon=H), paper_cost()).double()
     mpc.reset(1)
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
     res = mpc(x, x + 0.5)
@@ -410,14 +419,14 @@ def test_joint_cost_is_broadcast_over_dofs():
             return paper_cost()(states, controls, targets).sum(-1)  # (B,)
 
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
-    per_dof = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()(x, x + 0.5)
-    joint = GradientMPC(LinearModel(), MPCConfig(horizon=H), JointCost()).double()(x, x + 0.5)
+    per_dof = GradientMPC(LinearModel(), eager_cfg(horizon=H), paper_cost()).double()(x, x + 0.5)
+    joint = GradientMPC(LinearModel(), eager_cfg(horizon=H), JointCost()).double()(x, x + 0.5)
     torch.testing.assert_close(joint.cost[:, 0], joint.cost[:, 1], rtol=0.0, atol=0.0)
     torch.testing.assert_close(joint.cost[:, 0], per_dof.cost.sum(-1), rtol=1e-9, atol=0.0)
 
 
 def test_validation_errors():
-    mpc = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(LinearModel(), eager_cfg(horizon=H), paper_cost()).double()
     x = torch.zeros(2, 2, dtype=F64)
     with pytest.raises(ValueError, match="x must have shape"):
         mpc(torch.zeros(2, dtype=F64), torch.zeros(2, dtype=F64))
@@ -509,7 +518,7 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     monkeypatch.setattr(torch, "compile", broken_compile)
     monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
-    ref = GradientMPC(LinearModel(), MPCConfig(horizon=H), paper_cost()).double()(x, x + 0.5)
+    ref = GradientMPC(LinearModel(), eager_cfg(horizon=H), paper_cost()).double()(x, x + 0.5)
     mpc = GradientMPC(LinearModel(), MPCConfig(horizon=H, compile=True), paper_cost()).double()
     assert mpc.compiled
     with pytest.warns(RuntimeWarning, match="torch.compile failed") as record:

@@ -15,7 +15,7 @@ from i2ris_torch.config import MPCConfig
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mpc import GradientMPC
 from i2ris_torch.control.optim import lbfgs_init, parallel_lbfgs, parallel_lbfgs_iterations
-from tests.helpers import LinearModel
+from tests.helpers import LinearModel, eager_cfg
 
 F64 = torch.float64
 Q, R, QH = 0.2, 0.6, 17.0
@@ -57,7 +57,7 @@ def test_parallel_path_reaches_the_closed_form(per_dof, theta):
     plant = LinearModel()
     # Tolerances below the defaults: the optimiser's stopping tests, not the method, decide
     # how close it gets (the defaults stop at ~2e-6 relative in u, 1e-10 in cost).
-    mpc = GradientMPC(plant, MPCConfig(horizon=H, per_dof=per_dof, tolerance_grad=1e-11,
+    mpc = GradientMPC(plant, eager_cfg(horizon=H, per_dof=per_dof, tolerance_grad=1e-11,
                                        tolerance_change=0.0, max_iterations=300),
                       QuadraticCost(Q, R, QH)).double()
     assert mpc.cfg.parallel_line_search  # the default path
@@ -95,7 +95,10 @@ def test_values_only_trials_give_the_same_iterates():
     same steps as value-and-gradient at every trial: the same iterates over the first
     iterations (to rounding: the gradient is evaluated at one point instead of eight), the
     closed-form minimiser at the end, and no call of ``fun`` with more than one point per
-    row. Near the tolerance the rounding may move the stopping test by one iteration."""
+    row. The iteration counts are compared at a gradient tolerance above the rounding floor:
+    at 1e-10 the rows stop where the gradient no longer falls (1e-8 to 1e-9, no Armijo point
+    left), and when that happens is rounding (measured 14-20 vs 14-17 iterations on an AVX2
+    machine, within one on an AVX-512 one)."""
     fun, x_star = _quadratics(B=4, spread=3.0)
     x0 = torch.zeros_like(x_star)
     widths: list[int] = []
@@ -118,8 +121,13 @@ def test_values_only_trials_give_the_same_iterates():
                           tolerance_change=0.0)
     lean = parallel_lbfgs(grad_fun, x0, max_iterations=200, tolerance_grad=1e-10,
                           tolerance_change=0.0, values=values)
-    assert (lean.iterations - both.iterations).abs().max() <= 1
     torch.testing.assert_close(lean.x, x_star, rtol=1e-6, atol=1e-8)
+    both = parallel_lbfgs(fun, x0, max_iterations=200, tolerance_grad=1e-7,
+                          tolerance_change=0.0)
+    lean = parallel_lbfgs(grad_fun, x0, max_iterations=200, tolerance_grad=1e-7,
+                          tolerance_change=0.0, values=values)
+    assert (lean.iterations - both.iterations).abs().max() <= 1
+    assert (both.grad.abs().amax(-1) <= 1e-7).all()  # stopped by the tolerance itself
     assert set(widths) == {1}
 
 
@@ -187,7 +195,7 @@ def test_compiled_equals_eager():
     cfg = dict(horizon=H, iterations_per_call=2)
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
     target = x + 0.5
-    eager = GradientMPC(LinearModel(), MPCConfig(**cfg), QuadraticCost(Q, R, QH)).double()
+    eager = GradientMPC(LinearModel(), eager_cfg(**cfg), QuadraticCost(Q, R, QH)).double()
     comp = GradientMPC(LinearModel(), MPCConfig(compile=True, **cfg),
                        QuadraticCost(Q, R, QH)).double()
     a, b = eager(x, target), comp(x, target)
