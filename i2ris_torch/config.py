@@ -466,8 +466,9 @@ class MPCConfig(_Validated):
     optimises every (episode, DoF) as its own problem (the DoFs are decoupled, docs/method.md §1); a
     cost returning one joint ``(B,)`` value, or ``per_dof=False`` for a model that couples
     the DoFs, makes every episode one problem. ``compile`` (default on, as for MPPI) runs the
-    solver's graphs through ``torch.compile``: the same numbers to rounding, ~20x faster per
-    step than eager (6.6 vs 139 ms at B = 1, H = 20, ``eval/bench_mpc.py``), with an eager
+    solver's graphs through ``torch.compile``: the same numbers to rounding, 20-40x faster per
+    step than eager (B = 1, H = 20, ``eval/bench_mpc.py``: 6.6 vs 139 ms on the project's
+    2-core VM, 7.5 vs 317 ms on a 2-core AVX2 machine), with an eager
     fallback if compilation fails. The first call of each shape compiles for minutes on a
     small machine; later processes load it from the compile cache (docs/method.md §11);
     ``compile=False`` for a few calls only. ``hold_start`` starts every

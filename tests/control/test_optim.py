@@ -190,16 +190,17 @@ def test_a_failed_line_search_keeps_the_count_of_small_changes():
 
 
 def test_compiled_equals_eager():
-    """The compiled graphs (start, blocks, finish) give the eager numbers to rounding."""
+    """The compiled graphs (start, blocks, finish), the default, give the eager numbers to
+    rounding."""
     H = 6
     cfg = dict(horizon=H, iterations_per_call=2)
     x = torch.tensor([[1.0, -2.0]], dtype=F64)
     target = x + 0.5
     eager = GradientMPC(LinearModel(), eager_cfg(**cfg), QuadraticCost(Q, R, QH)).double()
-    comp = GradientMPC(LinearModel(), MPCConfig(compile=True, **cfg),
-                       QuadraticCost(Q, R, QH)).double()
+    comp = GradientMPC(LinearModel(), MPCConfig(**cfg), QuadraticCost(Q, R, QH)).double()
+    assert comp.cfg.compile  # the default path
     a, b = eager(x, target), comp(x, target)
-    assert comp.compiled
+    assert comp.compiled and not eager.compiled
     torch.testing.assert_close(b.U, a.U, rtol=0.0, atol=1e-12)
     torch.testing.assert_close(b.cost, a.cost, rtol=1e-12, atol=0.0)
     assert torch.equal(a.iterations, b.iterations)
