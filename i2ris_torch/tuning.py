@@ -940,7 +940,7 @@ def _work(setup: StudySetup, stop_at: float | None,
                         # A Ctrl-C inside a storage commit surfaces as the storage's error
                         # (measured: StorageInternalError, recorded as the trial's error);
                         # it is an interrupt, and study.csv says so.
-                        _mark_interrupted(study, setup, trial)
+                        _mark_interrupted(setup, trial)
                         raise KeyboardInterrupt from None
 
                 try:
@@ -966,14 +966,15 @@ def _work(setup: StudySetup, stop_at: float | None,
                 lock.release()
 
 
-def _mark_interrupted(study: optuna.Study, setup: StudySetup, trial: optuna.Trial) -> None:
-    """Record ``error: interrupted`` on ``trial``, through a fresh connection if the study's
+def _mark_interrupted(setup: StudySetup, trial: optuna.Trial) -> None:
+    """Record ``error: interrupted`` on ``trial``; through a fresh connection if the study's
     session is what the interrupt broke."""
-    for target in (study, None):
-        with contextlib.suppress(Exception):
-            storage = (target or _load(setup, fresh=True))._storage
-            storage.set_trial_user_attr(trial._trial_id, "error", "interrupted")
-            return
+    with contextlib.suppress(Exception):
+        trial.set_user_attr("error", "interrupted")
+        return
+    with contextlib.suppress(Exception):
+        fresh = _load(setup, fresh=True)
+        fresh._storage.set_trial_user_attr(trial._trial_id, "error", "interrupted")
 
 
 def _fail_last(study: optuna.Study, setup: StudySetup) -> None:
