@@ -1,12 +1,14 @@
 """Latency of one MPPI control step (docs/method.md §5) against ``pytorch_mppi.MPPI``.
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
-                              [--models identifier,user_mlp] [--out eval/results/bench_mppi.json]
+                              [--models identifier,user_mlp] [--exact-tanh]
+                              [--out eval/results/bench_mppi.json]
 
 Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
 identifier, cost, softmin weights, weighted mean, predicted rollout of the result, warm
 start) for (B, M, H) in (1,20,20), (25,20,20), (1,1024,20), (1,4096,20), (256,256,20);
-``--device cuda`` adds (4096,1024,20) and a CUDA-graph column. Columns: ours eager
+``--device cuda`` adds (4096,1024,20) and a CUDA-graph column; ``--exact-tanh`` a column
+compiled with ``fast_tanh=False`` (``MPPIConfig``). Columns: ours eager
 (``compile=False``), ours compiled (``compile=True``, the default; first-call compile time
 beside it) and ``pytorch_mppi.MPPI`` (peer library) on the same identifier dynamics, cost
 (Q (x - x_d)^2 + R u^2 per step, Q_H terminal, summed over the two DoFs: the peer handles a
@@ -116,13 +118,15 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
 
 
 def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.device,
-          compile_: bool, mode: str, args: argparse.Namespace) -> dict[str, Any]:
+          compile_: bool, mode: str, fast_tanh: bool, args: argparse.Namespace
+          ) -> dict[str, Any]:
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mppi import MPPI
 
     cfg = MPPIConfig(num_samples=samples, horizon=horizon, temperature=LAMBDA,
-                     noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode)
+                     noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode,
+                     fast_tanh=fast_tanh)
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
     x, target = _inputs(batch, device)
@@ -155,7 +159,9 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
     if uses_samples_innermost(MPPIConfig(num_samples=samples, horizon=horizon), dyn):
         # The layout the step hands to the model (MPPIConfig.samples_innermost: auto).
         U = samples_innermost_layout(U)
-    fn = CompiledFunction(rollout, f"bench-rollout-{model}")
+    cfg = MPPIConfig()
+    fn = CompiledFunction(rollout, f"bench-rollout-{model}", mode=cfg.compile_mode,
+                          fast_tanh=cfg.fast_tanh)
     with torch.no_grad():
         fn(dyn, x, U)
         median, reps = _median_us(lambda: fn(dyn, x, U), device, args.min_reps,
@@ -204,14 +210,15 @@ def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.devi
     return {"us": median, "reps": reps}
 
 
-def _measure(n_threads: int, cases: list[tuple[int, ...]], modes: list[tuple[str, bool, str]],
+def _measure(n_threads: int, cases: list[tuple[int, ...]],
+             modes: list[tuple[str, bool, str, bool]],
              device: torch.device, args: argparse.Namespace) -> list[dict[str, Any]]:
     rows = []
     for model in args.models:
         for B, M, H in cases:
             row: dict[str, Any] = {"model": model, "threads": n_threads, "B": B, "M": M, "H": H}
-            for name, comp, mode in modes:
-                row[name] = _ours(model, B, M, H, device, comp, mode, args)
+            for name, comp, mode, fast_tanh in modes:
+                row[name] = _ours(model, B, M, H, device, comp, mode, fast_tanh, args)
             row["rollout_alone"] = _floor(model, B, M, H, device, args)
             big_peer = device.type == "cuda" and B > 256
             row["pytorch_mppi"] = (None if args.no_peer or big_peer
@@ -237,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", default=None,
                         help="override the cases, e.g. '1x20x20,1x4096x20' (BxMxH)")
     parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
+    parser.add_argument("--exact-tanh", action="store_true",
+                        help="add a column compiled with fast_tanh=False (Sleef's tanh)")
     parser.add_argument("--models", default=",".join(MODELS),
                         help="comma list of dynamics: 'identifier' (the shipped RBF identifier) "
                              "and/or 'user_mlp' (a user's own nn.Module, defined here)")
@@ -261,9 +270,13 @@ def main(argv: list[str] | None = None) -> int:
         cases = [tuple(int(v) for v in c.split("x")) for c in args.cases.split(",")]
     else:
         cases = CPU_CASES + (GPU_EXTRA if device.type == "cuda" else [])
-    modes = [("eager", False, "auto"), ("compiled", True, "auto")]
+    modes = [("eager", False, "auto", True), ("compiled", True, "auto", True)]
     if device.type == "cuda":
-        modes.append(("cuda_graphs", True, "reduce-overhead"))
+        modes.append(("cuda_graphs", True, "reduce-overhead", True))
+    # The speed-up is that of the default settings; the exact-tanh column is for comparison.
+    fast = [m[0] for m in modes[1:]]
+    if args.exact_tanh:
+        modes.append(("compiled_exact_tanh", True, "auto", False))
 
     if args.child:
         if threads[0] != default_threads:
@@ -285,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
                    str(n_threads), "--out", str(part)]
             cmd += ["--quick"] if args.quick else []
             cmd += ["--no-peer"] if args.no_peer else []
+            cmd += ["--exact-tanh"] if args.exact_tanh else []
             cmd += ["--models", ",".join(args.models)]
             cmd += ["--cases", ",".join("x".join(map(str, c)) for c in cases)]
             subprocess.run(cmd, check=True)
@@ -293,12 +307,14 @@ def main(argv: list[str] | None = None) -> int:
     head = ["model", "threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
     if device.type == "cuda":
         head.append("ours CUDA graphs [µs]")
+    if args.exact_tanh:
+        head.append("ours compiled, fast_tanh off [µs]")
     head += ["model's rollout alone [µs]", "pytorch_mppi [µs]", "speed-up vs pytorch_mppi",
              "compile (first call) [s]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         peer = r["pytorch_mppi"]["us"] if r["pytorch_mppi"] else None
-        best = min(r[m[0]]["us"] for m in modes[1:])
+        best = min(r[m]["us"] for m in fast)
         r["speedup_vs_pytorch_mppi"] = peer / best if peer else None
         default = " (default)" if r["threads"] == default_threads else ""
         cells = [r["model"], str(r["threads"]) + default,
@@ -306,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
                  _fmt(r["compiled"]["us"]) + ("" if r["compiled"]["compiled"] else " (eager!)")]
         if device.type == "cuda":
             cells.append(_fmt(r["cuda_graphs"]["us"]))
+        if args.exact_tanh:
+            cells.append(_fmt(r["compiled_exact_tanh"]["us"]))
         cells += [_fmt(r["rollout_alone"]["us"]), _fmt(peer),
                   f"{r['speedup_vs_pytorch_mppi']:.1f}x" if peer else "n/a",
                   f"{r['compiled']['first_call_s']:.1f}"]
@@ -331,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
         gpu = find(model, 4096, 1024, default_threads)
         if gpu:
             targets[f"{model}: (4096,1024,20) <= 2 ms on GPU"] = min(
-                gpu[m[0]]["us"] for m in modes[1:]) <= 2000
+                gpu[m]["us"] for m in fast) <= 2000
     out = {
         "benchmark": "mppi_step",
         "device": str(device),

@@ -388,7 +388,15 @@ class MPPIConfig(_Validated):
     sampling modes; off in the paper preset (Algorithm 1 samples only the random walk).
     ``compile_mode``: ``auto`` = inductor with its C++ wrapper on CPU (lowest per-call
     overhead), plain inductor on GPU; any other value is passed to ``torch.compile(mode=...)``
-    (``reduce-overhead`` = CUDA graphs).
+    (``reduce-overhead`` = CUDA graphs). ``fast_tanh`` (default on; compiled CPU code only):
+    inductor computes ``tanh`` as ``2 / (1 + exp(-2x)) - 1`` instead of its 1-ULP vector
+    ``tanh``, for dynamics modules with ``tanh`` units (a user's MLP; the shipped identifier
+    has none, so its code is the same either way). Measured (``eval/bench_mppi.py``, a
+    ``tanh`` MLP, (1, 4096, 20), one thread): the step 1.6x faster. The absolute error stays
+    below ``2e-7`` in float32 (measured 1.8e-7 against 6e-8 for the vector ``tanh``), but the
+    result is 0 for ``|x|`` below about ``9e-8``, where ``tanh(x) = x`` (relative error 1):
+    ``False`` for a model that needs ``tanh`` of tiny inputs to relative precision
+    (docs/method.md §5).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):
@@ -431,6 +439,7 @@ class MPPIConfig(_Validated):
     include_nominal: bool = False
     compile: bool = True
     compile_mode: CompileMode = "auto"
+    fast_tanh: bool = True
     noise_adaptation: float = _num(0.0, ge=0.0, le=1.0)
     noise_adaptation_center: Literal["new", "old"] = "new"
     noise_std_min: float = _num(0.002, gt=0.0)
@@ -481,7 +490,8 @@ class MPCConfig(_Validated):
     ``iterations_per_call`` = 4: one compiled call and one host read per 4 iterations (a
     stopped row is masked, so the iterates are those of 1 per call up to float32 rounding;
     measured 0.62x IPOPT's time per step against 0.79x at 1, ``eval/bench_mpc.py``).
-    ``compile_mode`` as in :class:`MPPIConfig` (``auto``: inductor's C++ wrapper on CPU).
+    ``compile_mode`` and ``fast_tanh`` as in :class:`MPPIConfig` (``auto``: inductor's C++
+    wrapper on CPU).
     ``trial_gradients`` (parallel line search): ``accepted`` evaluates the trial steps
     forward only and the gradient once, at the accepted point; ``all`` takes value and
     gradient at every trial in one pass. Same iterates up to rounding. ``accepted`` has less
@@ -505,6 +515,7 @@ class MPCConfig(_Validated):
     parallel_line_search: bool = True
     iterations_per_call: int = _num(4, ge=1)
     compile_mode: CompileMode = "auto"
+    fast_tanh: bool = True
     trial_gradients: Literal["auto", "accepted", "all"] = "auto"
 
 

@@ -45,7 +45,27 @@ PRECOMPILE_ENV = "I2RIS_TORCH_PRECOMPILE"
 CACHE_DIR_ENV = "I2RIS_TORCH_CACHE_DIR"
 
 
-def compile_candidates(mode: str | None, device_type: str) -> list[dict[str, Any]]:
+#: Inductor setting of ``fast_tanh`` (:class:`~i2ris_torch.config.MPPIConfig`): ``tanh`` as
+#: ``2 / (1 + exp(-2x)) - 1`` in vectorised CPU code instead of Sleef's 1-ULP ``tanh``.
+FAST_TANH_OPTION = "cpp.use_decompose_tanh"
+
+
+def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """``candidate`` with inductor settings added; a ``mode`` becomes its options (torch.compile
+    takes a mode or options, not both)."""
+    out = dict(candidate)
+    options = dict(out.pop("options", {}))
+    mode = out.pop("mode", None)
+    if mode is not None:
+        from torch._inductor import list_mode_options
+
+        options = {**list_mode_options(mode), **options}
+    out["options"] = {**options, **extra}
+    return out
+
+
+def compile_candidates(mode: str | None, device_type: str,
+                       fast_tanh: bool = False) -> list[dict[str, Any]]:
     """``torch.compile`` keyword sets to try, best first.
 
     ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
@@ -58,9 +78,14 @@ def compile_candidates(mode: str | None, device_type: str) -> list[dict[str, Any
     ``I2RIS_TORCH_PRECOMPILE=0``, each setting is first tried ahead of time
     (``"precompile": True``, :class:`Precompiled`), then as plain ``torch.compile``.
 
+    ``fast_tanh`` on CPU adds inductor's decomposed ``tanh`` (:data:`FAST_TANH_OPTION`) to
+    every setting: a vector ``exp`` and a division instead of Sleef's ``tanh``, which took most
+    of a ``tanh`` MLP's rollout (``docs/method.md`` §5). Other devices ignore it.
+
     Args:
         mode: ``"auto"``, ``None`` or a ``torch.compile`` mode (e.g. ``"reduce-overhead"``).
         device_type: ``"cpu"``, ``"cuda"``, ...
+        fast_tanh: decomposed ``tanh`` on CPU.
 
     Returns:
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
@@ -71,6 +96,8 @@ def compile_candidates(mode: str | None, device_type: str) -> list[dict[str, Any
         plain = [{"options": {"cpp_wrapper": True}}, {}] if device_type == "cpu" else [{}]
     else:
         plain = [{"mode": mode}]
+    if fast_tanh and device_type == "cpu":
+        plain = [_with_inductor_options(c, {FAST_TANH_OPTION: True}) for c in plain]
     if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
         return plain
     return [{**plain[0], "precompile": True}, *plain]
@@ -205,6 +232,20 @@ class _Entry:
         return bool(self.check(local))
 
 
+def _inductor_settings() -> str:
+    """Digest of inductor's global settings: a kept trace holds code generated under them, so
+    a changed setting (``TORCHINDUCTOR_*`` variables, ``torch._inductor.config``) must trace
+    again rather than load code made without it (seen: ``TORCHINDUCTOR_CPP_USE_DECOMPOSE_TANH``
+    had no effect on a graph traced before)."""
+    from torch._inductor import config as inductor_config
+
+    try:
+        settings = inductor_config.save_config_portable()
+    except Exception:  # noqa: BLE001 - an unreadable setting: never reuse a trace
+        return os.urandom(16).hex()
+    return hashlib.sha256(repr(sorted(settings.items())).encode()).hexdigest()
+
+
 class Precompiled:
     """``own(*args)`` traced ahead of time per call signature, the traces kept on disk.
 
@@ -272,7 +313,8 @@ class Precompiled:
             backends_cpu.get_cpu_capability(), str(torch.get_num_threads()),
             str(torch.is_grad_enabled()), str(torch.is_inference_mode_enabled()),
             _package_hash() if package else "", self.name,
-            repr(sorted(self.options.items())), _describe(self._closure), _describe(args),
+            repr(sorted(self.options.items())), _inductor_settings(),
+            _describe(self._closure), _describe(args),
         ):
             h.update(part.encode())
             h.update(b"\0")
@@ -419,6 +461,7 @@ class CompiledFunction:
         settings: keyword arguments bound to every call (constants of the graph).
         mode: see :func:`compile_candidates`; with ``share_with`` and no mode, that
             instance's.
+        fast_tanh: see :func:`compile_candidates`; ``None``: ``share_with``'s, else False.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -431,6 +474,7 @@ class CompiledFunction:
         *,
         settings: Mapping[str, Any] | None = None,
         mode: str | None = None,
+        fast_tanh: bool | None = None,
         enabled: bool = True,
         share_with: CompiledFunction | None = None,
     ) -> None:
@@ -439,6 +483,8 @@ class CompiledFunction:
         self.settings = dict(settings or {})
         self.mode: str | None = (share_with.mode if share_with is not None and mode is None
                                  else mode)
+        self.fast_tanh: bool = (bool(fast_tanh) if fast_tanh is not None
+                                else share_with.fast_tanh if share_with is not None else False)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.
@@ -463,7 +509,7 @@ class CompiledFunction:
         entry = self._compiled.get(device_type)
         if entry is not None and entry[0] >= start:
             return entry[1]
-        candidates = compile_candidates(self.mode, device_type)
+        candidates = compile_candidates(self.mode, device_type, self.fast_tanh)
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)

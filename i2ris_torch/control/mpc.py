@@ -151,7 +151,7 @@ class GradientMPC(ControllerBase):
         # One on/off state and one compile mode for all graphs (they fall back to eager
         # together, with one warning).
         self._objective_fn = CompiledFunction(self._objective, "GradientMPC", enabled=cfg.compile,
-                                              mode=cfg.compile_mode)
+                                              mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh)
         one = self._objective_fn
         self._direction_fn = CompiledFunction(lbfgs_direction, "GradientMPC", share_with=one)
         # The parallel-line-search path (docs/method.md §6): start, blocks of iterations and

@@ -341,7 +341,8 @@ class MPPI(ControllerBase):
         layout = uses_samples_innermost(cfg, dynamics, threads=1)
         self._step = CompiledFunction(mppi_step, "MPPI",
                                       settings={**settings, "samples_innermost": layout},
-                                      mode=cfg.compile_mode, enabled=cfg.compile)
+                                      mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh,
+                                      enabled=cfg.compile)
         # `auto` on several threads keeps the row-major step (docs/method.md §5): chosen per
         # call, since the thread count can change after construction.
         self._step_threads = self._step

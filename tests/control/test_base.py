@@ -291,6 +291,19 @@ def test_compile_candidates(monkeypatch):
     assert compile_candidates("auto", "cpu") == [cpp, {}]
     assert compile_candidates("auto", "cuda") == [{}]
     assert compile_candidates(None, "cpu") == [{}]
+    # fast_tanh: inductor's decomposed tanh in every CPU setting; a mode becomes its options
+    # (torch.compile takes one or the other); other devices are left alone.
+    tanh = {"cpp.use_decompose_tanh": True}
+    assert compile_candidates("auto", "cpu", fast_tanh=True) == [
+        {"options": {"cpp_wrapper": True, **tanh}}, {"options": tanh}]
+    assert compile_candidates(None, "cpu", fast_tanh=True) == [{"options": tanh}]
+    from torch._inductor import list_mode_options
+    autotune = compile_candidates("max-autotune-no-cudagraphs", "cpu", fast_tanh=True)
+    assert autotune == [{"options": {**list_mode_options("max-autotune-no-cudagraphs"), **tanh}}]
+    assert compile_candidates("auto", "cuda", fast_tanh=True) == [{}]
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
+    assert compile_candidates("auto", "cpu", fast_tanh=True)[0] == {
+        "options": {"cpp_wrapper": True, **tanh}, "precompile": True}
 
 
 def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):
@@ -343,6 +356,10 @@ def test_shared_instance_inherits_the_compile_mode():
     assert CompiledFunction(double, "Toy", share_with=first).mode == "auto"
     assert CompiledFunction(double, "Toy", mode="default", share_with=first).mode == "default"
     assert CompiledFunction(double, "Toy").mode is None
+    tanh = CompiledFunction(double, "Toy", mode="auto", fast_tanh=True)
+    assert CompiledFunction(double, "Toy", share_with=tanh).fast_tanh
+    assert not CompiledFunction(double, "Toy", fast_tanh=False, share_with=tanh).fast_tanh
+    assert not CompiledFunction(double, "Toy").fast_tanh
 
 
 def test_cost_weights_are_1d_buffers_and_old_0d_state_dicts_load():

@@ -524,11 +524,19 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     with pytest.warns(RuntimeWarning, match="torch.compile failed") as record:
         res = mpc(x, x + 0.5)
     # compile_mode auto on CPU: inductor's C++ wrapper ahead of time, then as plain
-    # torch.compile, then plain inductor, then eager.
+    # torch.compile, then plain inductor, then eager; fast_tanh (default on) in every one.
     assert len(record) == 1 and not mpc.compiled
-    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True}] * 2 + [None]
+    tanh = {"cpp.use_decompose_tanh": True}
+    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True, **tanh}] * 2 + [tanh]
     assert [c.get("fullgraph", False) for c in calls] == [True, False, False]
     assert torch.equal(res.U, ref.U) and torch.equal(res.cost, ref.cost)
+    # fast_tanh off: the same settings without it, for every graph of the solver.
+    calls.clear()
+    exact = GradientMPC(LinearModel(), MPCConfig(horizon=H, fast_tanh=False), paper_cost())
+    assert not exact._block_fn.fast_tanh and mpc._block_fn.fast_tanh
+    with pytest.warns(RuntimeWarning, match="torch.compile failed"):
+        exact.double()(x, x + 0.5)
+    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True}] * 2 + [None]
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])

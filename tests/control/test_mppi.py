@@ -656,8 +656,16 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     ref = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=False), QuadraticCost())
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         r = ctrl(x, target, generator=torch.Generator().manual_seed(0))
-    # C++-wrapper inductor ahead of time, then as plain torch.compile, then plain inductor
+    # C++-wrapper inductor ahead of time, then as plain torch.compile, then plain inductor,
+    # each with the decomposed tanh (fast_tanh, default on)
     assert not ctrl.compiled and len(calls) == 3
+    assert all(c["options"]["cpp.use_decompose_tanh"] for c in calls)
+    calls.clear()
+    with pytest.warns(RuntimeWarning, match="torch.compile failed"):
+        MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=True, fast_tanh=False),
+             QuadraticCost())(x, target, generator=torch.Generator().manual_seed(0))
+    assert len(calls) == 3 and not any("cpp.use_decompose_tanh" in c.get("options", {})
+                                       for c in calls)
     torch.testing.assert_close(r.U, ref(x, target, generator=torch.Generator().manual_seed(0)).U)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -246,3 +246,48 @@ def test_an_unchanged_graph_traced_again_reuses_inductors_compiled_graph(cache, 
     assert (_pre(second).traced, _pre(second).loaded) == (1, 0)
     assert counters["aot_autograd"]["autograd_cache_hit"] == 1
     assert counters["aot_autograd"]["autograd_cache_miss"] == 0
+
+
+def test_a_changed_inductor_setting_traces_again_instead_of_loading(cache):
+    """A kept trace holds code generated under inductor's settings of its time: with another
+    setting (here the one ``TORCHINDUCTOR_CPP_USE_DECOMPOSE_TANH`` sets) it is not loaded."""
+    from torch._inductor import config as inductor_config
+
+    m, x = Gain(), torch.ones(4, 2)
+    CompiledFunction(affine, "Setting", settings={"k": 1.0})(m, x)
+    with inductor_config.patch({"cpp.use_decompose_tanh": True}):
+        changed = CompiledFunction(affine, "Setting", settings={"k": 1.0})
+        assert torch.equal(changed(m, x), affine(m, x, k=1.0))
+        assert (_pre(changed).traced, _pre(changed).loaded) == (1, 0)
+    assert len(list(cache.glob("Setting-*.bin"))) == 2
+    same = CompiledFunction(affine, "Setting", settings={"k": 1.0})
+    same(m, x)
+    assert (_pre(same).traced, _pre(same).loaded) == (0, 1)
+
+
+def tanh_of(x: torch.Tensor) -> torch.Tensor:
+    return torch.tanh(x)
+
+
+def test_fast_tanh_is_decomposed_with_a_small_absolute_error(cache):
+    """``fast_tanh`` (``MPPIConfig``/``MPCConfig``): ``2 / (1 + exp(-2x)) - 1`` in inductor's
+    vector code, against float64 ``tanh`` over a float32 sweep (docs/method.md §5)."""
+    small = torch.logspace(-12, 1, 50_000, dtype=torch.float64)
+    special = torch.tensor([1e-9, 1e-7, float("inf"), -float("inf"), 50.0, -50.0, 0.0, 1.0],
+                           dtype=torch.float64)
+    x64 = torch.cat([special, -small, torch.linspace(-20.0, 20.0, 200_000,
+                                                    dtype=torch.float64), small])
+    x = x64[: x64.numel() // 64 * 64].float()  # the whole tensor in the vector loop
+    ref = torch.tanh(x.double())
+    fast = CompiledFunction(tanh_of, "Tanh", mode="auto", fast_tanh=True)(x).double()
+    exact = CompiledFunction(tanh_of, "Tanh", mode="auto", fast_tanh=False)(x).double()
+    assert (fast - ref).abs().max() <= 2e-7  # measured 1.8e-7
+    assert (exact - ref).abs().max() <= 1e-7  # measured 6e-8
+    assert fast.abs().max() <= 1.0 and not fast.isnan().any()
+    assert fast[2] == 1.0 and fast[3] == -1.0 and fast[4] == 1.0 and fast[5] == -1.0
+    # The decomposition's known loss: 1 + exp(-2x) rounds to 2 for |x| below ~9e-8, so the
+    # result is 0 where tanh(x) = x (the option is really in effect: the exact code keeps it).
+    assert fast[0] == 0.0 and exact[0] == pytest.approx(1e-9, rel=1e-6)
+    nan = CompiledFunction(tanh_of, "Tanh", mode="auto", fast_tanh=True)(
+        torch.full((64,), float("nan")))
+    assert nan.isnan().all()
