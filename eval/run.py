@@ -5,6 +5,10 @@ Writes a new run folder (config.yaml, TensorBoard events, results.csv, results.m
 omitted, DIR/config.yaml, plus ``--set``) must equal DIR/config.yaml; controllers whose
 episodes are all in results.csv are kept, the others run. Without it every run is a restart
 in a new folder.
+``--compile-workers N`` first compiles the run's graphs in N parallel processes
+(``i2ris_torch.experiment.precompile``; same results, a faster first run). The default,
+``auto``, does so with one process per CPU core (at most one per job) when this config's graphs
+were not precompiled with this package, torch and CPU before, and not at all on one core.
 Exit codes: 0 success, 2 bad input (one line on stderr; ``--debug`` shows the traceback),
 130 interrupted (finished results kept).
 """
@@ -12,10 +16,20 @@ Exit codes: 0 success, 2 bad input (one line on stderr; ``--debug`` shows the tr
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
+import time
 import traceback
 from pathlib import Path
+
+
+def _cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     where.add_argument("--resume", default=None, metavar="DIR",
                        help="continue the run in DIR (same config), skipping finished work")
     parser.add_argument("--root", default="runs", help="where new run folders go (default runs/)")
+    parser.add_argument("--compile-workers", default="auto", metavar="N",
+                        help="processes that compile the graphs before the run (0: none; "
+                             "default auto: one per core on a first run)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     args = parser.parse_args(argv)
@@ -45,7 +62,10 @@ def main(argv: list[str] | None = None) -> int:
         from i2ris_torch.experiment import (
             RunInterrupted,
             check_resume,
+            compile_jobs,
             make_run_dir,
+            precompile,
+            precompiled,
             run_experiment,
             validate_config,
         )
@@ -53,6 +73,11 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted before the run started", file=sys.stderr)
         return 130
 
+    workers_arg = str(args.compile_workers).strip()
+    if workers_arg != "auto" and not (workers_arg.isdigit()):
+        print(f"error: --compile-workers must be a whole number >= 0 or auto, got "
+              f"{args.compile_workers!r}", file=sys.stderr)
+        return 2
     try:
         if args.resume is not None:
             config = args.config if args.config is not None else Path(args.resume) / "config.yaml"
@@ -72,6 +97,32 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted before the run started", file=sys.stderr)
         return 130
+
+    try:
+        jobs = compile_jobs(cfg)
+        if workers_arg == "auto":
+            workers = 0 if precompiled(cfg) else min(len(jobs), _cores())
+            workers = workers if workers >= 2 else 0
+        else:
+            workers = min(int(workers_arg), len(jobs))
+        if workers > 0:
+            print(f"compiling the graphs of {len(jobs)} controller runs in {workers} processes "
+                  "(once per config, package and torch; --compile-workers 0 skips this)",
+                  file=sys.stderr)
+            t0 = time.perf_counter()
+            for report in precompile(cfg, workers):
+                if report.error is not None:
+                    print(f"precompile: {report.job} failed ({report.error[:200]}); the run "
+                          "compiles it itself", file=sys.stderr)
+            print(f"compiled in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"interrupted before the run started (run folder {run_dir})", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as err:
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
     bar = None
     progress = None

@@ -13,11 +13,20 @@ a time (B = 1) on ``timing_threads`` CPU threads; batched throughput is reported
 
 Objects come from :mod:`i2ris_torch.factory`, rows and resuming from
 :mod:`i2ris_torch.results`, the TensorBoard layout from :mod:`i2ris_torch.logging`.
+
+A first run on an empty compile cache spends most of its time generating and building the
+controllers' graphs, one after the other on one core (``docs/method.md`` §5, compile cache).
+:func:`precompile` traces them in parallel worker processes first (``run_experiment(...,
+compile_workers=N)``, ``eval/run.py --compile-workers``): each worker runs a few steps of one
+controller at one batch size and keeps its traces on disk, where the run then loads them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import hashlib
+import os
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,8 +53,13 @@ from .sim import SimResult, simulate
 from .trajectories import resolve_references
 
 __all__ = [
+    "CompileJob",
+    "CompileReport",
     "RunInterrupted",
     "ExperimentResult",
+    "compile_jobs",
+    "precompile",
+    "precompiled",
     "run_experiment",
     "validate_config",
     "check_resume",
@@ -75,6 +89,7 @@ class ExperimentResult:
     sims: dict[str, SimResult] = field(default_factory=dict)
     table: str = ""
     interrupted: bool = False
+    compile_reports: list[CompileReport] = field(default_factory=list)
 
 
 @dataclass
@@ -172,6 +187,192 @@ def _reference_batch(setup: _Setup, repeats: int) -> tuple[list[tuple[str, int]]
     return layout, reference, theta0
 
 
+# ------------------------------------------------------------------------------------------
+# Parallel precompilation (docs/method.md §5, compile cache)
+# ------------------------------------------------------------------------------------------
+
+#: Control steps a precompile worker runs per job: the first step calls every graph of a
+#: control step (MPPI's step; the MPC's start, first iteration block and finish), the later
+#: ones those that only appear once a warm start exists.
+PRECOMPILE_STEPS = 3
+
+
+@dataclass(frozen=True)
+class CompileJob:
+    """One controller's compiled graphs at one batch size, called as a run calls them.
+
+    Attributes:
+        controller: the :class:`~i2ris_torch.config.ControllerSpec` name.
+        batch: episodes per call: references × repeats (the batched runs) or 1 (timing).
+        threads: torch's CPU threads during the calls (every kept trace is keyed on it).
+    """
+
+    controller: str
+    batch: int
+    threads: int
+
+
+@dataclass(frozen=True)
+class CompileReport:
+    """What one job of :func:`precompile` did.
+
+    Attributes:
+        job: the job.
+        seconds: wall time of the job in its worker (NaN when it failed to start).
+        error: ``"Type: message"`` of the exception that stopped it, ``None`` when it
+            finished. A failed job costs only its time: the run then compiles those graphs
+            itself, as it would without precompilation.
+    """
+
+    job: CompileJob
+    seconds: float
+    error: str | None = None
+
+
+def compile_jobs(cfg: RunConfig) -> list[CompileJob]:
+    """The graphs a run of ``cfg`` compiles, as independent jobs, the longest first.
+
+    Per controller whose config compiles (``mppi.compile`` / ``mpc.compile`` with the spec's
+    overrides): its batched runs (references × repeats episodes per call, on
+    ``experiment.threads`` threads, else the current count) and, with timing episodes, its
+    single-episode timing runs (on ``timing_threads``). Every seed calls the same graphs.
+    Gradient-MPC jobs come first (their three graphs took 2-4x as long to generate as an
+    MPPI step's), then larger batches. Nothing is handed over, so there are no jobs, with the
+    trace cache off (``I2RIS_TORCH_PRECOMPILE=0``) or for ``compile_mode: reduce-overhead``
+    (CUDA graphs are recorded per process).
+    """
+    from .control.compiled import PRECOMPILE_ENV
+    from .factory import _with_overrides
+
+    if os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
+        return []
+    exp = cfg.experiment
+    batch_threads = exp.threads if exp.threads > 0 else torch.get_num_threads()
+    refs = resolve_references(exp.references, exp.num_points, exp.custom_references)
+    episodes = len(refs) * exp.repeats
+    jobs: list[CompileJob] = []
+    mpc_first: dict[CompileJob, bool] = {}
+    for spec in exp.controllers:
+        base = cfg.mppi if spec.type == "mppi" else cfg.mpc
+        ctrl = _with_overrides(base, dict(spec.overrides))
+        if not ctrl.compile or ctrl.compile_mode == "reduce-overhead":
+            continue
+        wanted = [CompileJob(spec.name, episodes, batch_threads)]
+        if exp.timing_episodes > 0:
+            wanted.append(CompileJob(spec.name, 1, exp.timing_threads))
+        for job in wanted:
+            if job not in mpc_first:
+                mpc_first[job] = spec.type == "mpc"
+                jobs.append(job)
+    return sorted(jobs, key=lambda j: (not mpc_first[j], -j.batch))
+
+
+def _compile_job(cfg: RunConfig, job: CompileJob, steps: int) -> float:
+    """Run ``steps`` control steps of ``job`` in this (worker) process; wall seconds."""
+    start = time.perf_counter()
+    torch.set_num_threads(job.threads)
+    spec = next(s for s in cfg.experiment.controllers if s.name == job.controller)
+    setup = _prepare(cfg)
+    _, reference, theta0 = _reference_batch(setup, cfg.experiment.repeats)
+    if job.batch != reference.shape[0]:
+        reference, theta0 = reference[:job.batch], theta0[:job.batch]
+    parts = build_loop(spec, cfg, setup.model, setup.device, setup.dtype)
+    _loop(spec, cfg, setup, parts, reference[:, : steps + 1].contiguous(), theta0,
+          cfg.experiment.seeds[0], None)
+    return time.perf_counter() - start
+
+
+def _marker(cfg: RunConfig, jobs: Sequence[CompileJob]) -> Path:
+    """File that says the jobs of ``cfg`` were precompiled with this package, torch and CPU."""
+    from torch.backends import cpu as backends_cpu
+
+    from .control.compiled import _package_hash, precompile_cache_dir
+
+    h = hashlib.sha256()
+    for part in (dump_config(cfg), repr(list(jobs)), _package_hash(), torch.__version__,
+                 backends_cpu.get_cpu_capability()):
+        h.update(part.encode())
+        h.update(b"\0")
+    return precompile_cache_dir() / f"experiment-{h.hexdigest()[:24]}.done"
+
+
+def precompiled(cfg: RunConfig) -> bool:
+    """True when :func:`precompile` finished every job of ``cfg`` with this package's sources,
+    this torch and this CPU, and its marker is still in the cache folder (clearing the
+    compile cache clears it too). ``eval/run.py`` precompiles by default when this is False."""
+    try:
+        return _marker(cfg, compile_jobs(cfg)).is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def precompile(
+    cfg: RunConfig,
+    workers: int,
+    jobs: Sequence[CompileJob] | None = None,
+    steps: int = PRECOMPILE_STEPS,
+) -> list[CompileReport]:
+    """Trace and build the compiled graphs of a run in ``workers`` parallel processes.
+
+    Inductor generates and builds one graph at a time, in the calling process, on one core;
+    on an empty cache that is most of a first run (measured on 2 cores: 928 s of which the
+    runs themselves took ~70 s). Here each job (:func:`compile_jobs`) runs
+    ``steps`` control steps of one controller at one batch size in a worker process started
+    afresh (``spawn``); its traces go to the kept-trace folder
+    (:func:`~i2ris_torch.control.compiled.precompile_cache_dir`) and inductor's cache, where
+    the run loads them. The run's numbers do not change: a loaded trace is the graph the run
+    would have traced. A job that fails is reported, not raised; the run then compiles its
+    graphs itself.
+
+    Args:
+        cfg: the resolved run config.
+        workers: processes at once (at least 1; more than the jobs are not started).
+        jobs: default :func:`compile_jobs` of ``cfg``.
+        steps: control steps per job.
+
+    Returns:
+        one :class:`CompileReport` per job, in the order of ``jobs``.
+
+    Raises:
+        ValueError: ``workers`` or ``steps`` below 1.
+        KeyboardInterrupt: after stopping every worker.
+    """
+    import math
+    import multiprocessing
+
+    if workers < 1:
+        raise ValueError(f"precompile: workers must be at least 1, got {workers}")
+    if steps < 1:
+        raise ValueError(f"precompile: steps must be at least 1, got {steps}")
+    todo = compile_jobs(cfg) if jobs is None else list(jobs)
+    if not todo:
+        return []
+    # spawn, not fork: a forked child inherits torch's thread pools and locks mid-state.
+    pool = multiprocessing.get_context("spawn").Pool(min(workers, len(todo)))
+    reports: list[CompileReport] = []
+    try:
+        pending = [pool.apply_async(_compile_job, (cfg, job, steps)) for job in todo]
+        pool.close()
+        for job, res in zip(todo, pending, strict=True):
+            try:
+                reports.append(CompileReport(job, float(res.get())))
+            except Exception as err:  # noqa: BLE001 - reported; the run compiles it itself
+                reports.append(CompileReport(job, math.nan, f"{type(err).__name__}: {err}"))
+        pool.join()
+    except BaseException:
+        pool.terminate()
+        pool.join()
+        raise
+    if jobs is None and all(r.error is None for r in reports):
+        try:
+            marker = _marker(cfg, todo)
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.write_text("".join(f"{r.job} {r.seconds:.1f} s\n" for r in reports))
+        except OSError:
+            pass  # only the next run's check is lost
+    return reports
+
+
 def run_experiment(
     cfg: RunConfig,
     run_dir: str | Path,
@@ -179,6 +380,7 @@ def run_experiment(
     logger: Logger | None = None,
     progress: Callable[[int], None] | None = None,
     resume: bool = False,
+    compile_workers: int = 0,
 ) -> ExperimentResult:
     """Run every controller of ``cfg.experiment`` on every evaluation seed; write the folder.
 
@@ -214,6 +416,8 @@ def run_experiment(
     layout: list[tuple[str, int]] = []
     threads = torch.get_num_threads()
     try:
+        if compile_workers > 0:
+            result.compile_reports = precompile(cfg, compile_workers)
         if exp.threads > 0 and exp.threads != threads:
             torch.set_num_threads(exp.threads)
         setup = _prepare(cfg)
