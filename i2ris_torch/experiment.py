@@ -24,6 +24,8 @@ controller at one batch size and keeps its traces on disk, where the run then lo
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -271,7 +273,11 @@ def _compile_job(cfg: RunConfig, job: CompileJob, steps: int) -> float:
     """Run ``steps`` control steps of ``job`` in this (worker) process; wall seconds."""
     start = time.perf_counter()
     torch.set_num_threads(job.threads)
-    spec = next(s for s in cfg.experiment.controllers if s.name == job.controller)
+    specs = [s for s in cfg.experiment.controllers if s.name == job.controller]
+    if not specs:
+        raise ValueError(f"precompile: no controller named {job.controller!r} in "
+                         "experiment.controllers")
+    spec = specs[0]
     setup = _prepare(cfg)
     _, reference, theta0 = _reference_batch(setup, cfg.experiment.repeats)
     if job.batch != reference.shape[0]:
@@ -315,14 +321,16 @@ def precompile(
     """Trace and build the compiled graphs of a run in ``workers`` parallel processes.
 
     Inductor generates and builds one graph at a time, in the calling process, on one core;
-    on an empty cache that is most of a first run (measured on 2 cores: 928 s of which the
-    runs themselves took ~70 s). Here each job (:func:`compile_jobs`) runs
-    ``steps`` control steps of one controller at one batch size in a worker process started
-    afresh (``spawn``); its traces go to the kept-trace folder
+    on an empty cache that is most of a first run (``docs/method.md`` §5, parallel
+    precompilation). Here each job (:func:`compile_jobs`) runs ``steps`` control steps of one
+    controller at one batch size in a fresh Python process
+    (``python -m i2ris_torch.precompile_worker``, the current interpreter and environment);
+    its traces go to the kept-trace folder
     (:func:`~i2ris_torch.control.compiled.precompile_cache_dir`) and inductor's cache, where
     the run loads them. The run's numbers do not change: a loaded trace is the graph the run
     would have traced. A job that fails is reported, not raised; the run then compiles its
-    graphs itself.
+    graphs itself. After every job of ``cfg`` (``jobs=None``) finished, a marker is written
+    for :func:`precompiled`.
 
     Args:
         cfg: the resolved run config.
@@ -335,10 +343,12 @@ def precompile(
 
     Raises:
         ValueError: ``workers`` or ``steps`` below 1.
-        KeyboardInterrupt: after stopping every worker.
+        KeyboardInterrupt: after stopping every worker (they get the same Ctrl-C).
     """
-    import math
-    import multiprocessing
+    import pickle
+    import subprocess
+    import sys
+    import tempfile
 
     if workers < 1:
         raise ValueError(f"precompile: workers must be at least 1, got {workers}")
@@ -347,22 +357,38 @@ def precompile(
     todo = compile_jobs(cfg) if jobs is None else list(jobs)
     if not todo:
         return []
-    # spawn, not fork: a forked child inherits torch's thread pools and locks mid-state.
-    pool = multiprocessing.get_context("spawn").Pool(min(workers, len(todo)))
-    reports: list[CompileReport] = []
-    try:
-        pending = [pool.apply_async(_compile_job, (cfg, job, steps)) for job in todo]
-        pool.close()
-        for job, res in zip(todo, pending, strict=True):
-            try:
-                reports.append(CompileReport(job, float(res.get())))
-            except Exception as err:  # noqa: BLE001 - reported; the run compiles it itself
-                reports.append(CompileReport(job, math.nan, f"{type(err).__name__}: {err}"))
-        pool.join()
-    except BaseException:
-        pool.terminate()
-        pool.join()
-        raise
+    done: dict[int, CompileReport] = {}
+    with tempfile.TemporaryDirectory(prefix="i2ris_precompile_") as tmp:
+        folder = Path(tmp)
+        (folder / "config.pkl").write_bytes(pickle.dumps(cfg))
+        running: dict[int, subprocess.Popen[bytes]] = {}
+        queue = list(range(len(todo)))
+        try:
+            while queue or running:
+                while queue and len(running) < workers:
+                    i = queue.pop(0)
+                    job = todo[i]
+                    with (folder / f"{i}.log").open("wb") as log:
+                        running[i] = subprocess.Popen(
+                            [sys.executable, "-m", "i2ris_torch.precompile_worker",
+                             str(folder / "config.pkl"), job.controller, str(job.batch),
+                             str(job.threads), str(steps), str(folder / f"{i}.json")],
+                            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+                for i, proc in list(running.items()):
+                    if proc.poll() is None:
+                        continue
+                    del running[i]
+                    done[i] = _job_report(todo[i], proc.returncode, folder / f"{i}.json",
+                                          folder / f"{i}.log")
+                if running:
+                    time.sleep(0.2)
+        except BaseException:
+            for proc in running.values():
+                proc.terminate()
+            for proc in running.values():
+                proc.wait()
+            raise
+    reports = [done[i] for i in range(len(todo))]
     if jobs is None and all(r.error is None for r in reports):
         try:
             marker = _marker(cfg, todo)
@@ -371,6 +397,23 @@ def precompile(
         except OSError:
             pass  # only the next run's check is lost
     return reports
+
+
+def _job_report(job: CompileJob, code: int, result: Path, log: Path) -> CompileReport:
+    """The report of a finished worker from its result file, else from its exit code and the
+    last line it printed."""
+    try:
+        out = json.loads(result.read_text())
+        seconds = math.nan if out["seconds"] is None else float(out["seconds"])
+        return CompileReport(job, seconds, out.get("error"))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    try:
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        lines = []
+    last = f": {lines[-1].strip()[:300]}" if lines else ""
+    return CompileReport(job, math.nan, f"worker exited with code {code}{last}")
 
 
 def run_experiment(

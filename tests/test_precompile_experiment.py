@@ -5,6 +5,7 @@ the entry point's ``--compile-workers``."""
 from __future__ import annotations
 
 import csv
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,8 @@ import pytest
 from i2ris_torch.config import load_config
 from i2ris_torch.experiment import (
     CompileJob,
+    CompileReport,
+    _job_report,
     compile_jobs,
     make_run_dir,
     precompile,
@@ -82,6 +85,29 @@ def test_precompile_rejects_bad_arguments():
     with pytest.raises(ValueError, match="steps"):
         precompile(cfg, 1, steps=0)
     assert precompile(load_config(SMOKE), 2) == []  # nothing compiled, nothing started
+
+
+def test_a_failed_job_is_reported_not_raised(tmp_path, monkeypatch):
+    monkeypatch.setenv("I2RIS_TORCH_CACHE_DIR", str(tmp_path))
+    cfg = load_config(SMOKE, TINY)
+    (report,) = precompile(cfg, 1, jobs=[CompileJob("nope", 1, 1)])
+    assert report.job == CompileJob("nope", 1, 1)
+    assert report.error is not None and "ValueError" in report.error and "'nope'" in report.error
+    assert not precompiled(cfg)  # explicit jobs never write the config's marker
+
+
+def test_a_worker_that_died_is_reported_with_its_exit_code_and_last_line(tmp_path):
+    job = CompileJob("MPPI", 1, 1)
+    log = tmp_path / "0.log"
+    log.write_text("Traceback (most recent call last):\n  ...\nMemoryError\n\n")
+    report = _job_report(job, -9, tmp_path / "missing.json", log)
+    assert report.job == job and math.isnan(report.seconds)
+    assert report.error == "worker exited with code -9: MemoryError"
+    assert _job_report(job, 1, tmp_path / "missing.json", tmp_path / "no.log").error == \
+        "worker exited with code 1"
+    result = tmp_path / "0.json"
+    result.write_text('{"seconds": 2.5, "error": null}')
+    assert _job_report(job, 0, result, log) == CompileReport(job, 2.5, None)
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
