@@ -238,8 +238,10 @@ def compile_jobs(cfg: RunConfig) -> list[CompileJob]:
     overrides): its batched runs (references × repeats episodes per call, on
     ``experiment.threads`` threads, else the current count) and, with timing episodes, its
     single-episode timing runs (on ``timing_threads``). Every seed calls the same graphs.
-    Gradient-MPC jobs come first (their three graphs took 2-4x as long to generate as an
-    MPPI step's), then larger batches. Nothing is handed over, so there are no jobs, with the
+    A controller with the same type, model, target and (overridden) settings as an earlier
+    one makes no jobs of its own: it calls the same graphs. Gradient-MPC jobs come first
+    (their three graphs took 2-4x as long to generate as an MPPI step's), then larger
+    batches. Nothing is handed over, so there are no jobs, with the
     trace cache off (``I2RIS_TORCH_PRECOMPILE=0``) or for ``compile_mode: reduce-overhead``
     (CUDA graphs are recorded per process).
     """
@@ -254,11 +256,19 @@ def compile_jobs(cfg: RunConfig) -> list[CompileJob]:
     episodes = len(refs) * exp.repeats
     jobs: list[CompileJob] = []
     mpc_first: dict[CompileJob, bool] = {}
+    seen: set[str] = set()
     for spec in exp.controllers:
         base = cfg.mppi if spec.type == "mppi" else cfg.mpc
         ctrl = _with_overrides(base, dict(spec.overrides))
         if not ctrl.compile or ctrl.compile_mode == "reduce-overhead":
             continue
+        # The graphs depend on the controller's settings, its model and the target's shape,
+        # not on what the loop feeds back: a controller equal in those calls the graphs of
+        # an earlier one, which the run then loads (paper.yaml's MPPI and MPPI+estimate).
+        same = repr((spec.type, spec.model, spec.target, ctrl))
+        if same in seen:
+            continue
+        seen.add(same)
         wanted = [CompileJob(spec.name, episodes, batch_threads)]
         if exp.timing_episodes > 0:
             wanted.append(CompileJob(spec.name, 1, exp.timing_threads))

@@ -67,6 +67,16 @@ def test_compile_jobs_follow_compile_switches_timing_and_duplicates(monkeypatch)
         "{name: B, type: mppi}]",
     ])
     assert [j.controller for j in compile_jobs(cfg)] == ["A", "A"]
+    # paper.yaml's MPPI and MPPI+estimate differ only in what the loop feeds back: one set
+    # of graphs. A different target shape or setting makes graphs of its own.
+    cfg = load_config(SMOKE, [
+        "mppi.compile=true", "experiment.timing_episodes=0",
+        "experiment.controllers=[{name: A, type: mppi, feedback: measurement}, "
+        "{name: B, type: mppi, feedback: estimate, identifier_input: estimate}, "
+        "{name: C, type: mppi, target: preview}, "
+        "{name: D, type: mppi, overrides: {num_samples: 32}}]",
+    ])
+    assert [j.controller for j in compile_jobs(cfg)] == ["A", "C", "D"]
     # One episode per batch on the timing threads: the batch and timing runs share graphs.
     cfg = load_config(SMOKE, ["mppi.compile=true", "experiment.references=[star]",
                               "experiment.repeats=1"])
