@@ -175,8 +175,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
     args = parser.parse_args(argv)
-    if args.steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    for flag, value, low in (("--steps", args.steps, 1), ("--batch", args.batch, 0),
+                             ("--adam-iterations", args.adam_iterations, 1)):
+        if value < low:
+            print(f"error: {flag} must be >= {low}, got {value}", file=sys.stderr)
+            return 2
 
     from i2ris_torch.config import ControlLimits, MPCConfig, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost

@@ -265,9 +265,24 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --device cuda but torch.cuda.is_available() is False", file=sys.stderr)
         return 2
     default_threads = torch.get_num_threads()
-    threads = [default_threads if t == "default" else int(t) for t in args.threads.split(",")]
+    try:
+        threads = [default_threads if t == "default" else int(t)
+                   for t in args.threads.split(",")]
+    except ValueError:
+        threads = []
+    if not threads or min(threads) < 1:
+        print(f"error: --threads must be a comma list of positive integers or 'default', "
+              f"got {args.threads!r}", file=sys.stderr)
+        return 2
     if args.cases:
-        cases = [tuple(int(v) for v in c.split("x")) for c in args.cases.split(",")]
+        try:
+            cases = [tuple(int(v) for v in c.split("x")) for c in args.cases.split(",")]
+        except ValueError:
+            cases = []
+        if not cases or any(len(c) != 3 or min(c) < 1 for c in cases):
+            print(f"error: --cases must be a comma list of BxMxH with positive integers, "
+                  f"e.g. 1x20x20,1x4096x20; got {args.cases!r}", file=sys.stderr)
+            return 2
     else:
         cases = CPU_CASES + (GPU_EXTRA if device.type == "cuda" else [])
     modes = [("eager", False, "auto", True), ("compiled", True, "auto", True)]

@@ -32,6 +32,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="names of the config's controllers to run (default all)")
     parser.add_argument("--out", default="eval/results/throughput.json")
     args = parser.parse_args(argv)
+    for flag, values in (("--batches", args.batches), ("--steps", [args.steps]),
+                         ("--threads", [args.threads])):
+        if min(values) < 1:
+            print(f"error: {flag} must be >= 1, got {min(values)}", file=sys.stderr)
+            return 2
     torch.set_num_threads(args.threads)
 
     from i2ris_torch.config import ConfigError, load_config
@@ -45,6 +50,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     exp = cfg.experiment
+    names = [spec.name for spec in exp.controllers]
+    unknown = sorted(set(args.controllers or []) - set(names))
+    if unknown:
+        print(f"error: --controllers: {', '.join(unknown)} not in {args.config} "
+              f"(its controllers: {', '.join(names)})", file=sys.stderr)
+        return 2
     dtype = run_dtype(cfg)
     device = torch.device(exp.device)
     plant = build_plant(cfg).to(device)
