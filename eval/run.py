@@ -9,6 +9,9 @@ in a new folder.
 (``i2ris_torch.experiment.precompile``; same results, a faster first run). The default,
 ``auto``, does so with one process per CPU core (at most one per job) when this config's graphs
 were not precompiled with this package, torch and CPU before, and not at all on one core.
+``--batch-processes N`` runs the (controller, seed) batches in N processes at once, this one
+included (same results; the default, ``auto``, is one per core, at most one per batch;
+1: one after another). The single-episode timing runs always run alone, after them.
 Exit codes: 0 success, 2 bad input (one line on stderr; ``--debug`` shows the traceback),
 130 interrupted (finished results kept).
 """
@@ -47,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compile-workers", default="auto", metavar="N",
                         help="processes that compile the graphs before the run (0: none; "
                              "default auto: one per core on a first run)")
+    parser.add_argument("--batch-processes", default="auto", metavar="N",
+                        help="processes that run the batched episodes at once (1: one after "
+                             "another; default auto: one per core)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     args = parser.parse_args(argv)
@@ -61,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         from i2ris_torch.config import ConfigError, load_config
         from i2ris_torch.experiment import (
             RunInterrupted,
+            batch_processes,
             check_resume,
             compile_jobs,
             make_run_dir,
@@ -77,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     if workers_arg != "auto" and not (workers_arg.isdigit()):
         print(f"error: --compile-workers must be a whole number >= 0 or auto, got "
               f"{args.compile_workers!r}", file=sys.stderr)
+        return 2
+    procs_arg = str(args.batch_processes).strip()
+    if procs_arg != "auto" and not (procs_arg.isdigit() and int(procs_arg) >= 1):
+        print(f"error: --batch-processes must be a whole number >= 1 or auto, got "
+              f"{args.batch_processes!r}", file=sys.stderr)
         return 2
     try:
         if args.resume is not None:
@@ -130,11 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         from tqdm import tqdm
 
         exp = cfg.experiment
-        total = len(exp.controllers) * (exp.num_points - 1)
+        total = len(exp.controllers) * len(exp.seeds) * (exp.num_points - 1)
         bar = tqdm(total=total, unit="step", desc=cfg.name, file=sys.stderr)
         progress = bar.update
     try:
-        result = run_experiment(cfg, run_dir, progress=progress, resume=args.resume is not None)
+        procs = batch_processes(cfg, _cores()) if procs_arg == "auto" else int(procs_arg)
+        result = run_experiment(cfg, run_dir, progress=progress, resume=args.resume is not None,
+                                batch_processes=procs)
     except RunInterrupted as err:
         if bar is not None:
             bar.close()
@@ -156,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if bar is not None:
         bar.close()
+    for error in result.worker_errors:
+        print(f"batch worker failed ({error[:300]}); the run did that batch itself",
+              file=sys.stderr)
     print(result.table)
     print(f"run folder: {Path(result.run_dir)}")
     return 0

@@ -27,9 +27,14 @@ import hashlib
 import json
 import math
 import os
+import pickle
+import queue
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +60,7 @@ from .sim import SimResult, simulate
 from .trajectories import resolve_references
 
 __all__ = [
+    "BatchRunner",
     "CompileJob",
     "CompileReport",
     "RunInterrupted",
@@ -63,6 +69,7 @@ __all__ = [
     "precompile",
     "precompiled",
     "run_experiment",
+    "batch_processes",
     "validate_config",
     "check_resume",
     "make_run_dir",
@@ -92,6 +99,7 @@ class ExperimentResult:
     table: str = ""
     interrupted: bool = False
     compile_reports: list[CompileReport] = field(default_factory=list)
+    worker_errors: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -187,6 +195,174 @@ def _reference_batch(setup: _Setup, repeats: int) -> tuple[list[tuple[str, int]]
     ).to(setup.device)
     theta0 = torch.cat([setup.theta0[n] for n, _ in layout])
     return layout, reference, theta0
+
+
+class BatchRunner:
+    """The batched closed loops of one config, one (controller, seed) at a time.
+
+    Each call runs every reference × repeat of ``cfg.experiment`` as one batch of controller
+    ``experiment.controllers[index]`` on evaluation seed ``seed``. The plant, model and
+    references are prepared once; each controller's parts are built at its first call and
+    reused (every loop resets them). The result depends only on (controller, seed), so it is
+    the same in any process and in any order (:func:`run_experiment` with
+    ``batch_processes > 1`` hands jobs to ``python -m i2ris_torch.run_worker`` processes
+    that hold one of these each).
+    """
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg = cfg
+        self.setup = _prepare(cfg)
+        self.layout, self.reference, self.theta0 = _reference_batch(self.setup,
+                                                                    cfg.experiment.repeats)
+        self.parts: dict[int, LoopParts] = {}
+
+    def loop_parts(self, index: int) -> LoopParts:
+        """Controller, model, identifier and estimator of controller ``index`` (built once)."""
+        if index not in self.parts:
+            spec = self.cfg.experiment.controllers[index]
+            self.parts[index] = build_loop(spec, self.cfg, self.setup.model, self.setup.device,
+                                           self.setup.dtype)
+        return self.parts[index]
+
+    def run(self, index: int, seed: int,
+            on_step: Callable[[int], None] | None = None) -> SimResult:
+        """The batched loop of controller ``index`` on ``seed``; ``on_step(k)`` after step k."""
+        spec = self.cfg.experiment.controllers[index]
+        return _loop(spec, self.cfg, self.setup, self.loop_parts(index), self.reference,
+                     self.theta0, seed, on_step)
+
+    @staticmethod
+    def pack(sim: SimResult) -> dict[str, torch.Tensor]:
+        """``sim``'s tensors by field name (what ``torch.save`` writes; :meth:`unpack`)."""
+        return {f.name: getattr(sim, f.name) for f in fields(sim)}
+
+    @staticmethod
+    def unpack(path: str | Path) -> SimResult:
+        """The :class:`SimResult` that :meth:`pack` saved to ``path``."""
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        return SimResult(**data)
+
+
+def batch_processes(cfg: RunConfig, cores: int) -> int:
+    """Processes for the batched runs of ``cfg`` on ``cores`` CPU cores (``eval/run.py``'s
+    ``--batch-processes auto``): one per core, at most one per (controller, seed) batch, each
+    on ``experiment.threads`` threads (0: one per process here, which fills the cores);
+    one on a GPU, where the batches already run in parallel on the device."""
+    exp = cfg.experiment
+    if torch.device(exp.device).type != "cpu":
+        return 1
+    per = exp.threads if exp.threads > 0 else 1
+    return max(1, min(cores // per, len(exp.controllers) * len(exp.seeds)))
+
+
+class _BatchPool:
+    """Worker processes that take (controller index, seed index) batches from a shared queue.
+
+    One thread per worker feeds it jobs and reads its answers; the results (or the error,
+    for the caller to rerun the job itself) arrive on ``results``. Control steps the workers
+    report are counted and handed to the caller's progress callback from the main thread
+    (:meth:`take_steps`), so the callback never runs on another thread.
+    """
+
+    def __init__(self, cfg: RunConfig, workers: int, threads: int, jobs: queue.Queue[Any],
+                 folder: Path) -> None:
+        import threading
+
+        self.jobs = jobs
+        self.seeds = list(cfg.experiment.seeds)
+        self.results: queue.Queue[tuple[tuple[int, int], Path | None, str | None]] = (
+            queue.Queue())
+        self.folder = folder
+        self._lock = threading.Lock()
+        self._steps = 0
+        self._procs: list[subprocess.Popen[str]] = []
+        config = folder / "config.pkl"
+        config.write_bytes(pickle.dumps(cfg))
+        self._threads = []
+        for i in range(workers):
+            with (folder / f"worker{i}.log").open("w") as log:
+                proc = subprocess.Popen(
+                    [*RUN_WORKER_COMMAND, str(config), str(threads)], stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE, stderr=log, text=True, bufsize=1)
+            self._procs.append(proc)
+            thread = threading.Thread(target=self._serve, args=(i, proc), daemon=True)
+            self._threads.append(thread)
+            thread.start()
+
+    def alive(self) -> bool:
+        """Whether a worker thread still serves jobs."""
+        return any(t.is_alive() for t in self._threads)
+
+    def take_steps(self) -> int:
+        """Control steps the workers finished since the last call."""
+        with self._lock:
+            n, self._steps = self._steps, 0
+        return n
+
+    def _serve(self, i: int, proc: subprocess.Popen[str]) -> None:
+        assert proc.stdin is not None and proc.stdout is not None
+        try:
+            while True:
+                try:
+                    job = self.jobs.get_nowait()
+                except queue.Empty:
+                    break
+                path = self.folder / f"batch-{job[0]}-{job[1]}.pt"
+                error: str | None = None
+                try:
+                    proc.stdin.write(f"{job[0]} {self.seeds[job[1]]} {path}\n")
+                    proc.stdin.flush()
+                    error = "no answer"
+                    for line in proc.stdout:
+                        if line == f"{_WORKER_PREFIX}step\n":
+                            with self._lock:
+                                self._steps += 1
+                        elif line.startswith(f"{_WORKER_PREFIX}ok"):
+                            error = None
+                            break
+                        elif line.startswith(f"{_WORKER_PREFIX}error"):
+                            error = line[len(_WORKER_PREFIX) + 6:].strip()
+                            break
+                except Exception as err:  # noqa: BLE001 - the job goes back to the caller
+                    error = f"{type(err).__name__}: {err}"
+                if error == "no answer":
+                    error = f"worker exited with code {proc.wait()}{_last_line(i, self.folder)}"
+                self.results.put((job, None if error else path, error))
+                if error is not None and proc.poll() is not None:
+                    break  # a dead worker takes no more jobs; the caller runs them
+        finally:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+
+    def close(self, terminate: bool) -> None:
+        """Wait for the workers (``terminate``: stop them first)."""
+        for proc in self._procs:
+            if terminate and proc.poll() is None:
+                proc.terminate()
+        for proc in self._procs:
+            try:
+                proc.wait(timeout=None if not terminate else 30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for thread in self._threads:
+            thread.join(timeout=5)
+
+
+def _last_line(i: int, folder: Path) -> str:
+    try:
+        text = (folder / f"worker{i}.log").read_text(errors="replace")
+    except OSError:
+        return ""
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    return f": {lines[-1].strip()[:300]}" if lines else ""
+
+
+#: How :func:`run_experiment` starts a batch worker (arguments CONFIG.pkl THREADS follow).
+RUN_WORKER_COMMAND: tuple[str, ...] = (sys.executable, "-m", "i2ris_torch.run_worker")
+_WORKER_PREFIX = "i2ris:"
 
 
 # ------------------------------------------------------------------------------------------
@@ -355,11 +531,6 @@ def precompile(
         ValueError: ``workers`` or ``steps`` below 1.
         KeyboardInterrupt: after stopping every worker (they get the same Ctrl-C).
     """
-    import pickle
-    import subprocess
-    import sys
-    import tempfile
-
     if workers < 1:
         raise ValueError(f"precompile: workers must be at least 1, got {workers}")
     if steps < 1:
@@ -434,6 +605,7 @@ def run_experiment(
     progress: Callable[[int], None] | None = None,
     resume: bool = False,
     compile_workers: int = 0,
+    batch_processes: int = 1,
 ) -> ExperimentResult:
     """Run every controller of ``cfg.experiment`` on every evaluation seed; write the folder.
 
@@ -443,18 +615,30 @@ def run_experiment(
             earlier run folder of the same config (see :func:`check_resume`).
         logger: where TensorBoard data goes; default a TensorBoard logger in ``run_dir``
             when ``cfg.experiment.tensorboard`` is on, else nothing.
-        progress: called with the number of control steps just finished.
+        progress: called with the number of control steps just finished (from the calling
+            thread only).
         resume: keep the rows of every (controller, seed) whose episodes are all in
             ``results.csv`` and run only the others (results equal a run from scratch: each
             controller's random streams depend only on the seed). ``fig4.png`` is drawn only
             when every controller ran in this call.
+        compile_workers: first trace the run's graphs in this many processes
+            (:func:`precompile`); 0: none.
+        batch_processes: processes that run the (controller, seed) batches at once, this
+            one included (see :func:`batch_processes`); 1: one after another here. The
+            numbers do not change (each batch depends only on its controller and seed); the
+            batched time column is then measured with the other batches running beside it.
+            A batch whose worker fails runs here instead (``worker_errors`` says why). The
+            single-episode timing runs always run here, alone, after every batch.
 
     Raises:
         ConfigError: ``resume`` and the folder's ``config.yaml`` differs from ``cfg``.
         RunInterrupted: on KeyboardInterrupt, after writing every finished result.
+        ValueError: ``batch_processes`` below 1.
     """
     from .report import fig4, results_markdown
 
+    if batch_processes < 1:
+        raise ValueError(f"batch_processes must be at least 1, got {batch_processes}")
     run_dir = Path(run_dir)
     exp = cfg.experiment
     previous = check_resume(cfg, run_dir) if resume else []
@@ -465,51 +649,127 @@ def run_experiment(
     result = ExperimentResult(run_dir)
     csv_path = run_dir / "results.csv"
     ran_all = True
-    setup: _Setup | None = None
-    layout: list[tuple[str, int]] = []
+    runner: BatchRunner | None = None
     threads = torch.get_num_threads()
+    # Batches in the order of the config: controllers, then seeds (the rows' order).
+    order = [(ci, si) for ci in range(len(exp.controllers)) for si in range(len(exp.seeds))]
+    finished: dict[tuple[int, int], list[dict[str, Any]]] = {}
+    pool: _BatchPool | None = None
+    tmp: tempfile.TemporaryDirectory[str] | None = None
+
+    def finish(job: tuple[int, int], sim: SimResult) -> None:
+        assert runner is not None
+        spec, seed = exp.controllers[job[0]], exp.seeds[job[1]]
+        steps = sim.solve_time.numel()
+        batched_us = (float(sim.solve_time[min(_WARMUP_STEPS, steps - 1):].median())
+                      * 1e6 / len(runner.layout))
+        finished[job] = episode_rows(spec.name, sim, runner.layout, seed, batched_us)
+        # results.csv grows as each batch finishes, its rows always in the config's order.
+        result.rows = [r for j in order if j in finished for r in finished[j]]
+        write_results_csv(csv_path, result.rows)
+        if job[1] == 0:
+            result.sims[spec.name] = sim
+            log_episodes(logger, spec.name, sim, runner.layout, runner.reference)
+            logger.flush()
+
+    def flush_steps() -> None:
+        if progress is not None and pool is not None:
+            n = pool.take_steps()
+            if n:
+                progress(n)
+
+    def tick(_k: int) -> None:
+        if progress is not None:
+            progress(1 + (pool.take_steps() if pool is not None else 0))
+
+    def drain(block: bool, rerun: bool = True) -> None:
+        """Finish the batches the workers delivered (one when ``block``: waits for it); run
+        those they failed here (``rerun``)."""
+        while pool is not None and runner is not None:
+            try:
+                job, path, error = (pool.results.get(timeout=0.2) if block
+                                    else pool.results.get_nowait())
+            except queue.Empty:
+                flush_steps()
+                return
+            flush_steps()
+            sim: SimResult | None = None
+            if path is not None:
+                try:
+                    sim = BatchRunner.unpack(path)
+                except (OSError, RuntimeError, TypeError, ValueError, pickle.PickleError) as err:
+                    error = f"{type(err).__name__}: {err}"
+            if sim is None:
+                name = exp.controllers[job[0]].name
+                result.worker_errors.append(f"{name}, seed {exp.seeds[job[1]]}: {error}")
+                if not rerun:
+                    continue
+                sim = runner.run(job[0], exp.seeds[job[1]], tick)
+            finish(job, sim)
+            if block:
+                return
+
     try:
         if compile_workers > 0:
             result.compile_reports = precompile(cfg, compile_workers)
         if exp.threads > 0 and exp.threads != threads:
             torch.set_num_threads(exp.threads)
-        setup = _prepare(cfg)
-        layout, reference, theta0 = _reference_batch(setup, exp.repeats)
-        tick = (lambda _k: progress(1)) if progress is not None else None
-        timed: list[tuple[ControllerSpec, LoopParts, list[dict[str, Any]]]] = []
-        for spec in exp.controllers:
-            parts: LoopParts | None = None
-            for seed in exp.seeds:
-                kept = complete_rows(previous, spec.name, seed, layout, exp)
-                if kept is not None:
-                    # Resumed run: these episodes all finished before; keep them.
-                    result.rows.extend(kept)
-                    ran_all = False
-                    if progress is not None:
-                        progress(reference.shape[1] - 1)
-                    continue
-                if parts is None:
-                    parts = build_loop(spec, cfg, setup.model, setup.device, setup.dtype)
-                sim = _loop(spec, cfg, setup, parts, reference, theta0, seed, tick)
-                steps = sim.solve_time.numel()
-                batched_us = (float(sim.solve_time[min(_WARMUP_STEPS, steps - 1):].median())
-                              * 1e6 / len(layout))
-                rows = episode_rows(spec.name, sim, layout, seed, batched_us)
-                # results.csv grows as each batch finishes.
-                result.rows.extend(rows)
-                write_results_csv(csv_path, result.rows)
-                if seed == exp.seeds[0]:
-                    result.sims[spec.name] = sim
-                    log_episodes(logger, spec.name, sim, layout, reference)
-                    logger.flush()
-                    timed.append((spec, parts, rows))
+        runner = BatchRunner(cfg)
+        for job in order:
+            spec, seed = exp.controllers[job[0]], exp.seeds[job[1]]
+            kept = complete_rows(previous, spec.name, seed, runner.layout, exp)
+            if kept is not None:
+                # Resumed run: these episodes all finished before; keep them.
+                finished[job] = kept
+                ran_all = False
+                if progress is not None:
+                    progress(runner.reference.shape[1] - 1)
+        result.rows = [r for j in order if j in finished for r in finished[j]]
+        todo = [job for job in order if job not in finished]
+        jobs: queue.Queue[tuple[int, int]] = queue.Queue()
+        for job in todo:
+            jobs.put(job)
+        workers = min(batch_processes, len(todo)) - 1
+        if workers > 0:
+            tmp = tempfile.TemporaryDirectory(prefix="i2ris_batches_")
+            pool = _BatchPool(cfg, workers, torch.get_num_threads(), jobs, Path(tmp.name))
+
+        while True:  # this process takes batches from the queue like the workers
+            try:
+                job = jobs.get_nowait()
+            except queue.Empty:
+                break
+            finish(job, runner.run(job[0], exp.seeds[job[1]], tick))
+            drain(block=False)
+        while pool is not None and any(j not in finished for j in todo):
+            if not pool.alive() and pool.results.empty():
+                # Every worker ended without answering for these: run them here.
+                for job in [j for j in todo if j not in finished]:
+                    finish(job, runner.run(job[0], exp.seeds[job[1]], tick))
+                break
+            drain(block=True)
+        if pool is not None:
+            pool.close(terminate=False)
+            flush_steps()
         # Timing runs last and on timing_threads threads, set once: switching the thread
         # count back and forth slows small ops down for the rest of the process.
+        timed = [(exp.controllers[ci], runner.loop_parts(ci), finished[(ci, 0)])
+                 for ci in range(len(exp.controllers)) if (ci, 0) in todo]
         if exp.timing_episodes > 0 and timed:
-            _run_timing(cfg, setup, timed, csv_path, result.rows)
+            _run_timing(cfg, runner.setup, timed, csv_path, result.rows)
     except KeyboardInterrupt:
         result.interrupted = True
+        if pool is not None:
+            pool.close(terminate=True)
+            try:
+                drain(block=False, rerun=False)  # batches the workers finished before the stop
+            except KeyboardInterrupt:
+                pass
     finally:
+        if pool is not None:
+            pool.close(terminate=True)
+        if tmp is not None:
+            tmp.cleanup()
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
         if result.rows:
@@ -517,8 +777,8 @@ def run_experiment(
     result.table = results_markdown(cfg, result.rows, interrupted=result.interrupted)
     (run_dir / "results.md").write_text(result.table)
     all_ran = ran_all and len(result.sims) == len(exp.controllers)
-    if setup is not None and all_ran and exp.figures and not result.interrupted:
-        fig = fig4(setup.references, result.sims, layout)
+    if runner is not None and all_ran and exp.figures and not result.interrupted:
+        fig = fig4(runner.setup.references, result.sims, runner.layout)
         fig.savefig(run_dir / "fig4.png", dpi=120, bbox_inches="tight")
         logger.figure("figures/fig4", fig)
         import matplotlib.pyplot as plt
