@@ -325,7 +325,11 @@ class _BatchPool:
                             break
                 except Exception as err:  # noqa: BLE001 - the job goes back to the caller
                     error = f"{type(err).__name__}: {err}"
-                if error == "no answer":
+                    try:
+                        proc.wait(timeout=5)
+                    except subprocess.TimeoutExpired:
+                        pass
+                if error is not None and (error == "no answer" or proc.poll() is not None):
                     error = f"worker exited with code {proc.wait()}{_last_line(i, self.folder)}"
                 self.results.put((job, None if error else path, error))
                 if error is not None and proc.poll() is not None:

@@ -460,6 +460,7 @@ def test_sigint_keeps_finished_episodes_and_exits_130(tmp_path):
     controllers = ("[{name: MPPI, type: mppi, feedback: estimate, target: preview}, "
                    "{name: MPPI-big, type: mppi, overrides: {num_samples: 5000}}]")
     cmd = [sys.executable, str(RUN_PY), str(SMOKE), "--no-progress", "--out", str(run_dir),
+           "--batch-processes", "1",  # one after another (workers: test_batch_processes.py)
            "--set", "experiment.num_points=10", "--set", "experiment.timing_episodes=0",
            "--set", "experiment.tensorboard=false", "--set", "experiment.figures=false",
            "--set", f"experiment.controllers={controllers}"]
