@@ -245,14 +245,14 @@ class BatchRunner:
 
 def batch_processes(cfg: RunConfig, cores: int) -> int:
     """Processes for the batched runs of ``cfg`` on ``cores`` CPU cores (``eval/run.py``'s
-    ``--batch-processes auto``): one per core, at most one per (controller, seed) batch, each
-    on ``experiment.threads`` threads (0: one per process here, which fills the cores);
-    one on a GPU, where the batches already run in parallel on the device."""
+    ``--batch-processes auto``): as many as the cores hold at ``experiment.threads`` threads
+    each (0: torch's current count), at most one per (controller, seed) batch; one on a GPU,
+    where a batch already runs in parallel on the device."""
     exp = cfg.experiment
     if torch.device(exp.device).type != "cpu":
         return 1
-    per = exp.threads if exp.threads > 0 else 1
-    return max(1, min(cores // per, len(exp.controllers) * len(exp.seeds)))
+    per = exp.threads if exp.threads > 0 else torch.get_num_threads()
+    return max(1, min(cores // max(per, 1), len(exp.controllers) * len(exp.seeds)))
 
 
 class _BatchPool:
@@ -313,7 +313,8 @@ class _BatchPool:
                     proc.stdin.write(f"{job[0]} {self.seeds[job[1]]} {path}\n")
                     proc.stdin.flush()
                     error = "no answer"
-                    for line in proc.stdout:
+                    for raw in proc.stdout:
+                        line = raw[raw.rfind(_WORKER_PREFIX):] if _WORKER_PREFIX in raw else ""
                         if line == f"{_WORKER_PREFIX}step\n":
                             with self._lock:
                                 self._steps += 1

@@ -33,8 +33,11 @@ def main(argv: list[str]) -> int:
     if len(argv) != 2 or not argv[1].isdigit() or int(argv[1]) < 1:
         print("usage: python -m i2ris_torch.run_worker CONFIG.pkl THREADS", file=sys.stderr)
         return 2
-    # The protocol owns stdout: anything a library prints goes to stderr instead.
-    proto = os.fdopen(os.dup(sys.stdout.fileno()), "w")
+    # The protocol owns stdout: anything else written to it, by Python or by a C library or
+    # child process (a compiler) that inherits file descriptor 1, goes to stderr instead.
+    sys.stdout.flush()
+    proto = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
     sys.stdout = sys.stderr
     try:
         import torch

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 import i2ris_torch.experiment as experiment
 from i2ris_torch.config import load_config
@@ -130,7 +131,7 @@ def test_the_worker_answers_errors_and_rejects_bad_arguments(tmp_path):
     assert bad.returncode == 2 and "usage" in bad.stderr
 
 
-def test_batch_processes_auto():
+def test_batch_processes_auto(monkeypatch):
     cfg = load_config(SMOKE, SHORT)  # 2 controllers x 2 seeds, experiment.threads = 1
     assert batch_processes(cfg, 2) == 2
     assert batch_processes(cfg, 16) == 4
@@ -138,6 +139,11 @@ def test_batch_processes_auto():
     two = load_config(SMOKE, SHORT + ["experiment.threads=2"])
     assert batch_processes(two, 2) == 1
     assert batch_processes(two, 8) == 4
+    # experiment.threads = 0 keeps torch's count: the processes must not oversubscribe.
+    default = load_config(SMOKE, SHORT + ["experiment.threads=0"])
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 4)
+    assert batch_processes(default, 8) == 2
+    assert batch_processes(default, 2) == 1
     with pytest.raises(ValueError, match="batch_processes"):
         run_experiment(cfg, ".", batch_processes=0)
 
