@@ -171,8 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     if bar is not None:
         bar.close()
     for error in result.worker_errors:
-        print(f"batch worker failed ({error[:300]}); the run did that batch itself",
-              file=sys.stderr)
+        print(f"batch worker: {error[:300]} (the run did that work itself)", file=sys.stderr)
     print(result.table)
     print(f"run folder: {Path(result.run_dir)}")
     return 0

@@ -280,10 +280,16 @@ class _BatchPool:
         config.write_bytes(pickle.dumps(cfg))
         self._threads = []
         for i in range(workers):
-            with (folder / f"worker{i}.log").open("w") as log:
-                proc = subprocess.Popen(
-                    [*RUN_WORKER_COMMAND, str(config), str(threads)], stdin=subprocess.PIPE,
-                    stdout=subprocess.PIPE, stderr=log, text=True, bufsize=1)
+            try:
+                with (folder / f"worker{i}.log").open("w") as log:
+                    proc = subprocess.Popen(
+                        [*RUN_WORKER_COMMAND, str(config), str(threads)],
+                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True,
+                        bufsize=1)
+            except OSError:
+                if not self._procs:
+                    raise
+                break  # fewer workers: those that started serve the queue
             self._procs.append(proc)
             thread = threading.Thread(target=self._serve, args=(i, proc), daemon=True)
             self._threads.append(thread)
@@ -737,7 +743,12 @@ def run_experiment(
         workers = min(batch_processes, len(todo)) - 1
         if workers > 0:
             tmp = tempfile.TemporaryDirectory(prefix="i2ris_batches_")
-            pool = _BatchPool(cfg, workers, torch.get_num_threads(), jobs, Path(tmp.name))
+            try:
+                pool = _BatchPool(cfg, workers, torch.get_num_threads(), jobs, Path(tmp.name))
+            except (OSError, pickle.PickleError, ValueError) as err:
+                # No worker could start (or the config does not pickle): run them all here.
+                result.worker_errors.append(f"workers did not start: {type(err).__name__}: "
+                                            f"{err}")
 
         while True:  # this process takes batches from the queue like the workers
             try:

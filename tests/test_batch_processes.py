@@ -207,3 +207,12 @@ def test_sigint_to_the_run_stops_its_workers(tmp_path):
         for r in rows:
             counts[r["controller"]] = counts.get(r["controller"], 0) + 1
         assert set(counts.values()) <= {4}  # whole batches of 2 references x 2 repeats
+
+
+def test_workers_that_cannot_start_leave_the_run_to_this_process(sequential, tmp_path,
+                                                                  monkeypatch):
+    cfg, rows, _ = sequential
+    monkeypatch.setattr(experiment, "RUN_WORKER_COMMAND", (str(tmp_path / "no-such-python"),))
+    run = run_experiment(cfg, make_run_dir(tmp_path, "nostart"), batch_processes=2)
+    assert _table(run.run_dir) == rows
+    assert len(run.worker_errors) == 1 and "workers did not start" in run.worker_errors[0]
