@@ -56,6 +56,7 @@ from .results import (
     read_results_csv,
     write_results_csv,
 )
+from .run_worker import PREFIX as _WORKER_PREFIX
 from .sim import SimResult, simulate
 from .trajectories import resolve_references
 
@@ -327,8 +328,8 @@ class _BatchPool:
                         elif line.startswith(f"{_WORKER_PREFIX}ok"):
                             error = None
                             break
-                        elif line.startswith(f"{_WORKER_PREFIX}error"):
-                            error = line[len(_WORKER_PREFIX) + 6:].strip()
+                        elif line.startswith(f"{_WORKER_PREFIX}error "):
+                            error = line.removeprefix(f"{_WORKER_PREFIX}error ").strip()
                             break
                 except Exception as err:  # noqa: BLE001 - the job goes back to the caller
                     error = f"{type(err).__name__}: {err}"
@@ -337,7 +338,8 @@ class _BatchPool:
                     except subprocess.TimeoutExpired:
                         pass
                 if error is not None and (error == "no answer" or proc.poll() is not None):
-                    error = f"worker exited with code {proc.wait()}{_last_line(i, self.folder)}"
+                    error = (f"worker exited with code {proc.wait()}"
+                             f"{_last_log_line(self.folder / f'worker{i}.log')}")
                 self.results.put((job, None if error else path, error))
                 if error is not None and proc.poll() is not None:
                     break  # a dead worker takes no more jobs; the caller runs them
@@ -362,18 +364,17 @@ class _BatchPool:
             thread.join(timeout=5)
 
 
-def _last_line(i: int, folder: Path) -> str:
+def _last_log_line(log: Path) -> str:
+    """``": <last non-empty line of log>"`` (a worker's last words), or ``""``."""
     try:
-        text = (folder / f"worker{i}.log").read_text(errors="replace")
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return ""
-    lines = [ln for ln in text.splitlines() if ln.strip()]
     return f": {lines[-1].strip()[:300]}" if lines else ""
 
 
 #: How :func:`run_experiment` starts a batch worker (arguments CONFIG.pkl THREADS follow).
 RUN_WORKER_COMMAND: tuple[str, ...] = (sys.executable, "-m", "i2ris_torch.run_worker")
-_WORKER_PREFIX = "i2ris:"
 
 
 # ------------------------------------------------------------------------------------------
@@ -470,18 +471,15 @@ def _compile_job(cfg: RunConfig, job: CompileJob, steps: int) -> float:
     """Run ``steps`` control steps of ``job`` in this (worker) process; wall seconds."""
     start = time.perf_counter()
     torch.set_num_threads(job.threads)
-    specs = [s for s in cfg.experiment.controllers if s.name == job.controller]
-    if not specs:
+    names = [s.name for s in cfg.experiment.controllers]
+    if job.controller not in names:
         raise ValueError(f"precompile: no controller named {job.controller!r} in "
                          "experiment.controllers")
-    spec = specs[0]
-    setup = _prepare(cfg)
-    _, reference, theta0 = _reference_batch(setup, cfg.experiment.repeats)
-    if job.batch != reference.shape[0]:
-        reference, theta0 = reference[:job.batch], theta0[:job.batch]
-    parts = build_loop(spec, cfg, setup.model, setup.device, setup.dtype)
-    _loop(spec, cfg, setup, parts, reference[:, : steps + 1].contiguous(), theta0,
-          cfg.experiment.seeds[0], None)
+    index = names.index(job.controller)
+    runner = BatchRunner(cfg)
+    reference = runner.reference[: job.batch, : steps + 1].contiguous()
+    _loop(cfg.experiment.controllers[index], cfg, runner.setup, runner.loop_parts(index),
+          reference, runner.theta0[: job.batch], cfg.experiment.seeds[0], None)
     return time.perf_counter() - start
 
 
@@ -600,12 +598,7 @@ def _job_report(job: CompileJob, code: int, result: Path, log: Path) -> CompileR
         return CompileReport(job, seconds, out.get("error"))
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    try:
-        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
-    except OSError:
-        lines = []
-    last = f": {lines[-1].strip()[:300]}" if lines else ""
-    return CompileReport(job, math.nan, f"worker exited with code {code}{last}")
+    return CompileReport(job, math.nan, f"worker exited with code {code}{_last_log_line(log)}")
 
 
 def run_experiment(

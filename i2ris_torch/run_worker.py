@@ -5,7 +5,7 @@
 Serves the jobs its parent writes to stdin, one line each, ``CONTROLLER_INDEX SEED RESULT.pt``
 (an empty line or end of input ends it): runs that controller's batched closed loop of every
 reference × repeat on that evaluation seed, exactly as the parent would
-(:func:`i2ris_torch.experiment.batch_run`), on ``THREADS`` torch threads, and saves the
+(:meth:`i2ris_torch.experiment.BatchRunner.run`), on ``THREADS`` torch threads, and saves the
 :class:`~i2ris_torch.sim.SimResult` tensors to ``RESULT.pt``. On stdout it answers
 ``i2ris:step`` after every control step and ``i2ris:ok`` or ``i2ris:error Type: message`` after
 every job; other output goes to stderr. Exit code 0 at the end of input, 2 on bad arguments,
