@@ -589,15 +589,13 @@ def _open_storage(setup: StudySetup, fresh: bool = False) -> optuna.storages.RDB
 
 
 def _new_storage(setup: StudySetup) -> optuna.storages.RDBStorage:
-    import optuna
-
     kwargs: dict[str, Any] = {}
     if setup.storage.startswith("sqlite"):
         # Workers wait for each other's writes instead of failing on "database is locked".
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": 60}}
     try:
         with _quiet_optuna():
-            return optuna.storages.RDBStorage(
+            return _atomic_storage_class()(
                 setup.storage, heartbeat_interval=setup.heartbeat,
                 grace_period=3 * setup.heartbeat, **kwargs,
             )
@@ -605,6 +603,94 @@ def _new_storage(setup: StudySetup) -> optuna.storages.RDBStorage:
         detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise TuningError(f"--storage {_redact(setup.storage)}: cannot open the storage "
                           f"({type(err).__name__}: {detail})") from None
+
+
+class _HeldInterrupts:
+    """Where Ctrl-C waits: storage calls and Optuna's own steps, on the main thread.
+
+    Two hangs after Ctrl-C were reproduced with a SIGINT at a random moment of
+    ``study.optimize`` on SQLite with the heartbeat on:
+
+    - a ``KeyboardInterrupt`` raised inside SQLAlchemy (a commit, a fetch, the pool's reset
+      of a returned connection) can leave that connection inside a write transaction that
+      nothing ends; its lock then blocks every other connection, the heartbeat thread's
+      included, for the driver's 60 s timeout and again on every retry (one run in five);
+    - one raised while Optuna starts a trial's heartbeat thread leaves the thread running
+      with no one to stop it, and the process never exits (about one in 150).
+
+    Inside :class:`_Interrupts`, a SIGINT that arrives in a :meth:`hold` region (every
+    storage call, and a worker's whole ``study.optimize``) is therefore held until the
+    outermost region ends and raised then. The objective runs in :meth:`passing`, where
+    SIGINT raises at once (outside its storage calls), so a Ctrl-C never waits for a trial.
+    A second SIGINT while one is held raises at once (a call stuck on another process's
+    lock).
+    """
+
+    depth = 0
+    held: Callable[[], None] | None = None
+
+    @classmethod
+    @contextlib.contextmanager
+    def hold(cls) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield  # signals reach the main thread only
+            return
+        cls.depth += 1
+        try:
+            yield
+        finally:
+            cls.depth -= 1
+            if cls.depth == 0:
+                cls.release()
+
+    @classmethod
+    @contextlib.contextmanager
+    def passing(cls) -> Iterator[None]:
+        saved, cls.depth = cls.depth, 0
+        try:
+            cls.release()
+            yield
+        finally:
+            cls.depth = saved
+
+    @classmethod
+    def release(cls) -> None:
+        """Raise the held interrupt, if any."""
+        if cls.held is not None:
+            held, cls.held = cls.held, None
+            held()
+
+    @classmethod
+    def wrap(cls, fn: Callable[..., Any]) -> Callable[..., Any]:
+        import functools
+
+        @functools.wraps(fn)
+        def call(*args: Any, **kwargs: Any) -> Any:
+            with cls.hold():
+                return fn(*args, **kwargs)
+
+        return call
+
+
+_ATOMIC_STORAGE: type | None = None
+
+
+def _atomic_storage_class() -> type:
+    """``RDBStorage`` whose every method is one step for Ctrl-C (see :class:`_HeldInterrupts`)."""
+    global _ATOMIC_STORAGE
+    if _ATOMIC_STORAGE is None:
+        import inspect
+
+        from optuna.storages import RDBStorage
+
+        # Plain functions only: static and class methods keep their own binding.
+        methods = {name: _HeldInterrupts.wrap(member)
+                   for name in dir(RDBStorage)
+                   if (name == "__init__" or not name.startswith("__"))
+                   and isinstance(member := inspect.getattr_static(RDBStorage, name),
+                                  types.FunctionType)}
+        _ATOMIC_STORAGE = type("_AtomicRDBStorage", (RDBStorage,), methods)
+    return _ATOMIC_STORAGE
 
 
 @contextlib.contextmanager
@@ -933,7 +1019,12 @@ def _work(setup: StudySetup, stop_at: float | None,
                 def run(trial: optuna.Trial) -> Any:
                     lock.release()  # the trial exists now: other workers may count it
                     try:
-                        return objective(trial)
+                        with _HeldInterrupts.passing():
+                            return objective(trial)
+                    except KeyboardInterrupt:
+                        # Also one held from before the objective: raised on entering it.
+                        _mark_interrupted(setup, trial)
+                        raise
                     except Exception:
                         if not interrupts.seen:
                             raise
@@ -944,7 +1035,7 @@ def _work(setup: StudySetup, stop_at: float | None,
                         raise KeyboardInterrupt from None
 
                 try:
-                    with _quiet_optuna():
+                    with _quiet_optuna(), _HeldInterrupts.hold():
                         study.optimize(run, n_trials=1, catch=(Exception,), callbacks=[after])
                 except optuna.exceptions.UpdateFinishedTrialError:
                     pass  # marked FAIL as stale while it ran (a starved heartbeat): go on
@@ -1007,6 +1098,9 @@ class _Interrupts:
 
         def handler(signum: int, frame: Any) -> None:
             self.seen = True
+            if _HeldInterrupts.depth and _HeldInterrupts.held is None:
+                _HeldInterrupts.held = lambda: previous(signum, None)
+                return  # raised where the held region ends
             previous(signum, frame)
 
         signal.signal(signal.SIGINT, handler)
@@ -1016,6 +1110,7 @@ class _Interrupts:
         if self._previous is not None:
             signal.signal(signal.SIGINT, self._previous)
             self._previous = None
+        _HeldInterrupts.held = None  # only ever set inside a held region
 
 
 @contextlib.contextmanager

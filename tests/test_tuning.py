@@ -308,6 +308,98 @@ def test_killed_worker_leaves_a_usable_study(tmp_path):
     assert summary.counts == {"complete": 2, "pruned": 0, "fail": 1, "running": 0, "total": 3}
 
 
+def _sigint_self() -> None:
+    os.kill(os.getpid(), signal.SIGINT)
+
+
+@pytest.mark.skipif(os.name != "posix", reason="SIGINT to this process")
+def test_ctrl_c_inside_a_storage_call_waits_for_the_call(tmp_path, monkeypatch):
+    import optuna
+    from sqlalchemy.orm import Session
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    with tuning._quiet_optuna():
+        study = optuna.create_study(storage=tuning._atomic_storage_class()(url),
+                                    study_name="s")
+    commit, sent = Session.commit, []
+
+    def interrupted_commit(self):
+        if not sent:
+            sent.append(1)
+            _sigint_self()  # lands here, inside SQLAlchemy, before the write is committed
+        return commit(self)
+
+    monkeypatch.setattr(Session, "commit", interrupted_commit)
+    with pytest.raises(KeyboardInterrupt), tuning._Interrupts() as interrupts:
+        study.set_user_attr("x", 1)
+    monkeypatch.undo()
+    assert sent and interrupts.seen and tuning._HeldInterrupts.depth == 0
+    # The write landed and left no lock behind: a new connection that waits at most 1 s
+    # for the database can read and write it.
+    fresh = optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 1}})
+    again = optuna.load_study(study_name="s", storage=fresh)
+    assert again.user_attrs == {"x": 1}
+    again.set_user_attr("y", 2)
+
+
+@pytest.mark.skipif(os.name != "posix", reason="SIGINT to this process")
+def test_held_ctrl_c_is_raised_where_the_region_ends_or_the_objective_starts():
+    held = tuning._HeldInterrupts
+    reached = []
+    with pytest.raises(KeyboardInterrupt), tuning._Interrupts():
+        with held.hold():
+            with held.hold():
+                _sigint_self()
+                reached.append("inner")
+            reached.append("outer")  # held until the outermost region ends
+    assert reached == ["inner", "outer"]
+    with pytest.raises(KeyboardInterrupt), tuning._Interrupts(), held.hold():
+        _sigint_self()
+        with held.passing():
+            reached.append("objective")  # raised on entering the objective
+    with pytest.raises(KeyboardInterrupt), tuning._Interrupts(), held.hold(), held.passing():
+        _sigint_self()  # the objective itself is interrupted at once
+        reached.append("objective")
+    with pytest.raises(KeyboardInterrupt), tuning._Interrupts(), held.hold():
+        _sigint_self()
+        _sigint_self()  # a second Ctrl-C does not wait
+        reached.append("second")
+    assert reached == ["inner", "outer"] and held.depth == 0 and held.held is None
+
+
+@pytest.mark.skipif(os.name != "posix", reason="SIGINT to this process")
+def test_ctrl_c_while_the_heartbeat_thread_starts_leaves_no_thread(tmp_path, monkeypatch):
+    import threading
+
+    from optuna.storages._heartbeat import HeartbeatThread
+
+    def heartbeats() -> list[threading.Thread]:
+        return [t for t in threading.enumerate() if "_record_heartbeat" in t.name]
+
+    start = HeartbeatThread.start
+
+    def interrupted_start(self):
+        start(self)
+        _sigint_self()  # after the thread started, before optimize's `with` block is entered
+
+    setup = _setup(tmp_path / "h", n_trials=1, heartbeat=1)
+    monkeypatch.setattr(HeartbeatThread, "start", interrupted_start)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            tuning._work(setup, None, None, tensorboard=False)
+        monkeypatch.undo()
+        for t in heartbeats():
+            t.join(timeout=5)
+        assert not heartbeats()  # an orphaned one would keep the process from exiting
+    finally:
+        for t in heartbeats():  # without the fix: stop it by hand, or pytest never exits
+            t._args[2].set()  # type: ignore[attr-defined]
+    st = _states(tmp_path / "h" / "study.db")
+    assert [s for _, s, _ in st] == ["FAIL"]
+    user = tuning._load(setup, fresh=True).trials[0].user_attrs
+    assert user["error"] == "interrupted"
+
+
 @pytest.mark.skipif(os.name != "posix", reason="SIGINT to a subprocess")
 def test_ctrl_c_keeps_finished_trials_and_exits_130(tmp_path):
     out = tmp_path / "i"
