@@ -1175,19 +1175,23 @@ def _run_workers(setup: StudySetup, stop_at: float | None,
         signal.signal(signal.SIGINT, previous)
     study = _load(setup)
     try:
-        last = -1
-        while any(p.is_alive() for p in procs):
-            for p in procs:
-                p.join(timeout=0.5 / len(procs))
-            done = _count(study)[0]
-            if done != last:
-                # One TensorBoard writer (here) for every worker's trials, as they finish.
-                for t in study.get_trials(deepcopy=False):
-                    if t.state.is_finished():
-                        _log_trial_tensorboard(t, Path(setup.study_dir) / "tensorboard", setup)
-                if progress is not None:
-                    progress(StudyProgress(done, setup.n_trials, _best_value(study)))
-                last = done
+        # Ctrl-C waits for a storage read in progress (see _HeldInterrupts): a read cut short
+        # can keep its lock and stall the workers' last writes.
+        with _Interrupts():
+            last = -1
+            while any(p.is_alive() for p in procs):
+                for p in procs:
+                    p.join(timeout=0.5 / len(procs))
+                done = _count(study)[0]
+                if done != last:
+                    # One TensorBoard writer (here) for every worker's trials, as they finish.
+                    for t in study.get_trials(deepcopy=False):
+                        if t.state.is_finished():
+                            _log_trial_tensorboard(t, Path(setup.study_dir) / "tensorboard",
+                                                   setup)
+                    if progress is not None:
+                        progress(StudyProgress(done, setup.n_trials, _best_value(study)))
+                    last = done
     except KeyboardInterrupt:
         for p in procs:
             if p.is_alive() and p.pid is not None:
