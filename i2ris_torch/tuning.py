@@ -614,9 +614,10 @@ class _HeldInterrupts:
     - a ``KeyboardInterrupt`` raised inside SQLAlchemy (a commit, a fetch, the pool's reset
       of a returned connection) can leave that connection inside a write transaction that
       nothing ends; its lock then blocks every other connection, the heartbeat thread's
-      included, for the driver's 60 s timeout and again on every retry (one run in five);
+      included, for the driver's 60 s timeout and again on every retry (in 2 of 2 stress
+      runs, within the first 5-7 interrupted calls);
     - one raised while Optuna starts a trial's heartbeat thread leaves the thread running
-      with no one to stop it, and the process never exits (about one in 150).
+      with no one to stop it, and the process never exits (once in 160 calls).
 
     Inside :class:`_Interrupts`, a SIGINT that arrives in a :meth:`hold` region (every
     storage call, and a worker's whole ``study.optimize``) is therefore held until the
