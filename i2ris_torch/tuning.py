@@ -53,6 +53,7 @@ import contextlib
 import csv
 import dataclasses
 import difflib
+import functools
 import json
 import math
 import multiprocessing
@@ -663,8 +664,6 @@ class _HeldInterrupts:
 
     @classmethod
     def wrap(cls, fn: Callable[..., Any]) -> Callable[..., Any]:
-        import functools
-
         @functools.wraps(fn)
         def call(*args: Any, **kwargs: Any) -> Any:
             with cls.hold():
@@ -888,10 +887,6 @@ def _objective(setup: StudySetup) -> Callable[[optuna.Trial], Any]:
             return evaluate(trial)
         except optuna.TrialPruned:
             raise
-        except KeyboardInterrupt:
-            with contextlib.suppress(Exception):
-                trial.set_user_attr("error", "interrupted")
-            raise
         except Exception as err:
             # Kept with the trial (study.csv) and the study goes on: the trial is FAIL.
             trial.set_user_attr("error", f"{type(err).__name__}: {err}")
@@ -1023,7 +1018,7 @@ def _work(setup: StudySetup, stop_at: float | None,
                         with _HeldInterrupts.passing():
                             return objective(trial)
                     except KeyboardInterrupt:
-                        # Also one held from before the objective: raised on entering it.
+                        # In the objective, or held from before it and raised on entering it.
                         _mark_interrupted(setup, trial)
                         raise
                     except Exception:
