@@ -1,7 +1,7 @@
 """Latency of one MPPI control step (docs/method.md §5) against ``pytorch_mppi.MPPI``.
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
-                              [--models identifier,user_mlp] [--exact-tanh]
+                              [--models identifier,user_mlp] [--exact-tanh] [--matvec-ab]
                               [--out eval/results/bench_mppi.json]
 
 Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
@@ -27,6 +27,10 @@ Every case runs with two dynamics (``--models``): the shipped identifier and ``u
 user's own ``nn.Module`` written in this script (:class:`UserMLP`), so that the numbers show
 whether a model the library has never seen stays on the fast path.
 
+``--matvec-ab`` replaces the table by an A/B of ``MPPIConfig.inline_matvec``: the compiled
+step with it on (the default) and off, and pytorch_mppi, interleaved in rounds within one
+process (per thread count), so that the machine's drift falls on all three alike.
+
 Prints a Markdown table and writes JSON (settings, medians, compile times, targets).
 """
 
@@ -40,6 +44,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -117,16 +122,18 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
     return x, target
 
 
-def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.device,
-          compile_: bool, mode: str, fast_tanh: bool, args: argparse.Namespace
-          ) -> dict[str, Any]:
+def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch.device,
+               compile_: bool, mode: str, fast_tanh: bool, inline_matvec: bool = True
+               ) -> tuple[Callable[[], Any], float, bool]:
+    """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
+    compile time is returned) and whether it runs compiled."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mppi import MPPI
 
     cfg = MPPIConfig(num_samples=samples, horizon=horizon, temperature=LAMBDA,
                      noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode,
-                     fast_tanh=fast_tanh)
+                     fast_tanh=fast_tanh, inline_matvec=inline_matvec)
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
     x, target = _inputs(batch, device)
@@ -135,10 +142,16 @@ def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.devi
     ctrl(x, target, generator=g)
     _sync(device)
     first = time.perf_counter() - t0
-    median, reps = _median_us(lambda: ctrl(x, target, generator=g), device, args.min_reps,
-                              args.max_reps, args.min_time)
-    return {"us": median, "reps": reps, "first_call_s": first,
-            "compiled": ctrl.compiled if compile_ else False}
+    return (lambda: ctrl(x, target, generator=g)), first, ctrl.compiled if compile_ else False
+
+
+def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.device,
+          compile_: bool, mode: str, fast_tanh: bool, args: argparse.Namespace
+          ) -> dict[str, Any]:
+    step, first, compiled = _ours_step(model, batch, samples, horizon, device, compile_, mode,
+                                       fast_tanh)
+    median, reps = _median_us(step, device, args.min_reps, args.max_reps, args.min_time)
+    return {"us": median, "reps": reps, "first_call_s": first, "compiled": compiled}
 
 
 def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.device,
@@ -161,7 +174,7 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
         U = samples_innermost_layout(U)
     cfg = MPPIConfig()
     fn = CompiledFunction(rollout, f"bench-rollout-{model}", mode=cfg.compile_mode,
-                          fast_tanh=cfg.fast_tanh)
+                          fast_tanh=cfg.fast_tanh, inline_matvec=True)
     with torch.no_grad():
         fn(dyn, x, U)
         median, reps = _median_us(lambda: fn(dyn, x, U), device, args.min_reps,
@@ -169,8 +182,9 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
     return {"us": median, "reps": reps, "compiled": fn.compiled}
 
 
-def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.device,
-          args: argparse.Namespace) -> dict[str, Any]:
+def _peer_step(model: str, batch: int, samples: int, horizon: int, device: torch.device
+               ) -> Callable[[], None]:
+    """``pytorch_mppi``'s step for the row's B episodes (one controller each, a Python loop)."""
     import pytorch_mppi
 
     # Every episode has the same weights (pretrained identifier, or the user's module).
@@ -205,9 +219,71 @@ def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.devi
             for b, c in enumerate(ctrls):
                 c.command(x[b])
 
+    return step
+
+
+def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.device,
+          args: argparse.Namespace) -> dict[str, Any]:
+    step = _peer_step(model, batch, samples, horizon, device)
     median, reps = _median_us(step, device, max(1, args.min_reps // max(1, batch // 8)),
                               args.max_reps, args.min_time)
     return {"us": median, "reps": reps}
+
+
+def _matvec_ab(n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
+               args: argparse.Namespace) -> list[dict[str, Any]]:
+    """``--matvec-ab``: the compiled step with ``inline_matvec`` on (the default) and off, and
+    pytorch_mppi, interleaved: rounds of ~0.1 s blocks of each in turn, so that the machine's
+    drift over minutes falls on all three alike. Medians over all calls."""
+    rows = []
+    rounds = 3 if args.quick else 12
+    for model in args.models:
+        for B, M, H in cases:
+            on, first_on, comp_on = _ours_step(model, B, M, H, device, True, "auto", True, True)
+            off, first_off, comp_off = _ours_step(model, B, M, H, device, True, "auto", True,
+                                                  False)
+            fns: dict[str, Callable[[], Any]] = {"matvec_on": on, "matvec_off": off}
+            if not args.no_peer:
+                fns["pytorch_mppi"] = _peer_step(model, B, M, H, device)
+            block: dict[str, int] = {}
+            for name, fn in fns.items():
+                fn()
+                t0 = time.perf_counter()
+                fn()
+                _sync(device)
+                block[name] = max(2, int(0.1 / max(time.perf_counter() - t0, 1e-6)))
+            times: dict[str, list[float]] = {name: [] for name in fns}
+            for _ in range(rounds):
+                for name, fn in fns.items():
+                    for _ in range(block[name]):
+                        t0 = time.perf_counter()
+                        fn()
+                        _sync(device)
+                        times[name].append(time.perf_counter() - t0)
+            row: dict[str, Any] = {"model": model, "threads": n_threads, "B": B, "M": M,
+                                   "H": H, "first_call_s": {"on": first_on, "off": first_off},
+                                   "compiled": comp_on and comp_off}
+            for name, ts in times.items():
+                row[name] = {"us": statistics.median(ts) * 1e6, "reps": len(ts)}
+            rows.append(row)
+            print(f"done matvec A/B {model} threads={n_threads} B={B} M={M} H={H}",
+                  file=sys.stderr, flush=True)
+    return rows
+
+
+def _matvec_table(rows: list[dict[str, Any]]) -> str:
+    head = ["model", "threads", "B", "M", "H", "inline_matvec on [µs]", "off [µs]", "off / on",
+            "pytorch_mppi [µs]", "speed-up on", "speed-up off"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        on, off = r["matvec_on"]["us"], r["matvec_off"]["us"]
+        peer = r["pytorch_mppi"]["us"] if "pytorch_mppi" in r else None
+        lines.append("| " + " | ".join([
+            r["model"], str(r["threads"]), str(r["B"]), str(r["M"]), str(r["H"]),
+            _fmt(on) + ("" if r["compiled"] else " (eager!)"), _fmt(off), f"{off / on:.2f}",
+            _fmt(peer), f"{peer / on:.1f}x" if peer else "n/a",
+            f"{peer / off:.1f}x" if peer else "n/a"]) + " |")
+    return "\n".join(lines)
 
 
 def _measure(n_threads: int, cases: list[tuple[int, ...]],
@@ -246,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-peer", action="store_true", help="skip pytorch_mppi")
     parser.add_argument("--exact-tanh", action="store_true",
                         help="add a column compiled with fast_tanh=False (Sleef's tanh)")
+    parser.add_argument("--matvec-ab", action="store_true",
+                        help="instead of the table: the compiled step with inline_matvec on and "
+                             "off and pytorch_mppi, interleaved in one process")
     parser.add_argument("--models", default=",".join(MODELS),
                         help="comma list of dynamics: 'identifier' (the shipped RBF identifier) "
                              "and/or 'user_mlp' (a user's own nn.Module, defined here)")
@@ -299,7 +378,8 @@ def main(argv: list[str] | None = None) -> int:
             # (even equal to the default) made aten::exp on 400 elements take ~7 ms per call
             # on this machine (the VML kernels then thread tiny arrays).
             torch.set_num_threads(threads[0])
-        rows = _measure(threads[0], cases, modes, device, args)
+        rows = (_matvec_ab(threads[0], cases, device, args) if args.matvec_ab
+                else _measure(threads[0], cases, modes, device, args))
         Path(args.out).write_text(json.dumps(rows))
         return 0
     # One fresh process per thread count: switching torch.set_num_threads inside a process
@@ -314,10 +394,17 @@ def main(argv: list[str] | None = None) -> int:
             cmd += ["--quick"] if args.quick else []
             cmd += ["--no-peer"] if args.no_peer else []
             cmd += ["--exact-tanh"] if args.exact_tanh else []
+            cmd += ["--matvec-ab"] if args.matvec_ab else []
             cmd += ["--models", ",".join(args.models)]
             cmd += ["--cases", ",".join("x".join(map(str, c)) for c in cases)]
             subprocess.run(cmd, check=True)
             rows += json.loads(part.read_text())
+
+    if args.matvec_ab:
+        table = _matvec_table(rows)
+        print(table)
+        return _write(args, {"benchmark": "mppi_step_inline_matvec_ab", "rows": rows,
+                             "table_markdown": table}, device, default_threads)
 
     head = ["model", "threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
     if device.type == "cuda":
@@ -365,8 +452,15 @@ def main(argv: list[str] | None = None) -> int:
         if gpu:
             targets[f"{model}: (4096,1024,20) <= 2 ms on GPU"] = min(
                 gpu[m]["us"] for m in fast) <= 2000
+    return _write(args, {"benchmark": "mppi_step", "rows": rows, "targets_met": targets,
+                         "table_markdown": table}, device, default_threads)
+
+
+def _write(args: argparse.Namespace, result: dict[str, Any], device: torch.device,
+           default_threads: int) -> int:
+    """Write the JSON: the machine and settings, then ``result`` (rows, table, ...)."""
     out = {
-        "benchmark": "mppi_step",
+        "benchmark": result.pop("benchmark"),
         "device": str(device),
         "device_name": (torch.cuda.get_device_name(device) if device.type == "cuda"
                         else platform.processor() or platform.machine()),
@@ -378,9 +472,7 @@ def main(argv: list[str] | None = None) -> int:
                      "Q": Q, "R": R, "Q_H": QH, "dtype": "float32",
                      "dynamics": {"identifier": "RBFIdentifier.pretrained() (N=10, D=2)",
                                   "user_mlp": UserMLP.__doc__.split(".")[0]}},
-        "rows": rows,
-        "targets_met": targets,
-        "table_markdown": table,
+        **result,
     }
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -396,7 +396,13 @@ class MPPIConfig(_Validated):
     below ``2e-7`` in float32 (measured 1.8e-7 against 6e-8 for the vector ``tanh``), but the
     result is 0 for ``|x|`` below about ``9e-8``, where ``tanh(x) = x`` (relative error 1):
     ``False`` for a model that needs ``tanh`` of tiny inputs to relative precision
-    (docs/method.md §5).
+    (docs/method.md §5). ``inline_matvec`` (default on; compiled CPU code only): inductor
+    writes a matrix product whose first operand has one row (a user's ``nn.Linear`` in the
+    rollout of the returned sequence, which runs one row per episode) as a product and a sum
+    fused with the code around it, instead of a GEMM call of a few µs fixed cost; products of
+    several rows (the samples' rollout) are left as they are. Measured (``eval/bench_mppi.py
+    --matvec-ab``, a ``tanh`` MLP of ``nn.Linear`` layers, (1, 20, 20), one thread): the step
+    ~20% faster, with the same ``U`` and ``predicted`` (docs/method.md §5, one-row products).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):
@@ -440,6 +446,7 @@ class MPPIConfig(_Validated):
     compile: bool = True
     compile_mode: CompileMode = "auto"
     fast_tanh: bool = True
+    inline_matvec: bool = True
     noise_adaptation: float = _num(0.0, ge=0.0, le=1.0)
     noise_adaptation_center: Literal["new", "old"] = "new"
     noise_std_min: float = _num(0.002, gt=0.0)

@@ -49,6 +49,23 @@ CACHE_DIR_ENV = "I2RIS_TORCH_CACHE_DIR"
 #: ``2 / (1 + exp(-2x)) - 1`` in vectorised CPU code instead of Sleef's 1-ULP ``tanh``.
 FAST_TANH_OPTION = "cpp.use_decompose_tanh"
 
+#: Inductor's post-grad pass that writes a matrix product of one row (CPU: ``mm``/``addmm``
+#: with a first operand of one row, ``bmm`` of batch one; inductor's own thresholds) as a
+#: product and a sum, which fuse with the code around them instead of a GEMM call
+#: (``inline_matvec`` of :func:`compile_candidates`).
+MATVEC_PASS = "decompose_mm_pass"
+
+
+def _matvec_options() -> dict[str, Any]:
+    """The inductor setting that turns :data:`MATVEC_PASS` on, beside the user's own
+    ``post_grad_fusion_options`` (a setting in ``torch.compile``'s options replaces the
+    global one for that graph, so the global passes are carried over)."""
+    from torch._inductor import config as inductor_config
+
+    passes = dict(inductor_config.post_grad_fusion_options)
+    passes.setdefault(MATVEC_PASS, {})
+    return {"post_grad_fusion_options": passes}
+
 
 def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
     """``candidate`` with inductor settings added; a ``mode`` becomes its options (torch.compile
@@ -64,8 +81,8 @@ def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) 
     return out
 
 
-def compile_candidates(mode: str | None, device_type: str,
-                       fast_tanh: bool = False) -> list[dict[str, Any]]:
+def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = False,
+                       inline_matvec: bool = False) -> list[dict[str, Any]]:
     """``torch.compile`` keyword sets to try, best first.
 
     ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
@@ -82,10 +99,16 @@ def compile_candidates(mode: str | None, device_type: str,
     every setting: a vector ``exp`` and a division instead of Sleef's ``tanh``, which took most
     of a ``tanh`` MLP's rollout (``docs/method.md`` §5). Other devices ignore it.
 
+    ``inline_matvec`` on CPU adds inductor's pass :data:`MATVEC_PASS` to every setting: a
+    product of one row by a matrix (an ``nn.Linear`` on one sample, as in MPPI's rollout of
+    the returned sequence) is then fused into the loops around it instead of a GEMM call of
+    ~2-3 µs fixed cost (``docs/method.md`` §5, one-row products). Other devices ignore it.
+
     Args:
         mode: ``"auto"``, ``None`` or a ``torch.compile`` mode (e.g. ``"reduce-overhead"``).
         device_type: ``"cpu"``, ``"cuda"``, ...
         fast_tanh: decomposed ``tanh`` on CPU.
+        inline_matvec: one-row matrix products inlined on CPU.
 
     Returns:
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
@@ -98,6 +121,8 @@ def compile_candidates(mode: str | None, device_type: str,
         plain = [{"mode": mode}]
     if fast_tanh and device_type == "cpu":
         plain = [_with_inductor_options(c, {FAST_TANH_OPTION: True}) for c in plain]
+    if inline_matvec and device_type == "cpu":
+        plain = [_with_inductor_options(c, _matvec_options()) for c in plain]
     if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
         return plain
     return [{**plain[0], "precompile": True}, *plain]
@@ -462,6 +487,8 @@ class CompiledFunction:
         mode: see :func:`compile_candidates`; with ``share_with`` and no mode, that
             instance's.
         fast_tanh: see :func:`compile_candidates`; ``None``: ``share_with``'s, else False.
+        inline_matvec: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
+            False.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -475,6 +502,7 @@ class CompiledFunction:
         settings: Mapping[str, Any] | None = None,
         mode: str | None = None,
         fast_tanh: bool | None = None,
+        inline_matvec: bool | None = None,
         enabled: bool = True,
         share_with: CompiledFunction | None = None,
     ) -> None:
@@ -485,6 +513,9 @@ class CompiledFunction:
                                  else mode)
         self.fast_tanh: bool = (bool(fast_tanh) if fast_tanh is not None
                                 else share_with.fast_tanh if share_with is not None else False)
+        self.inline_matvec: bool = (
+            bool(inline_matvec) if inline_matvec is not None
+            else share_with.inline_matvec if share_with is not None else False)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.
@@ -509,7 +540,8 @@ class CompiledFunction:
         entry = self._compiled.get(device_type)
         if entry is not None and entry[0] >= start:
             return entry[1]
-        candidates = compile_candidates(self.mode, device_type, self.fast_tanh)
+        candidates = compile_candidates(self.mode, device_type, self.fast_tanh,
+                                        self.inline_matvec)
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)

@@ -342,7 +342,7 @@ class MPPI(ControllerBase):
         self._step = CompiledFunction(mppi_step, "MPPI",
                                       settings={**settings, "samples_innermost": layout},
                                       mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh,
-                                      enabled=cfg.compile)
+                                      inline_matvec=cfg.inline_matvec, enabled=cfg.compile)
         # `auto` on several threads keeps the row-major step (docs/method.md §5): chosen per
         # call, since the thread count can change after construction.
         self._step_threads = self._step

@@ -304,6 +304,49 @@ def test_compile_candidates(monkeypatch):
     monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
     assert compile_candidates("auto", "cpu", fast_tanh=True)[0] == {
         "options": {"cpp_wrapper": True, **tanh}, "precompile": True}
+    # inline_matvec: inductor's one-row matrix-product pass in every CPU setting, beside the
+    # user's own global post-grad passes (an option replaces the global setting per graph).
+    from torch._inductor import config as inductor_config
+    matvec = {"post_grad_fusion_options": {"decompose_mm_pass": {}}}
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    assert compile_candidates("auto", "cpu", inline_matvec=True) == [
+        {"options": {"cpp_wrapper": True, **matvec}}, {"options": matvec}]
+    assert compile_candidates("auto", "cpu", fast_tanh=True, inline_matvec=True)[1] == {
+        "options": {**tanh, **matvec}}
+    assert compile_candidates("auto", "cuda", inline_matvec=True) == [{}]
+    with inductor_config.patch(post_grad_fusion_options={"batch_linear_post_grad": {}}):
+        mine = compile_candidates(None, "cpu", inline_matvec=True)
+    assert mine == [{"options": {"post_grad_fusion_options": {
+        "batch_linear_post_grad": {}, "decompose_mm_pass": {}}}}]
+
+
+def _linear_rows(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    return m(x)
+
+
+@pytest.mark.parametrize("inline, rows, inlined", [(True, 1, 2), (False, 1, 0), (True, 8, 0)])
+def test_inline_matvec_writes_one_row_linear_layers_as_products_and_sums(
+        monkeypatch, inline, rows, inlined):
+    """With ``inline_matvec`` inductor writes each ``nn.Linear`` on one row (MPPI's rollout of
+    the returned sequence) as a product and a sum instead of a GEMM call, and leaves products
+    of several rows alone; the numbers are the eager ones to rounding (float64)."""
+    from torch._dynamo.utils import counters
+    from torch._functorch import config as functorch_config
+    from torch._inductor import config as inductor_config
+
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    torch.manual_seed(0)
+    mlp = nn.Sequential(nn.Linear(4, 32), nn.Tanh(), nn.Linear(32, 2)).double()
+    x = torch.randn(rows, 4, dtype=F64)
+    fn = CompiledFunction(_linear_rows, "Toy", inline_matvec=inline)
+    # Caches off: a graph found in inductor's cache would skip the passes and their count.
+    with inductor_config.patch(fx_graph_cache=False), \
+            functorch_config.patch(enable_autograd_cache=False), torch.no_grad():
+        counters.clear()
+        out = fn(mlp, x)
+        found = counters["inductor"]["decompose_addmm"]
+    assert fn.compiled and found == inlined
+    torch.testing.assert_close(out, mlp(x), rtol=1e-12, atol=1e-12)
 
 
 def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):

@@ -660,6 +660,8 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     # each with the decomposed tanh (fast_tanh, default on)
     assert not ctrl.compiled and len(calls) == 3
     assert all(c["options"]["cpp.use_decompose_tanh"] for c in calls)
+    # and inductor's one-row matrix-product pass (the rollout of the returned sequence)
+    assert all("decompose_mm_pass" in c["options"]["post_grad_fusion_options"] for c in calls)
     calls.clear()
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=True, fast_tanh=False),
