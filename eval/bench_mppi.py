@@ -174,7 +174,7 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
         U = samples_innermost_layout(U)
     cfg = MPPIConfig()
     fn = CompiledFunction(rollout, f"bench-rollout-{model}", mode=cfg.compile_mode,
-                          fast_tanh=cfg.fast_tanh, inline_matvec=True)
+                          fast_tanh=cfg.fast_tanh, inline_matvec=cfg.inline_matvec)
     with torch.no_grad():
         fn(dyn, x, U)
         median, reps = _median_us(lambda: fn(dyn, x, U), device, args.min_reps,

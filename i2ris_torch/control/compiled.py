@@ -119,10 +119,14 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
         plain = [{"options": {"cpp_wrapper": True}}, {}] if device_type == "cpu" else [{}]
     else:
         plain = [{"mode": mode}]
-    if fast_tanh and device_type == "cpu":
-        plain = [_with_inductor_options(c, {FAST_TANH_OPTION: True}) for c in plain]
-    if inline_matvec and device_type == "cpu":
-        plain = [_with_inductor_options(c, _matvec_options()) for c in plain]
+    extra: dict[str, Any] = {}
+    if device_type == "cpu":
+        if fast_tanh:
+            extra[FAST_TANH_OPTION] = True
+        if inline_matvec:
+            extra.update(_matvec_options())
+    if extra:
+        plain = [_with_inductor_options(c, extra) for c in plain]
     if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
         return plain
     return [{**plain[0], "precompile": True}, *plain]
