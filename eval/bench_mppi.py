@@ -1,7 +1,8 @@
 """Latency of one MPPI control step (docs/method.md §5) against ``pytorch_mppi.MPPI``.
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
-                              [--models identifier,user_mlp] [--exact-tanh] [--matvec-ab]
+                              [--models identifier,user_mlp] [--exact-tanh]
+                              [--matvec-ab | --layout-ab]
                               [--out eval/results/bench_mppi.json]
 
 Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
@@ -30,6 +31,9 @@ whether a model the library has never seen stays on the fast path.
 ``--matvec-ab`` replaces the table by an A/B of ``MPPIConfig.inline_matvec``: the compiled
 step with it on (the default) and off, and pytorch_mppi, interleaved in rounds within one
 process (per thread count), so that the machine's drift falls on all three alike.
+``--layout-ab`` does the same for the samples-innermost states and costs after the rollout
+(``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with ``M >= 64`` and the
+identifier use that layout, the others compile the same step twice).
 
 Prints a Markdown table and writes JSON (settings, medians, compile times, targets).
 """
@@ -123,19 +127,28 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
 
 
 def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch.device,
-               compile_: bool, mode: str, fast_tanh: bool, inline_matvec: bool = True
-               ) -> tuple[Callable[[], Any], float, bool]:
+               compile_: bool, mode: str, fast_tanh: bool, inline_matvec: bool = True,
+               costs_innermost: bool = True) -> tuple[Callable[[], Any], float, bool]:
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
-    compile time is returned) and whether it runs compiled."""
+    compile time is returned) and whether it runs compiled. ``costs_innermost=False``
+    compiles the step with the states and costs row-major after a samples-innermost rollout
+    (``mppi_step``'s A/B switch, the layout before 2026-12-21)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
+    from i2ris_torch.control.compiled import CompiledFunction
     from i2ris_torch.control.cost import QuadraticCost
-    from i2ris_torch.control.mppi import MPPI
+    from i2ris_torch.control.mppi import MPPI, mppi_step
 
     cfg = MPPIConfig(num_samples=samples, horizon=horizon, temperature=LAMBDA,
                      noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode,
                      fast_tanh=fast_tanh, inline_matvec=inline_matvec)
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
+    if not costs_innermost:
+        own = ctrl._step
+        ctrl._step = ctrl._step_threads = CompiledFunction(
+            mppi_step, "MPPI", settings={**own.settings, "costs_innermost": False},
+            mode=own.mode, fast_tanh=own.fast_tanh, inline_matvec=own.inline_matvec,
+            enabled=compile_)
     x, target = _inputs(batch, device)
     g = torch.Generator(device=device).manual_seed(0)
     t0 = time.perf_counter()
@@ -230,19 +243,28 @@ def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.devi
     return {"us": median, "reps": reps}
 
 
-def _matvec_ab(n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
-               args: argparse.Namespace) -> list[dict[str, Any]]:
-    """``--matvec-ab``: the compiled step with ``inline_matvec`` on (the default) and off, and
-    pytorch_mppi, interleaved: rounds of ~0.1 s blocks of each in turn, so that the machine's
-    drift over minutes falls on all three alike. Medians over all calls."""
+#: The A/B runs: (flag, JSON key prefix, what is switched, _ours_step keyword).
+AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
+            "layout": ("costs innermost", "costs_innermost")}
+
+
+def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
+        args: argparse.Namespace) -> list[dict[str, Any]]:
+    """``--matvec-ab`` / ``--layout-ab``: the compiled step with the switch on (the default)
+    and off, and pytorch_mppi, interleaved: rounds of ~0.1 s blocks of each in turn, so that
+    the machine's drift over minutes falls on all three alike. Medians over all calls.
+    ``matvec``: ``MPPIConfig.inline_matvec``; ``layout``: ``mppi_step``'s ``costs_innermost``
+    (the states and costs after a samples-innermost rollout kept ``M``-contiguous)."""
+    keyword = AB_KINDS[kind][1]
     rows = []
     rounds = 3 if args.quick else 12
     for model in args.models:
         for B, M, H in cases:
-            on, first_on, comp_on = _ours_step(model, B, M, H, device, True, "auto", True, True)
+            on, first_on, comp_on = _ours_step(model, B, M, H, device, True, "auto", True,
+                                               **{keyword: True})
             off, first_off, comp_off = _ours_step(model, B, M, H, device, True, "auto", True,
-                                                  False)
-            fns: dict[str, Callable[[], Any]] = {"matvec_on": on, "matvec_off": off}
+                                                  **{keyword: False})
+            fns: dict[str, Callable[[], Any]] = {f"{kind}_on": on, f"{kind}_off": off}
             if not args.no_peer:
                 fns["pytorch_mppi"] = _peer_step(model, B, M, H, device)
             block: dict[str, int] = {}
@@ -266,17 +288,18 @@ def _matvec_ab(n_threads: int, cases: list[tuple[int, ...]], device: torch.devic
             for name, ts in times.items():
                 row[name] = {"us": statistics.median(ts) * 1e6, "reps": len(ts)}
             rows.append(row)
-            print(f"done matvec A/B {model} threads={n_threads} B={B} M={M} H={H}",
+            print(f"done {kind} A/B {model} threads={n_threads} B={B} M={M} H={H}",
                   file=sys.stderr, flush=True)
     return rows
 
 
-def _matvec_table(rows: list[dict[str, Any]]) -> str:
-    head = ["model", "threads", "B", "M", "H", "inline_matvec on [µs]", "off [µs]", "off / on",
+def _ab_table(kind: str, rows: list[dict[str, Any]]) -> str:
+    label = AB_KINDS[kind][0]
+    head = ["model", "threads", "B", "M", "H", f"{label} on [µs]", "off [µs]", "off / on",
             "pytorch_mppi [µs]", "speed-up on", "speed-up off"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        on, off = r["matvec_on"]["us"], r["matvec_off"]["us"]
+        on, off = r[f"{kind}_on"]["us"], r[f"{kind}_off"]["us"]
         peer = r["pytorch_mppi"]["us"] if "pytorch_mppi" in r else None
         lines.append("| " + " | ".join([
             r["model"], str(r["threads"]), str(r["B"]), str(r["M"]), str(r["H"]),
@@ -325,6 +348,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--matvec-ab", action="store_true",
                         help="instead of the table: the compiled step with inline_matvec on and "
                              "off and pytorch_mppi, interleaved in one process")
+    parser.add_argument("--layout-ab", action="store_true",
+                        help="instead of the table: the compiled step with the samples-innermost "
+                             "states and costs on and off and pytorch_mppi, interleaved")
     parser.add_argument("--models", default=",".join(MODELS),
                         help="comma list of dynamics: 'identifier' (the shipped RBF identifier) "
                              "and/or 'user_mlp' (a user's own nn.Module, defined here)")
@@ -338,6 +364,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --models must be a comma list of {', '.join(MODELS)}, got "
               f"{unknown or 'nothing'}", file=sys.stderr)
         return 2
+    if args.matvec_ab and args.layout_ab:
+        print("error: --matvec-ab and --layout-ab are separate runs; pass one", file=sys.stderr)
+        return 2
+    ab = "matvec" if args.matvec_ab else "layout" if args.layout_ab else ""
 
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -378,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
             # (even equal to the default) made aten::exp on 400 elements take ~7 ms per call
             # on this machine (the VML kernels then thread tiny arrays).
             torch.set_num_threads(threads[0])
-        rows = (_matvec_ab(threads[0], cases, device, args) if args.matvec_ab
+        rows = (_ab(ab, threads[0], cases, device, args) if ab
                 else _measure(threads[0], cases, modes, device, args))
         Path(args.out).write_text(json.dumps(rows))
         return 0
@@ -394,16 +424,17 @@ def main(argv: list[str] | None = None) -> int:
             cmd += ["--quick"] if args.quick else []
             cmd += ["--no-peer"] if args.no_peer else []
             cmd += ["--exact-tanh"] if args.exact_tanh else []
-            cmd += ["--matvec-ab"] if args.matvec_ab else []
+            cmd += [f"--{ab}-ab"] if ab else []
             cmd += ["--models", ",".join(args.models)]
             cmd += ["--cases", ",".join("x".join(map(str, c)) for c in cases)]
             subprocess.run(cmd, check=True)
             rows += json.loads(part.read_text())
 
-    if args.matvec_ab:
-        table = _matvec_table(rows)
+    if ab:
+        table = _ab_table(ab, rows)
         print(table)
-        return _write(args, {"benchmark": "mppi_step_inline_matvec_ab", "rows": rows,
+        name = {"matvec": "inline_matvec", "layout": "costs_innermost"}[ab]
+        return _write(args, {"benchmark": f"mppi_step_{name}_ab", "rows": rows,
                              "table_markdown": table}, device, default_threads)
 
     head = ["model", "threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]

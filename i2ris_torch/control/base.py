@@ -68,13 +68,17 @@ def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = No
     return torch.stack(out, dim=-2)
 
 
-def rollout(dynamics: Callable[[Tensor, Tensor], Tensor], x: Tensor, U: Tensor) -> Tensor:
+def rollout(dynamics: Callable[[Tensor, Tensor], Tensor], x: Tensor, U: Tensor, *,
+            samples_innermost: bool = False) -> Tensor:
     """Predicted states ``x_1 .. x_H`` under ``x_{k+1} = dynamics(x_k, u_k)``.
 
     Args:
         dynamics: ``dynamics(x, u) -> x_next`` for ``(B, ..., D)`` inputs.
         x: ``(B, D)`` start, broadcast over the sample dims of ``U``.
         U: ``(B, M, H, D)`` sample sequences or ``(B, H, D)`` one sequence per episode.
+        samples_innermost: for ``(B, M, H, D)`` samples, stack the states as ``(B, H, D, M)``
+            memory (a permuted view is returned), the layout of MPPI's samples-innermost
+            step (docs/method.md §5); the same values.
 
     Returns:
         states of the shape of ``U``: ``(B, M, H, D)`` or ``(B, H, D)``.
@@ -93,6 +97,9 @@ def rollout(dynamics: Callable[[Tensor, Tensor], Tensor], x: Tensor, U: Tensor) 
             )
         states.append(nxt)
         xk = nxt
+    if samples_innermost and U.ndim == 4:
+        # Each x_k (B, M, D) as (B, D, M), stacked along H: (B, H, D, M) memory.
+        return torch.stack([s.transpose(1, 2) for s in states], dim=1).permute(0, 3, 1, 2)
     return torch.stack(states, dim=U.ndim - 2)
 
 

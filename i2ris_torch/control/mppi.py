@@ -107,6 +107,7 @@ def mppi_step(
     mppi_iterations: int = 1,
     noise_smoothing: float = 0.0,
     samples_innermost: bool = False,
+    costs_innermost: bool = True,
 ) -> dict[str, Tensor]:
     """One MPPI step as a pure function of tensors (what ``torch.compile`` compiles).
 
@@ -132,6 +133,13 @@ def mppi_step(
         mppi_iterations: MPPI iterations per step (``MPPIConfig.iterations``).
         samples_innermost: store the projected samples with ``M`` contiguous in memory
             before the rollout (``MPPIConfig.samples_innermost``, resolved).
+        costs_innermost: with ``samples_innermost``, keep ``M`` contiguous after the rollout
+            too: the states are stacked as ``(B, H, D, M)`` memory and the sample costs
+            stored as ``(B, D, M)``, so that the cost's sum over ``H``, the softmin over
+            ``M`` and the weighted mean vectorise along the samples instead of along
+            ``D = 2`` (docs/method.md §5; ``False``: the layout before, for A/B runs of
+            ``eval/bench_mppi.py --layout-ab``). The same values; sums over ``M`` may round
+            differently.
 
     Returns:
         dict with ``u (B, D)`` (contiguous copy of ``U[:, 0]``), ``U (B, H, D)`` (new
@@ -141,7 +149,8 @@ def mppi_step(
         sampling std for the next step; ``noise_std`` everywhere without adaptation) and
         ``inputs_finite (2,)`` (:func:`~.base.finite_flags` of ``x`` and ``targets``, read
         back once by the caller); samples, costs, weights, ESS and temperature are those of
-        the last iteration.
+        the last iteration. With ``samples_innermost`` (and ``costs_innermost``), samples,
+        sample costs and weights are permuted views of ``M``-contiguous memory.
     """
     inputs_finite = finite_flags(x, targets)
     horizon = eps.shape[-2]
@@ -190,9 +199,14 @@ def mppi_step(
             # contiguous, which an elementwise model vectorises along (docs/method.md §5).
             samples = samples_innermost_layout(samples)
 
-        states = rollout(dynamics, x, samples)  # (B, M, H, D)
+        innermost = samples_innermost and costs_innermost
+        states = rollout(dynamics, x, samples, samples_innermost=innermost)  # (B, M, H, D)
         sample_costs = per_dof_cost(cost(states, samples, targets[:, None]),
                                     states.shape[:2] + states.shape[3:])
+        if innermost:
+            # (B, M, D) values in (B, D, M) memory: the softmin's reductions over M and the
+            # weights then run along contiguous samples (docs/method.md §5).
+            sample_costs = sample_costs.transpose(1, 2).contiguous().transpose(1, 2)
 
         if adaptive:
             weights, ess, temp, valid = adaptive_temperature(
@@ -289,7 +303,8 @@ class MPPI(ControllerBase):
     ``forward(x, target, generator=None, theta=None)`` returns a
     :class:`~i2ris_torch.types.ControlResult`; ``extras`` holds ``samples (B, M, H, D)``
     (the projected sample sequences; with the samples-innermost layout,
-    ``MPPIConfig.samples_innermost``, a permuted view of ``(B, H, D, M)`` memory),
+    ``MPPIConfig.samples_innermost``, a permuted view of ``(B, H, D, M)`` memory, and then
+    ``sample_costs`` and ``weights`` are views of ``(B, D, M)`` memory),
     ``all_invalid (B, D)`` (True where every sample cost was non-finite: the previous
     nominal is kept there, its weights and ESS are 0) and
     ``noise_std (B, D)`` (the sampling std of the next step). With ``cfg.iterations > 1``

@@ -619,6 +619,9 @@ def test_samples_innermost_layout_gives_the_same_step():
                                        atol=1e-12, msg=name)
         assert a.extras["samples"].is_contiguous()
         assert b.extras["samples"].stride(1) == 1  # M contiguous
+        # The states and costs after the rollout keep the samples innermost too.
+        assert a.sample_costs.is_contiguous() and a.weights.is_contiguous()
+        assert b.sample_costs.stride(1) == 1 and b.weights.stride(1) == 1
     called = []
     original = ident.model._f_hat_samples_innermost
     ident.model._f_hat_samples_innermost = lambda *a: called.append(1) or original(*a)
@@ -634,6 +637,23 @@ def test_samples_innermost_layout_gives_the_same_step():
     finally:
         torch.set_num_threads(threads)
         del ident.model._f_hat_samples_innermost
+
+
+def test_rollout_stacks_the_states_samples_innermost_on_request():
+    """``rollout(..., samples_innermost=True)`` gives the same states as the row-major
+    stack, held as ``(B, H, D, M)`` memory; a ``(B, H, D)`` sequence is unaffected."""
+    from i2ris_torch.control.base import rollout
+
+    model = LinearModel(gain=(1.0, 0.5))
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 2, generator=g, dtype=torch.float64)
+    U = 0.1 * torch.randn(2, 5, 4, 2, generator=g, dtype=torch.float64)
+    rows = rollout(model, x, U)
+    inner = rollout(model, x, U, samples_innermost=True)
+    assert torch.equal(inner, rows) and rows.is_contiguous()
+    assert inner.stride() == (40, 1, 10, 5)  # (B, H, D, M) memory
+    one = rollout(model, x, U[:, 0], samples_innermost=True)
+    assert torch.equal(one, rows[:, 0]) and one.is_contiguous()
 
 
 def test_compile_failure_falls_back_to_eager_once(monkeypatch):
