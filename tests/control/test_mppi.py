@@ -449,10 +449,13 @@ def test_generator_on_other_device_and_dtype_follow_inputs(device):
     torch.testing.assert_close(r.extras["samples"].cpu(), expected, rtol=0, atol=0)
 
 
-def test_compiled_equals_eager():
-    """The one compiled test (compile is slow): same noise, same numbers (docs/method.md §5)."""
+@pytest.mark.parametrize("layout", ["never", "always"])
+def test_compiled_equals_eager(layout):
+    """The one compiled test (compile is slow): same noise, same numbers (docs/method.md §5),
+    in the row-major layout and in the samples-innermost one (samples, states and costs with
+    ``M`` contiguous)."""
     cfg = dict(num_samples=32, horizon=4, sampling="random_walk", adaptive_temperature=True,
-               noise_std=0.02)
+               noise_std=0.02, samples_innermost=layout)
     x, target = _inputs(2, "cpu", torch.float32)
     theta = torch.tensor([[0.1, 3.45], [-3.45, 0.0]])
     compiled = MPPI(RBFForm(2), MPPIConfig(compile=True, **cfg), QuadraticCost())
@@ -470,6 +473,8 @@ def test_compiled_equals_eager():
         a, b = getattr(rc, name), getattr(re, name)
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5, msg=name)
     torch.testing.assert_close(compiled.U, eager.U, rtol=1e-5, atol=1e-6)
+    if layout == "always":
+        assert rc.weights.stride(1) == 1 and rc.sample_costs.stride(1) == 1
 
 
 # ------------------------------------------------------------------------------------------
