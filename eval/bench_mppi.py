@@ -2,7 +2,7 @@
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--models identifier,user_mlp] [--exact-tanh]
-                              [--matvec-ab | --layout-ab]
+                              [--matvec-ab | --layout-ab | --project-ab] [--theta]
                               [--out eval/results/bench_mppi.json]
 
 Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
@@ -33,7 +33,10 @@ step with it on (the default) and off, and pytorch_mppi, interleaved in rounds w
 process (per thread count), so that the machine's drift falls on all three alike.
 ``--layout-ab`` does the same for the samples-innermost states and costs after the rollout
 (``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with ``M >= 64`` and the
-identifier use that layout, the others compile the same step twice).
+identifier use that layout, the others compile the same step twice). ``--project-ab``: the
+motor-range clip of the samples on ``(B, H, D, M)`` memory (``project_innermost``) on and
+off, with motor angles passed. ``--theta`` passes motor angles (zeros) to our step in the A/B
+runs, as the experiments do (pytorch_mppi has no motor range; its column is unchanged).
 
 Prints a Markdown table and writes JSON (settings, medians, compile times, targets).
 """
@@ -128,11 +131,12 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
 
 def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch.device,
                compile_: bool, mode: str, fast_tanh: bool, inline_matvec: bool = True,
-               costs_innermost: bool = True) -> tuple[Callable[[], Any], float, bool]:
+               theta: bool = False, **layout: bool) -> tuple[Callable[[], Any], float, bool]:
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
-    compile time is returned) and whether it runs compiled. ``costs_innermost=False``
-    compiles the step with the states and costs row-major after a samples-innermost rollout
-    (``mppi_step``'s A/B switch, the layout before 2026-12-21)."""
+    compile time is returned) and whether it runs compiled. ``theta``: pass motor angles
+    (zeros, so the motor range ``[-3.5, 3.5]`` rad is clipped step by step, as in the
+    experiments). ``layout``: ``mppi_step``'s A/B switches ``costs_innermost`` /
+    ``project_innermost`` (``False``: the order before 2026-12-21)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.compiled import CompiledFunction
     from i2ris_torch.control.cost import QuadraticCost
@@ -143,19 +147,20 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
                      fast_tanh=fast_tanh, inline_matvec=inline_matvec)
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
-    if not costs_innermost:
+    if layout:
         own = ctrl._step
         ctrl._step = ctrl._step_threads = CompiledFunction(
-            mppi_step, "MPPI", settings={**own.settings, "costs_innermost": False},
-            mode=own.mode, fast_tanh=own.fast_tanh, inline_matvec=own.inline_matvec,
-            enabled=compile_)
+            mppi_step, "MPPI", settings={**own.settings, **layout}, mode=own.mode,
+            fast_tanh=own.fast_tanh, inline_matvec=own.inline_matvec, enabled=compile_)
     x, target = _inputs(batch, device)
+    angles = torch.zeros(batch, 2, device=device) if theta else None
     g = torch.Generator(device=device).manual_seed(0)
     t0 = time.perf_counter()
-    ctrl(x, target, generator=g)
+    ctrl(x, target, generator=g, theta=angles)
     _sync(device)
     first = time.perf_counter() - t0
-    return (lambda: ctrl(x, target, generator=g)), first, ctrl.compiled if compile_ else False
+    return ((lambda: ctrl(x, target, generator=g, theta=angles)), first,
+            ctrl.compiled if compile_ else False)
 
 
 def _ours(model: str, batch: int, samples: int, horizon: int, device: torch.device,
@@ -243,16 +248,18 @@ def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.devi
     return {"us": median, "reps": reps}
 
 
-#: The A/B runs: (flag, JSON key prefix, what is switched, _ours_step keyword).
+#: The A/B runs (``--<kind>-ab``): the table's label and the ``_ours_step`` keyword switched.
 AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
-            "layout": ("costs innermost", "costs_innermost")}
+            "layout": ("costs innermost", "costs_innermost"),
+            "project": ("motor-range clip innermost", "project_innermost")}
 
 
 def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
         args: argparse.Namespace) -> list[dict[str, Any]]:
-    """``--matvec-ab`` / ``--layout-ab``: the compiled step with the switch on (the default)
-    and off, and pytorch_mppi, interleaved: rounds of ~0.1 s blocks of each in turn, so that
-    the machine's drift over minutes falls on all three alike. Medians over all calls.
+    """``--matvec-ab`` / ``--layout-ab`` / ``--project-ab``: the compiled step with the switch
+    on (the default) and off, and pytorch_mppi, interleaved: rounds of ~0.1 s blocks of each
+    in turn, so that the machine's drift over minutes falls on all three alike. Medians over
+    all calls.
     ``matvec``: ``MPPIConfig.inline_matvec``; ``layout``: ``mppi_step``'s ``costs_innermost``
     (the states and costs after a samples-innermost rollout kept ``M``-contiguous)."""
     keyword = AB_KINDS[kind][1]
@@ -260,10 +267,12 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
     rounds = 3 if args.quick else 12
     for model in args.models:
         for B, M, H in cases:
+            # The motor-range clip runs only with motor angles (the experiments' case).
+            theta = args.theta or kind == "project"
             on, first_on, comp_on = _ours_step(model, B, M, H, device, True, "auto", True,
-                                               **{keyword: True})
+                                               theta=theta, **{keyword: True})
             off, first_off, comp_off = _ours_step(model, B, M, H, device, True, "auto", True,
-                                                  **{keyword: False})
+                                                  theta=theta, **{keyword: False})
             fns: dict[str, Callable[[], Any]] = {f"{kind}_on": on, f"{kind}_off": off}
             if not args.no_peer:
                 fns["pytorch_mppi"] = _peer_step(model, B, M, H, device)
@@ -283,7 +292,8 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
                         _sync(device)
                         times[name].append(time.perf_counter() - t0)
             row: dict[str, Any] = {"model": model, "threads": n_threads, "B": B, "M": M,
-                                   "H": H, "first_call_s": {"on": first_on, "off": first_off},
+                                   "H": H, "theta": theta,
+                                   "first_call_s": {"on": first_on, "off": first_off},
                                    "compiled": comp_on and comp_off}
             for name, ts in times.items():
                 row[name] = {"us": statistics.median(ts) * 1e6, "reps": len(ts)}
@@ -348,6 +358,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--matvec-ab", action="store_true",
                         help="instead of the table: the compiled step with inline_matvec on and "
                              "off and pytorch_mppi, interleaved in one process")
+    parser.add_argument("--project-ab", action="store_true",
+                        help="instead of the table: the compiled step with the motor-range clip "
+                             "samples-innermost on and off (motor angles passed), interleaved")
+    parser.add_argument("--theta", action="store_true",
+                        help="A/B runs: pass motor angles to our step (the experiments' case)")
     parser.add_argument("--layout-ab", action="store_true",
                         help="instead of the table: the compiled step with the samples-innermost "
                              "states and costs on and off and pytorch_mppi, interleaved")
@@ -364,10 +379,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --models must be a comma list of {', '.join(MODELS)}, got "
               f"{unknown or 'nothing'}", file=sys.stderr)
         return 2
-    if args.matvec_ab and args.layout_ab:
-        print("error: --matvec-ab and --layout-ab are separate runs; pass one", file=sys.stderr)
+    kinds = [k for k in AB_KINDS if getattr(args, f"{k}_ab")]
+    if len(kinds) > 1:
+        print("error: --matvec-ab, --layout-ab and --project-ab are separate runs; pass one",
+              file=sys.stderr)
         return 2
-    ab = "matvec" if args.matvec_ab else "layout" if args.layout_ab else ""
+    ab = kinds[0] if kinds else ""
 
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -425,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
             cmd += ["--no-peer"] if args.no_peer else []
             cmd += ["--exact-tanh"] if args.exact_tanh else []
             cmd += [f"--{ab}-ab"] if ab else []
+            cmd += ["--theta"] if args.theta else []
             cmd += ["--models", ",".join(args.models)]
             cmd += ["--cases", ",".join("x".join(map(str, c)) for c in cases)]
             subprocess.run(cmd, check=True)
@@ -433,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     if ab:
         table = _ab_table(ab, rows)
         print(table)
-        name = {"matvec": "inline_matvec", "layout": "costs_innermost"}[ab]
+        name = AB_KINDS[ab][1]
         return _write(args, {"benchmark": f"mppi_step_{name}_ab", "rows": rows,
                              "table_markdown": table}, device, default_threads)
 
