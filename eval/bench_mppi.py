@@ -2,7 +2,7 @@
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--models identifier,user_mlp] [--exact-tanh]
-                              [--matvec-ab | --layout-ab | --project-ab] [--theta]
+                              [--matvec-ab | --layout-ab] [--theta]
                               [--out eval/results/bench_mppi.json]
 
 Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
@@ -33,10 +33,10 @@ step with it on (the default) and off, and pytorch_mppi, interleaved in rounds w
 process (per thread count), so that the machine's drift falls on all three alike.
 ``--layout-ab`` does the same for the samples-innermost states and costs after the rollout
 (``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with ``M >= 64`` and the
-identifier use that layout, the others compile the same step twice). ``--project-ab``: the
-motor-range clip of the samples on ``(B, H, D, M)`` memory (``project_innermost``) on and
-off, with motor angles passed. ``--theta`` passes motor angles (zeros) to our step in the A/B
-runs, as the experiments do (pytorch_mppi has no motor range; its column is unchanged).
+identifier use that layout, the others compile the same step twice). ``--theta`` passes
+motor angles (zeros) to our step in the A/B runs, as the experiments do (the samples are then
+clipped to the motor range step by step; pytorch_mppi has no motor range, its column is
+unchanged).
 
 Prints a Markdown table and writes JSON (settings, medians, compile times, targets).
 """
@@ -135,8 +135,8 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
     compile time is returned) and whether it runs compiled. ``theta``: pass motor angles
     (zeros, so the motor range ``[-3.5, 3.5]`` rad is clipped step by step, as in the
-    experiments). ``layout``: ``mppi_step``'s A/B switches ``costs_innermost`` /
-    ``project_innermost`` (``False``: the order before 2026-12-21)."""
+    experiments). ``layout``: ``mppi_step``'s A/B switch ``costs_innermost`` (``False``: the
+    layout before 2026-12-21)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.compiled import CompiledFunction
     from i2ris_torch.control.cost import QuadraticCost
@@ -250,13 +250,12 @@ def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.devi
 
 #: The A/B runs (``--<kind>-ab``): the table's label and the ``_ours_step`` keyword switched.
 AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
-            "layout": ("costs innermost", "costs_innermost"),
-            "project": ("motor-range clip innermost", "project_innermost")}
+            "layout": ("costs innermost", "costs_innermost")}
 
 
 def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
         args: argparse.Namespace) -> list[dict[str, Any]]:
-    """``--matvec-ab`` / ``--layout-ab`` / ``--project-ab``: the compiled step with the switch
+    """``--matvec-ab`` / ``--layout-ab``: the compiled step with the switch
     on (the default) and off, and pytorch_mppi, interleaved: rounds of ~0.1 s blocks of each
     in turn, so that the machine's drift over minutes falls on all three alike. Medians over
     all calls.
@@ -267,8 +266,7 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
     rounds = 3 if args.quick else 12
     for model in args.models:
         for B, M, H in cases:
-            # The motor-range clip runs only with motor angles (the experiments' case).
-            theta = args.theta or kind == "project"
+            theta = args.theta
             on, first_on, comp_on = _ours_step(model, B, M, H, device, True, "auto", True,
                                                theta=theta, **{keyword: True})
             off, first_off, comp_off = _ours_step(model, B, M, H, device, True, "auto", True,
@@ -358,9 +356,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--matvec-ab", action="store_true",
                         help="instead of the table: the compiled step with inline_matvec on and "
                              "off and pytorch_mppi, interleaved in one process")
-    parser.add_argument("--project-ab", action="store_true",
-                        help="instead of the table: the compiled step with the motor-range clip "
-                             "samples-innermost on and off (motor angles passed), interleaved")
     parser.add_argument("--theta", action="store_true",
                         help="A/B runs: pass motor angles to our step (the experiments' case)")
     parser.add_argument("--layout-ab", action="store_true",
@@ -381,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     kinds = [k for k in AB_KINDS if getattr(args, f"{k}_ab")]
     if len(kinds) > 1:
-        print("error: --matvec-ab, --layout-ab and --project-ab are separate runs; pass one",
+        print("error: --matvec-ab and --layout-ab are separate runs; pass one",
               file=sys.stderr)
         return 2
     ab = kinds[0] if kinds else ""

@@ -39,8 +39,7 @@ __all__ = [
 GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
 
 
-def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = None, *,
-                     samples_innermost: bool = False) -> Tensor:
+def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = None) -> Tensor:
     """Project increments onto the actuator limits (``docs/method.md`` §1).
 
     Every increment is clipped to ``±max_increment``; when ``theta`` is given the motor
@@ -51,9 +50,6 @@ def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = No
         U: ``(B, ..., H, D)`` increments [rad].
         limits: the actuator limits.
         theta: ``(B, D)`` current motor angles [rad] or ``None``.
-        samples_innermost: for ``(B, M, H, D)`` samples, stack the clipped increments as
-            ``(B, H, D, M)`` memory (a permuted view), the layout of MPPI's samples-innermost
-            step (docs/method.md §5); the same values.
 
     Returns:
         ``(B, ..., H, D)`` feasible increments.
@@ -69,8 +65,6 @@ def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = No
         nxt = (angle + U[..., k, :]).clamp(limits.motor_min, limits.motor_max)
         out.append(nxt - angle)
         angle = nxt
-    if samples_innermost and U.ndim == 4:
-        return torch.stack([u.transpose(1, 2) for u in out], dim=1).permute(0, 3, 1, 2)
     return torch.stack(out, dim=-2)
 
 

@@ -108,7 +108,6 @@ def mppi_step(
     noise_smoothing: float = 0.0,
     samples_innermost: bool = False,
     costs_innermost: bool = True,
-    project_innermost: bool = True,
 ) -> dict[str, Tensor]:
     """One MPPI step as a pure function of tensors (what ``torch.compile`` compiles).
 
@@ -141,10 +140,6 @@ def mppi_step(
             ``D = 2`` (docs/method.md §5; ``False``: the layout before, for A/B runs of
             ``eval/bench_mppi.py --layout-ab``). The same values; sums over ``M`` may round
             differently.
-        project_innermost: with ``samples_innermost``, ``costs_innermost`` and ``theta``,
-            clip the samples to the motor range (a step-by-step recursion along ``H``) on
-            ``(B, H, D, M)`` memory, 16 samples per vector instead of ``D = 2``; the same
-            values bit for bit (``False``: the order before, for A/B runs).
 
     Returns:
         dict with ``u (B, D)`` (contiguous copy of ``U[:, 0]``), ``U (B, H, D)`` (new
@@ -198,17 +193,11 @@ def mppi_step(
             samples = torch.cat([centre[:, None], samples[:, 1:]], dim=1)
         if ff is not None and feedforward == "sample":
             samples = torch.cat([samples[:, :-1], ff[:, None]], dim=1)
-        if samples_innermost and costs_innermost and project_innermost and theta is not None:
-            # The motor-range clip runs step by step along H: on (B, H, D, M) memory it runs
-            # 16 samples per vector instead of D = 2 (docs/method.md §5).
-            samples = project_controls(samples_innermost_layout(samples), limits, theta,
-                                       samples_innermost=True)
-        else:
-            samples = project_controls(samples, limits, theta)  # (B, M, H, D), feasible
-            if samples_innermost:
-                # Same values, memory (B, H, D, M): the rollout's u_k is (B, M, D) with M
-                # contiguous, which an elementwise model vectorises along (docs/method.md §5).
-                samples = samples_innermost_layout(samples)
+        samples = project_controls(samples, limits, theta)  # (B, M, H, D), feasible
+        if samples_innermost:
+            # Same values, memory (B, H, D, M): the rollout's u_k is (B, M, D) with M
+            # contiguous, which an elementwise model vectorises along (docs/method.md §5).
+            samples = samples_innermost_layout(samples)
 
         innermost = samples_innermost and costs_innermost
         states = rollout(dynamics, x, samples, samples_innermost=innermost)  # (B, M, H, D)
