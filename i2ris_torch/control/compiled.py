@@ -30,6 +30,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .compile_time import faster_codegen
+
 __all__ = [
     "CompiledFunction",
     "Precompiled",
@@ -401,8 +403,10 @@ class Precompiled:
         compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False,
                                       **self.options)
         try:
-            with warnings.catch_warnings(), mock.patch.object(output_graph, "unique_id",
-                                                              stable_unique_id):
+            # faster_codegen: inductor's per-operation code generation costs, repaired for
+            # the trace (compile_time.py; the same generated code).
+            with warnings.catch_warnings(), faster_codegen(), \
+                    mock.patch.object(output_graph, "unique_id", stable_unique_id):
                 # torch 2.13's ahead-of-time path imports a module that uses the deprecated
                 # torch.jit.script_method: not the caller's concern.
                 warnings.filterwarnings("ignore", category=DeprecationWarning,

@@ -1,0 +1,104 @@
+"""Two repairs of inductor's code generation time, applied only while a controller graph is
+traced (``docs/method.md`` §5, code generation time).
+
+On an empty cache a first run is mostly inductor generating the C++ of the controllers'
+graphs, and two per-operation costs of torch 2.13's code generator stood out in its profile
+(cProfile of the gradient MPC's three graphs at B = 1, ``tuned.yaml``: 345 s in all):
+
+* ``DtypePropagationOpsHandler`` is a singleton, but Python runs ``__init__`` after every
+  ``__new__``, so its meta-programming (a ``setattr`` per op rule, a ``dir()`` and a set
+  difference to check coverage) reran for every generated operation: 160,479 times, 48 s.
+  Here it reruns only when the registry it is built from (``op_dtype_propagation_rules``,
+  the one that grows after import) has changed, so a late registration is still picked up.
+  The same fix was proposed upstream (pytorch/pytorch#192820).
+* ``ValueRanges.__and__`` (the bounds of a common subexpression met again) builds a sympy
+  ``Max`` and ``Min`` even when both ranges are the same: 184,515 times, 43 s. The
+  intersection of a range with an equal one is that range, so it is returned as is.
+
+Both give the same objects as before, so the generated code and every cache key are
+unchanged (``tests/test_compile_time.py`` compares the generated code with and without).
+``I2RIS_TORCH_FAST_CODEGEN=0`` switches them off; with a torch whose internals differ they
+are skipped, and tracing runs as torch would run it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from typing import Any
+
+__all__ = ["FAST_CODEGEN_ENV", "faster_codegen"]
+
+#: Environment variable: ``0`` traces without the repairs of :func:`faster_codegen`.
+FAST_CODEGEN_ENV = "I2RIS_TORCH_FAST_CODEGEN"
+
+
+def _dtype_handler_init(cls: Any, rules: dict[str, Any]) -> Any:
+    """``__init__`` for inductor's dtype-propagation singleton that reruns the original only
+    when ``rules`` differ from those it last ran with."""
+    original = cls.__init__
+    seen: dict[str, Any] = {}
+    done: list[bool] = [False]
+
+    def init(self: Any) -> None:
+        # Compared by identity first (dict equality), so the check costs ~µs, not the ~0.3 ms
+        # of the rerun it saves.
+        if done[0] and rules == seen:
+            return
+        original(self)
+        seen.clear()
+        seen.update(rules)
+        done[0] = True
+
+    return init
+
+
+def _ranges_and(original: Any) -> Any:
+    """``ValueRanges.__and__`` that returns ``self`` for an equal range (``Max(a, a) = a``).
+
+    Equal means equal fields and bounds of the same sympy types: ``Float(1.0)`` and
+    ``Integer(1)`` are unequal in sympy, but their ``Max`` would pick one of them."""
+
+    def intersect(self: Any, other: Any) -> Any:
+        if other is self or (type(other) is type(self)
+                             and type(other.lower) is type(self.lower)
+                             and type(other.upper) is type(self.upper)
+                             and other == self):
+            return self
+        return original(self, other)
+
+    return intersect
+
+
+@contextlib.contextmanager
+def faster_codegen() -> Iterator[None]:
+    """Apply the two repairs of the module docstring for the duration of the block (nothing
+    with ``I2RIS_TORCH_FAST_CODEGEN=0`` or where torch's internals are not the expected
+    ones). Not thread-safe, like inductor's own compilation."""
+    if os.environ.get(FAST_CODEGEN_ENV, "1") == "0":
+        yield
+        return
+    patches: list[tuple[Any, str, Any]] = []
+    try:
+        from torch._inductor import dtype_propagation, utils
+        from torch.utils._sympy import value_ranges
+
+        handler = dtype_propagation.DtypePropagationOpsHandler
+        rules = utils.op_dtype_propagation_rules
+        if "_instance" in vars(handler) and "__init__" in vars(handler) and isinstance(rules,
+                                                                                      dict):
+            patches.append((handler, "__init__", _dtype_handler_init(handler, rules)))
+        ranges = value_ranges.ValueRanges
+        if "__and__" in vars(ranges):
+            patches.append((ranges, "__and__", _ranges_and(vars(ranges)["__and__"])))
+    except Exception:  # noqa: BLE001 - another torch: trace as torch would
+        patches = []
+    saved = [(owner, name, vars(owner)[name]) for owner, name, _ in patches]
+    for owner, name, new in patches:
+        setattr(owner, name, new)
+    try:
+        yield
+    finally:
+        for owner, name, old in saved:
+            setattr(owner, name, old)

@@ -1,0 +1,110 @@
+"""The code generation repairs of ``control/compile_time.py``: same code, restored, opt-out."""
+
+from __future__ import annotations
+
+import warnings
+
+import sympy
+import torch
+from torch._inductor import config as inductor_config
+from torch._inductor import dtype_propagation, utils
+from torch._inductor.utils import run_and_get_code
+from torch.utils._sympy.value_ranges import ValueRangeError, ValueRanges
+
+from i2ris_torch.control.compile_time import FAST_CODEGEN_ENV, faster_codegen
+
+
+def _rbf_rollout(x: torch.Tensor, u: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    # An RBF rollout like the controllers' graphs: reused constants, a reduction, a recursion.
+    out = []
+    for k in range(u.shape[1]):
+        phi = torch.exp(-((x.unsqueeze(-1) * 0.5 - 0.25) ** 2 + (u[:, k, :, None] - 0.1) ** 2))
+        x = x + (phi * w).sum(-1) * u[:, k]
+        out.append(torch.clamp(x, -3.5, 3.5))
+    return torch.stack(out, 1)
+
+
+def _generated_code(fast: bool) -> list[str]:
+    torch._dynamo.reset()
+    g = torch.Generator().manual_seed(0)
+    args = (torch.randn(4, 2, generator=g), torch.randn(4, 5, 2, generator=g),
+            torch.randn(2, 10, generator=g))
+    fn = torch.compile(_rbf_rollout, fullgraph=True, dynamic=False)
+    with inductor_config.patch(force_disable_caches=True), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "dynamo_pgo force disabled": the point here
+        if fast:
+            with faster_codegen():
+                _, code = run_and_get_code(fn, *args)
+        else:
+            _, code = run_and_get_code(fn, *args)
+    torch._dynamo.reset()
+    # The first line numbers the graphs of the process ("# AOT ID: ['0_inference']").
+    return [c.split("\n", 1)[1] if c.startswith("# AOT ID") else c for c in code]
+
+
+def test_the_generated_code_is_the_same_with_the_repairs():
+    plain = _generated_code(False)
+    assert plain and "exp" in plain[0]
+    assert _generated_code(True) == plain
+
+
+def test_the_patched_methods_are_restored_and_active_only_inside():
+    init = vars(dtype_propagation.DtypePropagationOpsHandler)["__init__"]
+    inter = vars(ValueRanges)["__and__"]
+    with faster_codegen():
+        assert vars(dtype_propagation.DtypePropagationOpsHandler)["__init__"] is not init
+        assert vars(ValueRanges)["__and__"] is not inter
+    assert vars(dtype_propagation.DtypePropagationOpsHandler)["__init__"] is init
+    assert vars(ValueRanges)["__and__"] is inter
+
+
+def test_the_off_switch_leaves_torch_alone(monkeypatch):
+    monkeypatch.setenv(FAST_CODEGEN_ENV, "0")
+    inter = vars(ValueRanges)["__and__"]
+    with faster_codegen():
+        assert vars(ValueRanges)["__and__"] is inter
+
+
+def test_range_intersection_is_unchanged():
+    ranges = [
+        ValueRanges(0, 5), ValueRanges(0, 5), ValueRanges(2, 9), ValueRanges(-3, 1),
+        ValueRanges(sympy.Float(1.0), sympy.Float(2.0)),
+        ValueRanges(sympy.Float(1.0), sympy.Float(2.0)),
+        ValueRanges(sympy.Float(0.5), sympy.oo), ValueRanges(-sympy.oo, sympy.oo),
+        ValueRanges.unknown(), ValueRanges.unknown_int(),
+        ValueRanges(sympy.true, sympy.true), ValueRanges(sympy.false, sympy.true),
+    ]
+    original = vars(ValueRanges)["__and__"]
+    expected = {}
+    for i, a in enumerate(ranges):
+        for j, b in enumerate(ranges):
+            try:
+                expected[i, j] = original(a, b)
+            except (AssertionError, ValueRangeError) as err:  # mixed kinds or disjoint:
+                expected[i, j] = type(err)  # torch refuses, so must the repair
+    with faster_codegen():
+        for (i, j), want in expected.items():
+            try:
+                got = ranges[i] & ranges[j]
+            except (AssertionError, ValueRangeError) as err:
+                got = type(err)
+            assert got == want, (ranges[i], ranges[j])
+            if isinstance(want, ValueRanges):
+                assert type(got.lower) is type(want.lower)
+                assert type(got.upper) is type(want.upper)
+
+
+def test_a_late_dtype_rule_is_still_picked_up():
+    handler = dtype_propagation.DtypePropagationOpsHandler
+    rules = utils.op_dtype_propagation_rules
+    name = "i2ris_test_only_op"
+    with faster_codegen():
+        handler()
+        assert not hasattr(handler(), name)
+        rules[name] = next(iter(rules.values()))
+        try:
+            assert callable(getattr(handler(), name))
+        finally:
+            del rules[name]
+            if name in vars(handler()):
+                delattr(handler(), name)
