@@ -403,6 +403,10 @@ class MPPIConfig(_Validated):
     several rows (the samples' rollout) are left as they are. Measured (``eval/bench_mppi.py
     --matvec-ab``, a ``tanh`` MLP of ``nn.Linear`` layers, (1, 20, 20), one thread): the step
     ~20% faster, with the same ``U`` and ``predicted`` (docs/method.md §5, one-row products).
+    The same switch turns on the project's narrow-product pass: a product of several rows with
+    at most four output columns (a model's last ``nn.Linear`` onto the state, in the samples'
+    rollout) becomes a vectorised sum fused with the code around it instead of a GEMM, equal
+    to rounding (docs/method.md §5, narrow products).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):

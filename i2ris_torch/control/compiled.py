@@ -69,6 +69,18 @@ def _matvec_options() -> dict[str, Any]:
     return {"post_grad_fusion_options": passes}
 
 
+def _narrow_options() -> dict[str, Any]:
+    """The inductor setting that adds :class:`~.narrow_products.NarrowProducts` after the
+    user's own ``post_grad_custom_post_pass`` (kept, as in :func:`_matvec_options`)."""
+    from torch._inductor import config as inductor_config
+    from torch._inductor.custom_graph_pass import get_custom_graph_passes
+
+    from .narrow_products import NarrowProducts
+
+    own = get_custom_graph_passes(inductor_config.post_grad_custom_post_pass)
+    return {"post_grad_custom_post_pass": (*own, NarrowProducts())}
+
+
 def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
     """``candidate`` with inductor settings added; a ``mode`` becomes its options (torch.compile
     takes a mode or options, not both)."""
@@ -84,7 +96,8 @@ def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) 
 
 
 def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = False,
-                       inline_matvec: bool = False) -> list[dict[str, Any]]:
+                       inline_matvec: bool = False,
+                       inline_narrow: bool | None = None) -> list[dict[str, Any]]:
     """``torch.compile`` keyword sets to try, best first.
 
     ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
@@ -106,11 +119,19 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     the returned sequence) is then fused into the loops around it instead of a GEMM call of
     ~2-3 µs fixed cost (``docs/method.md`` §5, one-row products). Other devices ignore it.
 
+    ``inline_narrow`` (default: as ``inline_matvec``) on CPU adds the project's post-grad
+    pass :class:`~.narrow_products.NarrowProducts` after any the user set globally: a
+    product of several rows with at most four output columns (a model's last
+    ``nn.Linear`` onto the state) becomes a vectorised sum fused with the code around it
+    (``docs/method.md`` §5, narrow products). Other devices ignore it.
+
     Args:
         mode: ``"auto"``, ``None`` or a ``torch.compile`` mode (e.g. ``"reduce-overhead"``).
         device_type: ``"cpu"``, ``"cuda"``, ...
         fast_tanh: decomposed ``tanh`` on CPU.
         inline_matvec: one-row matrix products inlined on CPU.
+        inline_narrow: products with few output columns inlined on CPU (``None``: as
+            ``inline_matvec``).
 
     Returns:
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
@@ -127,6 +148,8 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
             extra[FAST_TANH_OPTION] = True
         if inline_matvec:
             extra.update(_matvec_options())
+        if inline_matvec if inline_narrow is None else inline_narrow:
+            extra.update(_narrow_options())
     if extra:
         plain = [_with_inductor_options(c, extra) for c in plain]
     if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
@@ -497,6 +520,8 @@ class CompiledFunction:
         fast_tanh: see :func:`compile_candidates`; ``None``: ``share_with``'s, else False.
         inline_matvec: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
             False.
+        inline_narrow: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
+            ``inline_matvec``.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -511,6 +536,7 @@ class CompiledFunction:
         mode: str | None = None,
         fast_tanh: bool | None = None,
         inline_matvec: bool | None = None,
+        inline_narrow: bool | None = None,
         enabled: bool = True,
         share_with: CompiledFunction | None = None,
     ) -> None:
@@ -524,6 +550,9 @@ class CompiledFunction:
         self.inline_matvec: bool = (
             bool(inline_matvec) if inline_matvec is not None
             else share_with.inline_matvec if share_with is not None else False)
+        self.inline_narrow: bool = (
+            bool(inline_narrow) if inline_narrow is not None
+            else share_with.inline_narrow if share_with is not None else self.inline_matvec)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.
@@ -549,7 +578,7 @@ class CompiledFunction:
         if entry is not None and entry[0] >= start:
             return entry[1]
         candidates = compile_candidates(self.mode, device_type, self.fast_tanh,
-                                        self.inline_matvec)
+                                        self.inline_matvec, self.inline_narrow)
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)

@@ -307,7 +307,12 @@ def test_compile_candidates(monkeypatch):
     # inline_matvec: inductor's one-row matrix-product pass in every CPU setting, beside the
     # user's own global post-grad passes (an option replaces the global setting per graph).
     from torch._inductor import config as inductor_config
-    matvec = {"post_grad_fusion_options": {"decompose_mm_pass": {}}}
+
+    # and the narrow-product pass after the user's own post-grad passes
+    from i2ris_torch.control.narrow_products import NarrowProducts
+
+    matvec = {"post_grad_fusion_options": {"decompose_mm_pass": {}},
+              "post_grad_custom_post_pass": (NarrowProducts(),)}
     monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
     assert compile_candidates("auto", "cpu", inline_matvec=True) == [
         {"options": {"cpp_wrapper": True, **matvec}}, {"options": matvec}]
@@ -317,7 +322,16 @@ def test_compile_candidates(monkeypatch):
     with inductor_config.patch(post_grad_fusion_options={"batch_linear_post_grad": {}}):
         mine = compile_candidates(None, "cpu", inline_matvec=True)
     assert mine == [{"options": {"post_grad_fusion_options": {
-        "batch_linear_post_grad": {}, "decompose_mm_pass": {}}}}]
+        "batch_linear_post_grad": {}, "decompose_mm_pass": {}},
+        "post_grad_custom_post_pass": (NarrowProducts(),)}}]
+    theirs = NarrowProducts(max_columns=1)  # stands for a user's own global pass
+    with inductor_config.patch(post_grad_custom_post_pass=theirs):
+        both = compile_candidates(None, "cpu", inline_matvec=True)
+    assert both[0]["options"]["post_grad_custom_post_pass"] == (theirs, NarrowProducts())
+    only = compile_candidates(None, "cpu", inline_matvec=True, inline_narrow=False)
+    assert "post_grad_custom_post_pass" not in only[0]["options"]
+    narrow = compile_candidates(None, "cpu", inline_narrow=True)
+    assert narrow == [{"options": {"post_grad_custom_post_pass": (NarrowProducts(),)}}]
 
 
 def _linear_rows(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
