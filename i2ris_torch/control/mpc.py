@@ -265,16 +265,15 @@ class GradientMPC(ControllerBase):
                 theta = canonical_strides(theta.detach().to(x.dtype).clone())
             U0 = canonical_strides(self._nominal(x).detach().clone())
             per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
+            X, f, g = self._start_fn(U0, x, targets, theta, per_dof)
             # With theta, first solve with the increment-only map u = a·sin(v) and a flag
             # telling whether any evaluated running angle came within max_increment of the
             # motor range; if none did, every clamp of the exact map was inactive at every
             # evaluated point, so values, gradients and hence iterates are exactly those of
             # the exact map (docs/method.md §6), at a fraction of its cost: its sequential
-            # clamps were 60 % of an iteration. Otherwise solve again, from the start, with
-            # the exact map.
+            # clamps were 60 % of an iteration. Otherwise solve again with the exact map.
             for exact in ((False, True) if theta is not None else (True,)):
-                X, f, g, near0 = self._start_fn(U0, x, targets, theta, per_dof, exact)
-                flags: list[Tensor] = [near0]
+                flags: list[Tensor] = []
 
                 def block(state: LBFGSState, exact: bool = exact,
                           flags: list[Tensor] = flags) -> LBFGSState:
@@ -292,7 +291,7 @@ class GradientMPC(ControllerBase):
                                      c.tolerance_change, c.history_size,
                                      c.max_step if c.max_step > 0 else None, start=(f, g),
                                      block=block, iterations_per_call=c.iterations_per_call)
-                if exact or not bool(torch.stack(flags).any()):
+                if exact or not (flags and bool(torch.stack(flags).any())):
                     break
             out = self._finish_fn(canonical_strides(res.x), canonical_strides(res.grad),
                                   res.iterations, res.evaluations, x, targets, theta, per_dof)
@@ -323,19 +322,16 @@ class GradientMPC(ControllerBase):
         return Xt.reshape(B, T, H, D)
 
     def _trial_controls(
-        self, P: Tensor, theta: Tensor | None, near: list[Tensor] | None = None,
-        by_roll: bool = False,
+        self, P: Tensor, theta: Tensor | None, near: list[Tensor] | None = None
     ) -> Tensor:
         """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)``.
 
         With ``near`` (a list) and ``theta``, the increment-only map is used and a ``()``
         bool is appended: whether any running angle ``theta + cumsum(u)`` (or ``theta``)
         lies within ``max_increment`` of the motor range, where the exact map differs.
-        ``by_roll``: the increments in the rolled form even with ``theta`` (see
-        :func:`_increments`; always without ``theta``).
         """
         B, T, H, D = P.shape
-        V = _increments(P, 2, theta is None or by_roll)
+        V = _increments(P, 2, theta is None)
         if theta is None:
             return reparametrize_controls(V, self.limits, None)
         if near is not None:
@@ -353,13 +349,13 @@ class GradientMPC(ControllerBase):
 
     def _row_values(
         self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
-        near: list[Tensor] | None = None, by_roll: bool = False,
+        near: list[Tensor] | None = None,
     ) -> Tensor:
         """Objective ``(R, T)`` of every row at ``T`` trial points ``Xt (R, T, n)``
-        (``near``, ``by_roll``: see :meth:`_trial_controls`)."""
+        (``near``: see :meth:`_trial_controls`)."""
         B, D = x.shape
         P = self._from_rows(Xt, B, D, per_dof)
-        U = self._trial_controls(P, theta, near, by_roll)
+        U = self._trial_controls(P, theta, near)
         # The trials are the sample dim M of the rollout (B, M, H, D): one rollout for all.
         objective, cost, _ = self.evaluate(x, U, targets.unsqueeze(1))
         if per_dof:
@@ -368,7 +364,7 @@ class GradientMPC(ControllerBase):
 
     def _trial_value_and_grad(
         self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
-        near: list[Tensor] | None = None, by_roll: bool = False,
+        near: list[Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Values ``(R, T)`` and gradients ``(R, T, n)`` at trial points ``Xt (R, T, n)``.
 
@@ -384,7 +380,7 @@ class GradientMPC(ControllerBase):
             with torch.enable_grad():
                 leaf = Xt.detach().requires_grad_(True)
                 f = self._row_values(leaf, x, targets, theta, per_dof,
-                                     flags if near is not None else None, by_roll)
+                                     flags if near is not None else None)
                 (grad,) = torch.autograd.grad(f.sum(), leaf)
             if near is not None:
                 near.extend(flags)
@@ -392,7 +388,7 @@ class GradientMPC(ControllerBase):
 
         def total(X: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
             f = self._row_values(X, x, targets, theta, per_dof,
-                                 flags if near is not None else None, by_roll)
+                                 flags if near is not None else None)
             return f.sum(), (f, *flags)  # the flag leaves through the aux outputs
 
         grad, (_, (f, *flag)) = torch.func.grad_and_value(total, has_aux=True)(Xt)
@@ -401,18 +397,13 @@ class GradientMPC(ControllerBase):
         return f, grad
 
     def _parallel_start(
-        self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
-        exact: bool = True,
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Rows ``X (R, n)`` of the start with their values ``(R,)`` and gradients ``(R, n)``,
-        and a ``()`` bool: whether the increment-only map (``exact=False``, with ``theta``)
-        evaluated a running angle near the motor range (always False otherwise).
+        self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Rows ``X (R, n)`` of the start with their values ``(R,)`` and gradients ``(R, n)``.
 
         The warm start ``U0 (B, H, D)`` and, with ``hold_start``, the hold start ``u = 0``
         are evaluated as two trial points of one call; each row keeps the cheaper
-        (the hold start only where strictly cheaper, as in :meth:`_better_start`). On the
-        increment-only map the increments are formed by rolling (:func:`_increments`): its
-        gradient with ``diff`` was not bit-reproducible (docs/method.md §11, trap 15).
+        (the hold start only where strictly cheaper, as in :meth:`_better_start`).
         """
         P0 = inverse_reparametrize_controls(U0, self.limits, theta).cumsum(dim=1)
         if self.cfg.hold_start:
@@ -421,18 +412,12 @@ class GradientMPC(ControllerBase):
         else:
             P = P0.unsqueeze(1)
         Xt = self._to_rows(P, per_dof)
-        near: list[Tensor] = []
-        if theta is not None and not exact:
-            f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof, near, by_roll=True)
-        else:
-            f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
-        flag = torch.stack(near).any() if near else torch.zeros((), dtype=torch.bool,
-                                                                device=Xt.device)
+        f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
         if not self.cfg.hold_start:
-            return Xt[:, 0], f[:, 0], g[:, 0], flag
+            return Xt[:, 0], f[:, 0], g[:, 0]
         hold = (f[:, 1] < f[:, 0]).unsqueeze(-1)  # (R, 1)
         return (torch.where(hold, Xt[:, 1], Xt[:, 0]), torch.where(hold[:, 0], f[:, 1], f[:, 0]),
-                torch.where(hold, g[:, 1], g[:, 0]), flag)
+                torch.where(hold, g[:, 1], g[:, 0]))
 
     def _parallel_block(
         self, X: Tensor, f: Tensor, g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, h0: Tensor,

@@ -556,36 +556,3 @@ def test_rolled_increments_equal_diff_bit_for_bit(shape, dim, dtype):
     (g_rolled,) = torch.autograd.grad((torch.sin(rolled) * W).sum(), P)
     (g_plain,) = torch.autograd.grad((torch.sin(plain) * W).sum(), P)
     assert torch.equal(g_rolled, g_plain)
-
-
-@pytest.mark.parametrize("theta0, near", [(0.0, False), (3.48, True)])
-def test_the_increment_only_start_gives_the_exact_solve(identifier, theta0, near):
-    """With a motor angle the start, like the iterations, first runs on the increment-only
-    map: away from the motor range it equals the exact map's start bit for bit, near it the
-    flag sends the whole solve to the exact map (docs/method.md §6). The solve must be the
-    one of a start that is always exact."""
-    B, D = 3, 2
-    ident = copy.deepcopy(identifier)
-    ident.reset(B)
-    g = torch.Generator().manual_seed(0)
-    x = 5.0 * torch.randn(B, D, generator=g, dtype=F64)
-    target = x + torch.randn(B, D, generator=g, dtype=F64)
-    theta = torch.full((B, D), theta0, dtype=F64)
-    mpc = GradientMPC(ident, eager_cfg(horizon=10), paper_cost()).double()
-    always = copy.deepcopy(mpc)
-    exact_start = always._parallel_start
-
-    def start(*args):  # every call on the exact map
-        return exact_start(*args[:5], True)
-
-    always._start_fn.fn = start
-    always._start_fn.settings = {}
-    U0 = mpc._nominal(x).clone()
-    targets = mpc.expand_target(x, target)
-    a = mpc._parallel_start(U0, x, targets, theta, True, True)
-    b = mpc._parallel_start(U0, x, targets, theta, True, False)
-    assert bool(b[3]) is near and not bool(a[3])
-    if not near:
-        assert all(torch.equal(p, q) for p, q in zip(a[:3], b[:3], strict=True))
-    mine, ref = mpc(x, target, theta=theta), always(x, target, theta=theta)
-    assert torch.equal(mine.U, ref.U) and torch.equal(mine.iterations, ref.iterations)
