@@ -38,18 +38,15 @@ def _dtype_handler_init(cls: Any, rules: dict[str, Any]) -> Any:
     """``__init__`` for inductor's dtype-propagation singleton that reruns the original only
     when ``rules`` differ from those it last ran with."""
     original = cls.__init__
-    seen: dict[str, Any] = {}
-    done: list[bool] = [False]
+    seen: dict[str, Any] | None = None  # the rules of the last run; None before the first
 
     def init(self: Any) -> None:
-        # Compared by identity first (dict equality), so the check costs ~µs, not the ~0.3 ms
-        # of the rerun it saves.
-        if done[0] and rules == seen:
+        nonlocal seen
+        # Dict equality compares values by identity first: ~µs, not the ~0.3 ms it saves.
+        if seen is not None and rules == seen:
             return
         original(self)
-        seen.clear()
-        seen.update(rules)
-        done[0] = True
+        seen = dict(rules)
 
     return init
 

@@ -148,7 +148,8 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
             extra[FAST_TANH_OPTION] = True
         if inline_matvec:
             extra.update(_matvec_options())
-        if inline_matvec if inline_narrow is None else inline_narrow:
+        narrow = inline_matvec if inline_narrow is None else inline_narrow
+        if narrow:
             extra.update(_narrow_options())
     if extra:
         plain = [_with_inductor_options(c, extra) for c in plain]

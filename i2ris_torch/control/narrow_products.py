@@ -139,4 +139,3 @@ class NarrowProducts(CustomGraphPass):
             node.replace_all_uses_with(out)
             graph.erase_node(node)
             counters["inductor"]["narrow_products"] += 1
-        graph.eliminate_dead_code()
