@@ -2,7 +2,8 @@
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--models identifier,user_mlp] [--exact-tanh]
-                              [--matvec-ab | --layout-ab | --narrow-ab] [--theta]
+                              [--matvec-ab | --layout-ab | --narrow-ab | --short-ab]
+                              [--theta]
                               [--out eval/results/bench_mppi.json]
 
 Median µs per control step (``forward``: noise draw, sampling, rollout with the shipped RBF
@@ -34,7 +35,10 @@ process (per thread count), so that the machine's drift falls on all three alike
 ``--narrow-ab`` does the same for the narrow-product pass (``control/narrow_products.py``:
 a product with at most four output columns, a model's last ``nn.Linear``, as a fused sum;
 on with ``inline_matvec``, docs/method.md §5); the identifier has no matrix product, so its
-rows are a control. ``--layout-ab`` does the same for the samples-innermost states and costs
+rows are a control. ``--short-ab`` does the same for that pass's short products (a
+product with at most four summed terms and at most 16,384 outputs, a model's first
+``nn.Linear``, as fused broadcast products; the narrow products on in both).
+``--layout-ab`` does the same for the samples-innermost states and costs
 after the rollout (``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with
 ``M >= 64`` and the identifier use that layout, the others compile the same step twice).
 ``--theta`` passes motor angles (zeros) to our step in the A/B runs, as the experiments do
@@ -135,13 +139,15 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
 def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch.device,
                compile_: bool, mode: str, fast_tanh: bool, inline_matvec: bool = True,
                theta: bool = False, inline_narrow: bool | None = None,
+               inline_short: bool | None = None,
                **layout: bool) -> tuple[Callable[[], Any], float, bool]:
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
     compile time is returned) and whether it runs compiled. ``theta``: pass motor angles
     (zeros, so the motor range ``[-3.5, 3.5]`` rad is clipped step by step, as in the
     experiments). ``layout``: ``mppi_step``'s A/B switch ``costs_innermost`` (``False``: the
     layout before 2026-12-21). ``inline_narrow``: the step's ``CompiledFunction`` switch of the
-    narrow-product pass (``None``: as ``inline_matvec``, the library's default)."""
+    narrow-product pass (``None``: as ``inline_matvec``, the library's default);
+    ``inline_short`` that of its short products (``None``: as ``inline_narrow``)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.compiled import CompiledFunction
     from i2ris_torch.control.cost import QuadraticCost
@@ -152,12 +158,12 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
                      fast_tanh=fast_tanh, inline_matvec=inline_matvec)
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
-    if layout or inline_narrow is not None:
+    if layout or inline_narrow is not None or inline_short is not None:
         own = ctrl._step
         ctrl._step = ctrl._step_threads = CompiledFunction(
             mppi_step, "MPPI", settings={**own.settings, **layout}, mode=own.mode,
             fast_tanh=own.fast_tanh, inline_matvec=own.inline_matvec,
-            inline_narrow=inline_narrow, enabled=compile_)
+            inline_narrow=inline_narrow, inline_short=inline_short, enabled=compile_)
     x, target = _inputs(batch, device)
     angles = torch.zeros(batch, 2, device=device) if theta else None
     g = torch.Generator(device=device).manual_seed(0)
@@ -257,19 +263,21 @@ def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.devi
 #: The A/B runs (``--<kind>-ab``): the table's label and the ``_ours_step`` keyword switched.
 AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
             "layout": ("costs innermost", "costs_innermost"),
-            "narrow": ("narrow products", "inline_narrow")}
+            "narrow": ("narrow products", "inline_narrow"),
+            "short": ("short products", "inline_short")}
 
 
 def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
         args: argparse.Namespace) -> list[dict[str, Any]]:
-    """``--matvec-ab`` / ``--layout-ab`` / ``--narrow-ab``: the compiled step with the switch
-    on (the default) and off, and pytorch_mppi, interleaved: rounds of ~0.1 s blocks of each
-    in turn, so that the machine's drift over minutes falls on all three alike. Medians over
-    all calls.
+    """``--matvec-ab`` / ``--layout-ab`` / ``--narrow-ab`` / ``--short-ab``: the compiled step
+    with the switch on (the default) and off, and pytorch_mppi, interleaved: rounds of ~0.1 s
+    blocks of each in turn, so that the machine's drift over minutes falls on all three
+    alike. Medians over all calls.
     ``matvec``: ``MPPIConfig.inline_matvec``; ``layout``: ``mppi_step``'s ``costs_innermost``
     (the states and costs after a samples-innermost rollout kept ``M``-contiguous);
     ``narrow``: the narrow-product pass alone (``inline_narrow`` of the step's
-    ``CompiledFunction``, one-row products inlined in both)."""
+    ``CompiledFunction``, one-row products inlined in both); ``short``: its short products
+    (``inline_short``, the narrow products on in both)."""
     keyword = AB_KINDS[kind][1]
     rows = []
     rounds = 3 if args.quick else 12
@@ -369,6 +377,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="A/B runs: pass motor angles to our step (the experiments' case)")
     parser.add_argument("--narrow-ab", action="store_true",
                         help="A/B of the narrow-product pass (see the module docstring)")
+    parser.add_argument("--short-ab", action="store_true",
+                        help="A/B of the narrow-product pass's short products (module docstring)")
     parser.add_argument("--layout-ab", action="store_true",
                         help="instead of the table: the compiled step with the samples-innermost "
                              "states and costs on and off and pytorch_mppi, interleaved")
@@ -387,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     kinds = [k for k in AB_KINDS if getattr(args, f"{k}_ab")]
     if len(kinds) > 1:
-        print("error: --matvec-ab, --layout-ab and --narrow-ab are separate runs; pass one",
+        print("error: --matvec-ab, --layout-ab, --narrow-ab and --short-ab are separate runs; "
+              "pass one",
               file=sys.stderr)
         return 2
     ab = kinds[0] if kinds else ""

@@ -406,7 +406,9 @@ class MPPIConfig(_Validated):
     The same switch turns on the project's narrow-product pass: a product of several rows with
     at most four output columns (a model's last ``nn.Linear`` onto the state, in the samples'
     rollout) becomes a vectorised sum fused with the code around it instead of a GEMM, equal
-    to rounding (docs/method.md §5, narrow products).
+    to rounding (docs/method.md §5, narrow products), and so does one with at most four
+    summed terms and at most 16,384 outputs (a model's first ``nn.Linear`` on state and
+    control: broadcast products fused with its ``tanh``; docs/method.md §5, short products).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):

@@ -69,16 +69,18 @@ def _matvec_options() -> dict[str, Any]:
     return {"post_grad_fusion_options": passes}
 
 
-def _narrow_options() -> dict[str, Any]:
+def _narrow_options(short: bool = True) -> dict[str, Any]:
     """The inductor setting that adds :class:`~.narrow_products.NarrowProducts` after the
-    user's own ``post_grad_custom_post_pass`` (kept, as in :func:`_matvec_options`)."""
+    user's own ``post_grad_custom_post_pass`` (kept, as in :func:`_matvec_options`);
+    ``short=False``: without its short products (``max_short_inner=0``)."""
     from torch._inductor import config as inductor_config
     from torch._inductor.custom_graph_pass import get_custom_graph_passes
 
     from .narrow_products import NarrowProducts
 
     own = get_custom_graph_passes(inductor_config.post_grad_custom_post_pass)
-    return {"post_grad_custom_post_pass": (*own, NarrowProducts())}
+    mine = NarrowProducts() if short else NarrowProducts(max_short_inner=0)
+    return {"post_grad_custom_post_pass": (*own, mine)}
 
 
 def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
@@ -97,7 +99,8 @@ def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) 
 
 def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = False,
                        inline_matvec: bool = False,
-                       inline_narrow: bool | None = None) -> list[dict[str, Any]]:
+                       inline_narrow: bool | None = None,
+                       inline_short: bool | None = None) -> list[dict[str, Any]]:
     """``torch.compile`` keyword sets to try, best first.
 
     ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
@@ -125,6 +128,11 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     ``nn.Linear`` onto the state) becomes a vectorised sum fused with the code around it
     (``docs/method.md`` §5, narrow products). Other devices ignore it.
 
+    ``inline_short`` (default: as ``inline_narrow``; only with that pass) keeps the pass's
+    short products: a product with at most four summed terms and at most 16,384 outputs (a
+    model's first ``nn.Linear`` on the state and control) becomes broadcast products fused
+    with the code around it (``docs/method.md`` §5, short products).
+
     Args:
         mode: ``"auto"``, ``None`` or a ``torch.compile`` mode (e.g. ``"reduce-overhead"``).
         device_type: ``"cpu"``, ``"cuda"``, ...
@@ -132,6 +140,8 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
         inline_matvec: one-row matrix products inlined on CPU.
         inline_narrow: products with few output columns inlined on CPU (``None``: as
             ``inline_matvec``).
+        inline_short: products with few summed terms inlined too (``None``: as
+            ``inline_narrow``).
 
     Returns:
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
@@ -150,7 +160,7 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
             extra.update(_matvec_options())
         narrow = inline_matvec if inline_narrow is None else inline_narrow
         if narrow:
-            extra.update(_narrow_options())
+            extra.update(_narrow_options(narrow if inline_short is None else inline_short))
     if extra:
         plain = [_with_inductor_options(c, extra) for c in plain]
     if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
@@ -523,6 +533,8 @@ class CompiledFunction:
             False.
         inline_narrow: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
             ``inline_matvec``.
+        inline_short: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
+            ``inline_narrow``.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -538,6 +550,7 @@ class CompiledFunction:
         fast_tanh: bool | None = None,
         inline_matvec: bool | None = None,
         inline_narrow: bool | None = None,
+        inline_short: bool | None = None,
         enabled: bool = True,
         share_with: CompiledFunction | None = None,
     ) -> None:
@@ -554,6 +567,9 @@ class CompiledFunction:
         self.inline_narrow: bool = (
             bool(inline_narrow) if inline_narrow is not None
             else share_with.inline_narrow if share_with is not None else self.inline_matvec)
+        self.inline_short: bool = (
+            bool(inline_short) if inline_short is not None
+            else share_with.inline_short if share_with is not None else self.inline_narrow)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.
@@ -579,7 +595,8 @@ class CompiledFunction:
         if entry is not None and entry[0] >= start:
             return entry[1]
         candidates = compile_candidates(self.mode, device_type, self.fast_tanh,
-                                        self.inline_matvec, self.inline_narrow)
+                                        self.inline_matvec, self.inline_narrow,
+                                        self.inline_short)
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)

@@ -332,6 +332,9 @@ def test_compile_candidates(monkeypatch):
     assert "post_grad_custom_post_pass" not in only[0]["options"]
     narrow = compile_candidates(None, "cpu", inline_narrow=True)
     assert narrow == [{"options": {"post_grad_custom_post_pass": (NarrowProducts(),)}}]
+    no_short = compile_candidates(None, "cpu", inline_narrow=True, inline_short=False)
+    assert no_short == [{"options": {"post_grad_custom_post_pass": (
+        NarrowProducts(max_short_inner=0),)}}]
 
 
 def _linear_rows(m: nn.Module, x: torch.Tensor) -> torch.Tensor:

@@ -1,5 +1,5 @@
-"""The narrow-product pass (``control/narrow_products.py``): which products it rewrites, the
-numbers against eager and a GEMM, its cache identity."""
+"""The narrow-product pass (``control/narrow_products.py``): which products it rewrites
+(narrow and short), the numbers against eager and a GEMM, its cache identity."""
 
 from __future__ import annotations
 
@@ -11,7 +11,12 @@ from torch._functorch import config as functorch_config
 from torch._inductor import config as inductor_config
 
 from i2ris_torch.control.compiled import CompiledFunction
-from i2ris_torch.control.narrow_products import MAX_COLUMNS, NarrowProducts
+from i2ris_torch.control.narrow_products import (
+    MAX_COLUMNS,
+    MAX_SHORT_ELEMENTS,
+    MAX_SHORT_INNER,
+    NarrowProducts,
+)
 
 F64 = torch.float64
 
@@ -20,14 +25,16 @@ def _apply(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return m(x)
 
 
-def _compiled(model: nn.Module, x: torch.Tensor, **kw: bool) -> tuple[torch.Tensor, int]:
+def _compiled(model: nn.Module, x: torch.Tensor, kind: str = "narrow",
+              **kw: bool) -> tuple[torch.Tensor, int]:
+    """Compiled ``model(x)`` and how many products of ``kind`` the pass rewrote."""
     fn = CompiledFunction(_apply, "NarrowToy", **kw)
     # Caches off: a graph found in inductor's cache would skip the passes and their count.
     with inductor_config.patch(fx_graph_cache=False), \
             functorch_config.patch(enable_autograd_cache=False), torch.no_grad():
         counters.clear()
         out = fn(model, x)
-        found = counters["inductor"]["narrow_products"]
+        found = counters["inductor"][f"{kind}_products"]
     assert fn.compiled
     return out, found
 
@@ -48,6 +55,43 @@ def test_products_with_few_output_columns_become_sums(monkeypatch, outputs, rows
     out, found = _compiled(model, x, inline_matvec=True)
     assert found == rewritten
     torch.testing.assert_close(out, model(x), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("inputs, rows, outputs, rewritten", [
+    (4, 20, 32, 1),              # a model's first layer (state and control): rewritten
+    (1, 64, 32, 1),              # one input
+    (MAX_SHORT_INNER + 1, 20, 32, 0),                 # more inputs: left to the GEMM
+    (4, MAX_SHORT_ELEMENTS // 32, 32, 1),             # the largest output rewritten
+    (4, MAX_SHORT_ELEMENTS // 32 + 1, 32, 0),         # a larger one: left to the GEMM
+    (4, 1, 32, 0),               # one row: left to inductor's own one-row pass
+    (4, 20, 2, 0),               # few columns: a narrow product, not a short one
+])
+def test_products_with_few_summed_terms_become_broadcast_products(monkeypatch, inputs, rows,
+                                                                   outputs, rewritten):
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(inputs, outputs)).double()
+    x = torch.randn(rows, inputs, dtype=F64)
+    out, found = _compiled(model, x, "short", inline_matvec=True)
+    assert found == rewritten
+    torch.testing.assert_close(out, model(x), rtol=1e-12, atol=1e-12)
+
+
+def test_short_products_keep_a_bias_free_layer_and_their_own_switch(monkeypatch):
+    """A bias-free first layer, then a tanh and a wide layer: the short products are counted
+    apart from the narrow ones, ``inline_short=False`` keeps the narrow ones only, and the
+    numbers are the module's in float64 either way."""
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 16, bias=False), nn.Tanh(), nn.Linear(16, 8),
+                          nn.Tanh(), nn.Linear(8, 2)).double()
+    x = torch.randn(40, 3, dtype=F64)
+    on, short_on = _compiled(model, x, "short", inline_matvec=True)
+    off, short_off = _compiled(model, x, "short", inline_matvec=True, inline_short=False)
+    _, narrow_off = _compiled(model, x, "narrow", inline_matvec=True, inline_short=False)
+    assert (short_on, short_off, narrow_off) == (1, 0, 1)
+    torch.testing.assert_close(on, model(x), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(off, model(x), rtol=1e-12, atol=1e-12)
 
 
 def test_a_bias_free_product_and_the_switch(monkeypatch):
@@ -88,9 +132,10 @@ def test_a_float32_mlp_rollout_matches_the_gemm_to_rounding(monkeypatch):
             functorch_config.patch(enable_autograd_cache=False), torch.no_grad():
         counters.clear()
         out = fn(dyn, x, U)
-        found = counters["inductor"]["narrow_products"]
+        found = counters["inductor"]["narrow_products"], counters["inductor"]["short_products"]
         ref = rollout(dyn, x, U)
-    assert fn.compiled and found == 8
+    # Both layers of every horizon step: the first a short product, the last a narrow one.
+    assert fn.compiled and found == (8, 8)
     torch.testing.assert_close(out, ref, rtol=2e-6, atol=1e-5)
 
 
@@ -98,6 +143,10 @@ def test_identity_is_stable_and_limits_are_checked():
     a, b = NarrowProducts(), NarrowProducts()
     assert a == b and hash(a) == hash(b) and repr(a) == repr(b)
     assert a.uuid() == b.uuid() != NarrowProducts(max_columns=2).uuid()
+    assert a != NarrowProducts(max_short_inner=0)
+    assert a.uuid() != NarrowProducts(max_short_elements=10).uuid()
     assert "0x" not in repr(a)  # kept traces key on the options' repr
     with pytest.raises(ValueError, match="max_columns"):
         NarrowProducts(max_columns=0)
+    with pytest.raises(ValueError, match="max_short_inner"):
+        NarrowProducts(max_short_inner=-1)
