@@ -265,6 +265,9 @@ AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
             "layout": ("costs innermost", "costs_innermost"),
             "narrow": ("narrow products", "inline_narrow"),
             "short": ("short products", "inline_short")}
+#: ``_ours_step`` keywords held fixed on both sides of an A/B: the narrow products alone, as
+#: measured before the short products existed.
+AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
 
 
 def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
@@ -276,18 +279,19 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
     ``matvec``: ``MPPIConfig.inline_matvec``; ``layout``: ``mppi_step``'s ``costs_innermost``
     (the states and costs after a samples-innermost rollout kept ``M``-contiguous);
     ``narrow``: the narrow-product pass alone (``inline_narrow`` of the step's
-    ``CompiledFunction``, one-row products inlined in both); ``short``: its short products
-    (``inline_short``, the narrow products on in both)."""
+    ``CompiledFunction``, one-row products inlined and short products off in both);
+    ``short``: its short products (``inline_short``, the narrow products on in both)."""
     keyword = AB_KINDS[kind][1]
     rows = []
     rounds = 3 if args.quick else 12
     for model in args.models:
         for B, M, H in cases:
             theta = args.theta
+            fixed = AB_FIXED.get(kind, {})
             on, first_on, comp_on = _ours_step(model, B, M, H, device, True, "auto", True,
-                                               theta=theta, **{keyword: True})
+                                               theta=theta, **fixed, **{keyword: True})
             off, first_off, comp_off = _ours_step(model, B, M, H, device, True, "auto", True,
-                                                  theta=theta, **{keyword: False})
+                                                  theta=theta, **fixed, **{keyword: False})
             fns: dict[str, Callable[[], Any]] = {f"{kind}_on": on, f"{kind}_off": off}
             if not args.no_peer:
                 fns["pytorch_mppi"] = _peer_step(model, B, M, H, device)

@@ -533,8 +533,8 @@ class CompiledFunction:
             False.
         inline_narrow: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
             ``inline_matvec``.
-        inline_short: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
-            ``inline_narrow``.
+        inline_short: see :func:`compile_candidates`; ``None``: ``share_with``'s (also when
+            ``inline_narrow`` is given), else ``inline_narrow``.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.

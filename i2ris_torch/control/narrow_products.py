@@ -14,8 +14,8 @@ The model's first ``nn.Linear`` maps the few inputs (state and control, ``K = 2D
 the hidden units: a GEMM of ``(M·B, K)`` by ``(K, 32)``. With at most
 :data:`MAX_SHORT_INNER` summed terms and at most :data:`MAX_SHORT_ELEMENTS` outputs it becomes
 ``K`` broadcast products ``A[:, k:k+1] * B[k]`` added in order, pointwise code along the hidden
-units that inductor fuses with the ``tanh`` after it (short products; the step at
-(1, 20, 20) took ~0.95x the time). Larger outputs stay GEMMs: inductor then fuses the
+units that inductor fuses with the ``tanh`` after it (short products; the MPPI step at
+(1, 20, 20) took 0.93x the time). Larger outputs stay GEMMs: inductor then fuses the
 rewritten layers of a whole rollout into one kernel whose buffers all exist at once, and at
 (4096, 32) per layer those were fresh pages at every call.
 
@@ -154,6 +154,7 @@ class NarrowProducts(CustomGraphPass):
         from torch._dynamo.utils import counters
         from torch._guards import detect_fake_mode
 
+        rows_of: dict[torch.fx.Node, torch.fx.Node] = {}  # one row-major copy per weight
         for node in list(graph.nodes):
             found = self._operands(node)
             if found is None:
@@ -177,7 +178,9 @@ class NarrowProducts(CustomGraphPass):
                     out = call(_aten.sum.dim_IntList, call(_aten.mul.Tensor, rows, cols),
                                [2])  # (M, N)
                 else:
-                    out = _short_sum(call, a, b)
+                    if b not in rows_of:
+                        rows_of[b] = _row_major(call, b)
+                    out = _short_sum(call, a, rows_of[b])
                 if bias is not None:  # broadcasts to (M, N), as in addmm
                     out = call(_aten.add.Tensor, out, bias)
             node.replace_all_uses_with(out)
@@ -185,18 +188,22 @@ class NarrowProducts(CustomGraphPass):
             counters["inductor"][f"{kind}_products"] += 1
 
 
-def _short_sum(call: Any, a: torch.fx.Node, b: torch.fx.Node) -> torch.fx.Node:
-    """``A @ B`` for ``A (M, K)``, ``B (K, N)`` with small ``K`` as ``K`` broadcast products
-    ``A[:, k:k+1] * B[k]`` added in order: pointwise code along ``N`` per row, fused with
-    the code around it. ``B`` (an ``nn.Linear``'s transposed weight, ``(1, K)`` strides)
-    is first stored row-major once: read through its strides, inductor compiled the loop
-    along ``N`` as scalar code."""
+def _row_major(call: Any, b: torch.fx.Node) -> torch.fx.Node:
+    """``B (K, N)`` stored row-major once. ``B`` is an ``nn.Linear``'s transposed weight,
+    strides ``(1, K)``: read through them, inductor compiled the loop along ``N`` as scalar
+    code."""
     from torch._inductor import inductor_prims
 
-    k, n = (int(s) for s in b.meta["val"].shape)
-    rows = call(inductor_prims.force_stride_order, b, [n, 1])  # (K, N) row-major
+    n = int(b.meta["val"].shape[1])
+    return call(inductor_prims.force_stride_order, b, [n, 1])
+
+
+def _short_sum(call: Any, a: torch.fx.Node, rows: torch.fx.Node) -> torch.fx.Node:
+    """``A @ B`` for ``A (M, K)`` and row-major ``B (K, N)`` (``rows``) with small ``K`` as
+    ``K`` broadcast products ``A[:, k:k+1] * B[k]`` added in order: pointwise code along
+    ``N`` per row, fused with the code around it."""
     out: torch.fx.Node | None = None
-    for j in range(k):
+    for j in range(int(rows.meta["val"].shape[0])):
         term = call(_aten.mul.Tensor, call(_aten.slice.Tensor, a, 1, j, j + 1),
                     call(_aten.select.int, rows, 0, j))  # (M, 1) * (N,) -> (M, N)
         out = term if out is None else call(_aten.add.Tensor, out, term)

@@ -43,7 +43,7 @@ def _compiled(model: nn.Module, x: torch.Tensor, kind: str = "narrow",
     (2, 64, 32, 1),            # a model's last layer onto D = 2 states: rewritten
     (MAX_COLUMNS, 20, 32, 1),  # the widest rewritten
     (MAX_COLUMNS + 1, 20, 32, 0),  # a hidden layer: left to the GEMM
-    (2, 1, 32, 0),             # one row: left to inductor's own one-row pass
+    (2, 1, 32, 0),             # one row: left to inductor's own one-row pass (off here)
     (2, 64, 300, 0),           # a long sum: left to the GEMM
 ])
 def test_products_with_few_output_columns_become_sums(monkeypatch, outputs, rows, inner,
@@ -52,7 +52,8 @@ def test_products_with_few_output_columns_become_sums(monkeypatch, outputs, rows
     torch.manual_seed(0)
     model = nn.Sequential(nn.Linear(inner, outputs)).double()
     x = torch.randn(rows, inner, dtype=F64)
-    out, found = _compiled(model, x, inline_matvec=True)
+    # The pass alone: with inline_matvec inductor's own one-row pass would take that case first.
+    out, found = _compiled(model, x, inline_narrow=True)
     assert found == rewritten
     torch.testing.assert_close(out, model(x), rtol=1e-12, atol=1e-12)
 
@@ -63,7 +64,7 @@ def test_products_with_few_output_columns_become_sums(monkeypatch, outputs, rows
     (MAX_SHORT_INNER + 1, 20, 32, 0),                 # more inputs: left to the GEMM
     (4, MAX_SHORT_ELEMENTS // 32, 32, 1),             # the largest output rewritten
     (4, MAX_SHORT_ELEMENTS // 32 + 1, 32, 0),         # a larger one: left to the GEMM
-    (4, 1, 32, 0),               # one row: left to inductor's own one-row pass
+    (4, 1, 32, 0),               # one row: left to inductor's own one-row pass (off here)
     (4, 20, 2, 0),               # few columns: a narrow product, not a short one
 ])
 def test_products_with_few_summed_terms_become_broadcast_products(monkeypatch, inputs, rows,
@@ -72,9 +73,51 @@ def test_products_with_few_summed_terms_become_broadcast_products(monkeypatch, i
     torch.manual_seed(0)
     model = nn.Sequential(nn.Linear(inputs, outputs)).double()
     x = torch.randn(rows, inputs, dtype=F64)
-    out, found = _compiled(model, x, "short", inline_matvec=True)
+    out, found = _compiled(model, x, "short", inline_narrow=True)
     assert found == rewritten
+    if outputs <= MAX_COLUMNS:
+        assert _compiled(model, x, "narrow", inline_narrow=True)[1] == 1
     torch.testing.assert_close(out, model(x), rtol=1e-12, atol=1e-12)
+
+
+def _addmm(c: torch.Tensor, a: torch.Tensor, b: torch.Tensor, beta: float) -> torch.Tensor:
+    return torch.addmm(c, a, b, beta=beta)
+
+
+@pytest.mark.parametrize("bias_shape, beta, dtype, rewritten", [
+    ((24, 16), 1.0, F64, 1),     # a full bias
+    ((1, 16), 1.0, F64, 1),      # a row
+    ((24, 1), 1.0, F64, 1),      # a column
+    ((16,), 1.0, torch.float32, 1),
+    ((16,), 2.0, F64, 0),        # beta != 1: left to the GEMM
+])
+def test_short_products_of_addmm_with_any_bias_and_strided_inputs(monkeypatch, bias_shape, beta,
+                                                                  dtype, rewritten):
+    """``addmm`` as written by hand: a bias of every broadcastable shape, a transposed (non-
+    contiguous) first operand and a float32 case, equal to torch's ``addmm``."""
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    torch.manual_seed(0)
+    a = torch.randn(3, 24, dtype=dtype).t()  # (24, 3), strides (1, 24)
+    b = torch.randn(3, 16, dtype=dtype)
+    c = torch.randn(*bias_shape, dtype=dtype)
+    fn = CompiledFunction(_addmm, "ShortAddmm", inline_narrow=True)
+    with inductor_config.patch(fx_graph_cache=False), \
+            functorch_config.patch(enable_autograd_cache=False), torch.no_grad():
+        counters.clear()
+        out = fn(c, a, b, beta)
+        found = counters["inductor"]["short_products"]
+    assert fn.compiled and found == rewritten
+    tol = 1e-12 if dtype == F64 else 2e-6
+    torch.testing.assert_close(out, torch.addmm(c, a, b, beta=beta), rtol=tol, atol=tol)
+
+
+def test_inline_short_follows_the_shared_instance():
+    first = CompiledFunction(_apply, "A", inline_matvec=True, inline_short=False)
+    assert (first.inline_narrow, first.inline_short) == (True, False)
+    assert CompiledFunction(_apply, "B", share_with=first).inline_short is False
+    assert CompiledFunction(_apply, "C", inline_matvec=True).inline_short is True
+    assert CompiledFunction(_apply, "D", inline_matvec=True, inline_narrow=False).inline_short \
+        is False
 
 
 def test_short_products_keep_a_bias_free_layer_and_their_own_switch(monkeypatch):
