@@ -15,9 +15,9 @@ the hidden units: a GEMM of ``(M·B, K)`` by ``(K, 32)``. With at most
 :data:`MAX_SHORT_INNER` summed terms and at most :data:`MAX_SHORT_ELEMENTS` outputs it becomes
 ``K`` broadcast products ``A[:, k:k+1] * B[k]`` added in order, pointwise code along the hidden
 units that inductor fuses with the ``tanh`` after it (short products; the MPPI step at
-(1, 20, 20) took 0.93x the time). Larger outputs stay GEMMs: inductor then fuses the
-rewritten layers of a whole rollout into one kernel whose buffers all exist at once, and at
-(4096, 32) per layer those were fresh pages at every call.
+(1, 20, 20) took 0.84x and 0.93x the time in two runs). Larger outputs stay GEMMs: inductor
+then fuses the rewritten layers of a whole rollout into one kernel whose buffers all exist at
+once, and at (4096, 32) per layer those were fresh pages at every call.
 
 Products of one row are left to inductor's own ``decompose_mm_pass``
 (:data:`~.compiled.MATVEC_PASS`), wide and long products to the GEMM. The sums run in
