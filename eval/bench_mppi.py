@@ -38,6 +38,8 @@ on with ``inline_matvec``, docs/method.md §5); the identifier has no matrix pro
 rows are a control. ``--short-ab`` does the same for that pass's short products (a
 product with at most four summed terms and at most 16,384 outputs, a model's first
 ``nn.Linear``, as fused broadcast products; the narrow products on in both).
+``--memplan-ab`` does the same for the step's pooled buffers (inductor's ``memory_planning``,
+which the library tries first where ``num_samples · horizon <= 4096``).
 ``--layout-ab`` does the same for the samples-innermost states and costs
 after the rollout (``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with
 ``M >= 64`` and the identifier use that layout, the others compile the same step twice).
@@ -139,7 +141,7 @@ def _inputs(batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tenso
 def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch.device,
                compile_: bool, mode: str, fast_tanh: bool, inline_matvec: bool = True,
                theta: bool = False, inline_narrow: bool | None = None,
-               inline_short: bool | None = None,
+               inline_short: bool | None = None, memory_planning: bool | None = None,
                **layout: bool) -> tuple[Callable[[], Any], float, bool]:
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
     compile time is returned) and whether it runs compiled. ``theta``: pass motor angles
@@ -147,7 +149,9 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
     experiments). ``layout``: ``mppi_step``'s A/B switch ``costs_innermost`` (``False``: the
     layout before 2026-12-21). ``inline_narrow``: the step's ``CompiledFunction`` switch of the
     narrow-product pass (``None``: as ``inline_matvec``, the library's default);
-    ``inline_short`` that of its short products (``None``: as ``inline_narrow``)."""
+    ``inline_short`` that of its short products (``None``: as ``inline_narrow``);
+    ``memory_planning`` the step's pooled buffers (``None``: the library's choice,
+    ``mppi.uses_memory_planning``)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.compiled import CompiledFunction
     from i2ris_torch.control.cost import QuadraticCost
@@ -158,12 +162,15 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
                      fast_tanh=fast_tanh, inline_matvec=inline_matvec)
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
-    if layout or inline_narrow is not None or inline_short is not None:
+    if (layout or inline_narrow is not None or inline_short is not None
+            or memory_planning is not None):
         own = ctrl._step
         ctrl._step = ctrl._step_threads = CompiledFunction(
             mppi_step, "MPPI", settings={**own.settings, **layout}, mode=own.mode,
             fast_tanh=own.fast_tanh, inline_matvec=own.inline_matvec,
-            inline_narrow=inline_narrow, inline_short=inline_short, enabled=compile_)
+            inline_narrow=inline_narrow, inline_short=inline_short,
+            memory_planning=(own.memory_planning if memory_planning is None
+                             else memory_planning), enabled=compile_)
     x, target = _inputs(batch, device)
     angles = torch.zeros(batch, 2, device=device) if theta else None
     g = torch.Generator(device=device).manual_seed(0)
@@ -264,7 +271,8 @@ def _peer(model: str, batch: int, samples: int, horizon: int, device: torch.devi
 AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
             "layout": ("costs innermost", "costs_innermost"),
             "narrow": ("narrow products", "inline_narrow"),
-            "short": ("short products", "inline_short")}
+            "short": ("short products", "inline_short"),
+            "memplan": ("memory planning", "memory_planning")}
 #: ``_ours_step`` keywords held fixed on both sides of an A/B: the narrow products alone, as
 #: measured before the short products existed.
 AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
@@ -280,7 +288,9 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
     (the states and costs after a samples-innermost rollout kept ``M``-contiguous);
     ``narrow``: the narrow-product pass alone (``inline_narrow`` of the step's
     ``CompiledFunction``, one-row products inlined and short products off in both);
-    ``short``: its short products (``inline_short``, the narrow products on in both)."""
+    ``short``: its short products (``inline_short``, the narrow products on in both);
+    ``memplan``: the step's pooled buffers (``memory_planning`` of its ``CompiledFunction``,
+    on and off whatever the problem's size)."""
     keyword = AB_KINDS[kind][1]
     rows = []
     rounds = 3 if args.quick else 12
@@ -383,6 +393,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="A/B of the narrow-product pass (see the module docstring)")
     parser.add_argument("--short-ab", action="store_true",
                         help="A/B of the narrow-product pass's short products (module docstring)")
+    parser.add_argument("--memplan-ab", action="store_true",
+                        help="A/B of the step's pooled buffers (inductor's memory_planning)")
     parser.add_argument("--layout-ab", action="store_true",
                         help="instead of the table: the compiled step with the samples-innermost "
                              "states and costs on and off and pytorch_mppi, interleaved")
@@ -401,8 +413,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     kinds = [k for k in AB_KINDS if getattr(args, f"{k}_ab")]
     if len(kinds) > 1:
-        print("error: --matvec-ab, --layout-ab, --narrow-ab and --short-ab are separate runs; "
-              "pass one",
+        print("error: the --*-ab runs are separate runs; pass one",
               file=sys.stderr)
         return 2
     ab = kinds[0] if kinds else ""

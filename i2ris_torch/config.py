@@ -409,6 +409,9 @@ class MPPIConfig(_Validated):
     to rounding (docs/method.md §5, narrow products), and so does one with at most four
     summed terms and at most 16,384 outputs (a model's first ``nn.Linear`` on state and
     control: broadcast products fused with its ``tanh``; docs/method.md §5, short products).
+    A compiled step with ``num_samples · horizon <= 4096`` first tries inductor's pooled
+    buffers (``memory_planning``: one allocation per call instead of one per intermediate
+    buffer, the same numbers; docs/method.md §5, memory planning).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):

@@ -100,7 +100,8 @@ def _with_inductor_options(candidate: dict[str, Any], extra: Mapping[str, Any]) 
 def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = False,
                        inline_matvec: bool = False,
                        inline_narrow: bool | None = None,
-                       inline_short: bool | None = None) -> list[dict[str, Any]]:
+                       inline_short: bool | None = None,
+                       memory_planning: bool = False) -> list[dict[str, Any]]:
     """``torch.compile`` keyword sets to try, best first.
 
     ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
@@ -133,6 +134,12 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     model's first ``nn.Linear`` on the state and control) becomes broadcast products fused
     with the code around it (``docs/method.md`` §5, short products).
 
+    ``memory_planning`` on CPU first tries the first setting with inductor's
+    ``memory_planning``: the graph's intermediate buffers carved from one pool per call
+    instead of one ``malloc`` each, the same kernels and numbers. On small problems glibc's
+    ``malloc`` took ~30 % of an MPPI step (``docs/method.md`` §5, memory planning). If that
+    setting fails, the settings without it follow. Other devices ignore it.
+
     Args:
         mode: ``"auto"``, ``None`` or a ``torch.compile`` mode (e.g. ``"reduce-overhead"``).
         device_type: ``"cpu"``, ``"cuda"``, ...
@@ -142,6 +149,7 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
             ``inline_matvec``).
         inline_short: products with few summed terms inlined too (``None``: as
             ``inline_narrow``).
+        memory_planning: try inductor's pooled buffers first on CPU.
 
     Returns:
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
@@ -163,6 +171,8 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
             extra.update(_narrow_options(narrow if inline_short is None else inline_short))
     if extra:
         plain = [_with_inductor_options(c, extra) for c in plain]
+    if memory_planning and device_type == "cpu":
+        plain = [_with_inductor_options(plain[0], {"memory_planning": True}), *plain]
     if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
         return plain
     return [{**plain[0], "precompile": True}, *plain]
@@ -535,6 +545,8 @@ class CompiledFunction:
             ``inline_matvec``.
         inline_short: see :func:`compile_candidates`; ``None``: ``share_with``'s (also when
             ``inline_narrow`` is given), else ``inline_narrow``.
+        memory_planning: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
+            False.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -551,6 +563,7 @@ class CompiledFunction:
         inline_matvec: bool | None = None,
         inline_narrow: bool | None = None,
         inline_short: bool | None = None,
+        memory_planning: bool | None = None,
         enabled: bool = True,
         share_with: CompiledFunction | None = None,
     ) -> None:
@@ -570,6 +583,9 @@ class CompiledFunction:
         self.inline_short: bool = (
             bool(inline_short) if inline_short is not None
             else share_with.inline_short if share_with is not None else self.inline_narrow)
+        self.memory_planning: bool = (
+            bool(memory_planning) if memory_planning is not None
+            else share_with.memory_planning if share_with is not None else False)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.
@@ -596,7 +612,7 @@ class CompiledFunction:
             return entry[1]
         candidates = compile_candidates(self.mode, device_type, self.fast_tanh,
                                         self.inline_matvec, self.inline_narrow,
-                                        self.inline_short)
+                                        self.inline_short, self.memory_planning)
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)

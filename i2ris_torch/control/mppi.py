@@ -68,9 +68,11 @@ from .weights import adaptive_temperature, softmin_weights
 
 __all__ = [
     "MPPI",
+    "MEMORY_PLANNING_MAX",
     "SAMPLES_INNERMOST_MIN",
     "mppi_step",
     "samples_innermost_layout",
+    "uses_memory_planning",
     "uses_samples_innermost",
     "softmin_weights",
     "adaptive_temperature",
@@ -256,6 +258,18 @@ def mppi_step(
 SAMPLES_INNERMOST_MIN = 64
 
 
+#: Most ``num_samples · horizon`` for which the compiled step first tries pooled buffers
+#: (inductor's ``memory_planning``, docs/method.md §5): below it ``malloc`` was a large share
+#: of a step; at (1, 4096, 20) the pool is megabytes and the step was no faster.
+MEMORY_PLANNING_MAX = 4096
+
+
+def uses_memory_planning(cfg: MPPIConfig) -> bool:
+    """Whether the compiled step of an MPPI with ``cfg`` first tries pooled buffers:
+    ``num_samples · horizon <= MEMORY_PLANNING_MAX``."""
+    return cfg.num_samples * cfg.horizon <= MEMORY_PLANNING_MAX
+
+
 def samples_innermost_layout(samples: Tensor) -> Tensor:
     """``samples (B, M, H, D)`` with the same values, stored as ``(B, H, D, M)`` in memory
     (a permuted view of a contiguous copy)."""
@@ -357,7 +371,9 @@ class MPPI(ControllerBase):
         self._step = CompiledFunction(mppi_step, "MPPI",
                                       settings={**settings, "samples_innermost": layout},
                                       mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh,
-                                      inline_matvec=cfg.inline_matvec, enabled=cfg.compile)
+                                      inline_matvec=cfg.inline_matvec,
+                                      memory_planning=uses_memory_planning(cfg),
+                                      enabled=cfg.compile)
         # `auto` on several threads keeps the row-major step (docs/method.md §5): chosen per
         # call, since the thread count can change after construction.
         self._step_threads = self._step

@@ -332,6 +332,11 @@ def test_compile_candidates(monkeypatch):
     assert "post_grad_custom_post_pass" not in only[0]["options"]
     narrow = compile_candidates(None, "cpu", inline_narrow=True)
     assert narrow == [{"options": {"post_grad_custom_post_pass": (NarrowProducts(),)}}]
+    # memory_planning: the first setting is tried with pooled buffers first, then as before.
+    pooled = compile_candidates("auto", "cpu", memory_planning=True)
+    assert pooled == [{"options": {"cpp_wrapper": True, "memory_planning": True}},
+                      {"options": {"cpp_wrapper": True}}, {}]
+    assert compile_candidates("auto", "cuda", memory_planning=True) == [{}]
     no_short = compile_candidates(None, "cpu", inline_narrow=True, inline_short=False)
     assert no_short == [{"options": {"post_grad_custom_post_pass": (
         NarrowProducts(max_short_inner=0),)}}]

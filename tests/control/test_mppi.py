@@ -475,6 +475,35 @@ def test_compiled_equals_eager(layout):
     torch.testing.assert_close(compiled.U, eager.U, rtol=1e-5, atol=1e-6)
     if layout == "always":
         assert rc.weights.stride(1) == 1 and rc.sample_costs.stride(1) == 1
+    else:
+        # A small step compiles with pooled buffers first (memory planning, docs/method.md
+        # §5): the same kernels, so the same numbers bit for bit as without the pool.
+        from i2ris_torch.control.compiled import CompiledFunction
+        from i2ris_torch.control.mppi import mppi_step
+
+        assert compiled._step.memory_planning and compiled._step._compiled["cpu"][0] == 0
+        pooled_off = MPPI(RBFForm(2), MPPIConfig(compile=True, **cfg), QuadraticCost())
+        own = pooled_off._step
+        pooled_off._step = pooled_off._step_threads = CompiledFunction(
+            mppi_step, "MPPI", settings=own.settings, mode=own.mode, fast_tanh=own.fast_tanh,
+            inline_matvec=own.inline_matvec, memory_planning=False)
+        g3 = torch.Generator().manual_seed(0)
+        for _ in range(2):
+            ro = pooled_off(x, target, generator=g3, theta=theta)
+        assert pooled_off.compiled
+        for name in ("U", "predicted", "sample_costs", "weights"):
+            assert torch.equal(getattr(ro, name), getattr(rc, name)), name
+
+
+def test_memory_planning_is_for_small_steps():
+    from i2ris_torch.control.mppi import MEMORY_PLANNING_MAX, uses_memory_planning
+
+    assert uses_memory_planning(_cfg(num_samples=20, horizon=20))
+    assert uses_memory_planning(_cfg(num_samples=MEMORY_PLANNING_MAX // 8, horizon=8))
+    assert not uses_memory_planning(_cfg(num_samples=MEMORY_PLANNING_MAX // 8 + 1, horizon=8))
+    assert not uses_memory_planning(_cfg(num_samples=4096, horizon=20))
+    assert MPPI(RBFForm(1), _cfg(num_samples=20, horizon=20))._step.memory_planning
+    assert not MPPI(RBFForm(1), _cfg(num_samples=1024, horizon=10))._step.memory_planning
 
 
 # ------------------------------------------------------------------------------------------
@@ -681,9 +710,12 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     ref = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=False), QuadraticCost())
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         r = ctrl(x, target, generator=torch.Generator().manual_seed(0))
-    # C++-wrapper inductor ahead of time, then as plain torch.compile, then plain inductor,
-    # each with the decomposed tanh (fast_tanh, default on)
-    assert not ctrl.compiled and len(calls) == 3
+    # C++-wrapper inductor with pooled buffers (memory planning: a small step) ahead of time,
+    # then as plain torch.compile, then without the pool, then plain inductor, each with the
+    # decomposed tanh (fast_tanh, default on)
+    assert not ctrl.compiled and len(calls) == 4
+    assert [c["options"].get("memory_planning", False) for c in calls] == [True, True, False,
+                                                                            False]
     assert all(c["options"]["cpp.use_decompose_tanh"] for c in calls)
     # and inductor's one-row matrix-product pass (the rollout of the returned sequence)
     assert all("decompose_mm_pass" in c["options"]["post_grad_fusion_options"] for c in calls)
@@ -691,7 +723,7 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=True, fast_tanh=False),
              QuadraticCost())(x, target, generator=torch.Generator().manual_seed(0))
-    assert len(calls) == 3 and not any("cpp.use_decompose_tanh" in c.get("options", {})
+    assert len(calls) == 4 and not any("cpp.use_decompose_tanh" in c.get("options", {})
                                        for c in calls)
     torch.testing.assert_close(r.U, ref(x, target, generator=torch.Generator().manual_seed(0)).U)
     with warnings.catch_warnings():
