@@ -2,7 +2,8 @@
 
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--models identifier,user_mlp] [--exact-tanh]
-                              [--matvec-ab | --layout-ab | --narrow-ab | --short-ab]
+                              [--matvec-ab | --layout-ab | --narrow-ab | --short-ab |
+                               --memplan-ab]
                               [--theta]
                               [--out eval/results/bench_mppi.json]
 
@@ -280,10 +281,10 @@ AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
 
 def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
         args: argparse.Namespace) -> list[dict[str, Any]]:
-    """``--matvec-ab`` / ``--layout-ab`` / ``--narrow-ab`` / ``--short-ab``: the compiled step
-    with the switch on (the default) and off, and pytorch_mppi, interleaved: rounds of ~0.1 s
-    blocks of each in turn, so that the machine's drift over minutes falls on all three
-    alike. Medians over all calls.
+    """``--matvec-ab`` / ``--layout-ab`` / ``--narrow-ab`` / ``--short-ab`` / ``--memplan-ab``:
+    the compiled step with the switch on (the default) and off, and pytorch_mppi,
+    interleaved: rounds of ~0.1 s blocks of each in turn, so that the machine's drift over
+    minutes falls on all three alike. Medians over all calls.
     ``matvec``: ``MPPIConfig.inline_matvec``; ``layout``: ``mppi_step``'s ``costs_innermost``
     (the states and costs after a samples-innermost rollout kept ``M``-contiguous);
     ``narrow``: the narrow-product pass alone (``inline_narrow`` of the step's

@@ -168,7 +168,7 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
             extra.update(_matvec_options())
         narrow = inline_matvec if inline_narrow is None else inline_narrow
         if narrow:
-            extra.update(_narrow_options(narrow if inline_short is None else inline_short))
+            extra.update(_narrow_options(short=inline_short is not False))
     if extra:
         plain = [_with_inductor_options(c, extra) for c in plain]
     if memory_planning and device_type == "cpu":
