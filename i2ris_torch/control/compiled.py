@@ -24,6 +24,7 @@ import sys
 import types
 import warnings
 from collections.abc import Callable, Mapping
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from .compile_time import faster_codegen
+from .stack_buffers import stack_buffers_codegen
 
 __all__ = [
     "CompiledFunction",
@@ -101,7 +103,8 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
                        inline_matvec: bool = False,
                        inline_narrow: bool | None = None,
                        inline_short: bool | None = None,
-                       memory_planning: bool = False) -> list[dict[str, Any]]:
+                       memory_planning: bool = False,
+                       stack_buffers: bool = False) -> list[dict[str, Any]]:
     """``torch.compile`` keyword sets to try, best first.
 
     ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
@@ -140,6 +143,13 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     ``malloc`` took ~30 % of an MPPI step (``docs/method.md`` §5, memory planning). If that
     setting fails, the settings without it follow. Other devices ignore it.
 
+    ``stack_buffers`` on CPU with the C++ wrapper first tries the first setting traced ahead
+    of time with the graph's intermediate buffers in arrays on the C stack
+    (:mod:`.stack_buffers`): no heap allocation and no tensor object per buffer, which set
+    most of a small MPPI step's time (``docs/method.md`` §5, stack buffers). A graph too
+    large for the stack, or with external kernels, keeps heap buffers there (pooled with
+    ``memory_planning``). Without ahead-of-time tracing it is not tried.
+
     Args:
         mode: ``"auto"``, ``None`` or a ``torch.compile`` mode (e.g. ``"reduce-overhead"``).
         device_type: ``"cpu"``, ``"cuda"``, ...
@@ -150,6 +160,7 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
         inline_short: products with few summed terms inlined too (``None``: as
             ``inline_narrow``).
         memory_planning: try inductor's pooled buffers first on CPU.
+        stack_buffers: try stack arrays for intermediate buffers first on CPU.
 
     Returns:
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
@@ -175,7 +186,15 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
         plain = [_with_inductor_options(plain[0], {"memory_planning": True}), *plain]
     if mode == "reduce-overhead" or os.environ.get(PRECOMPILE_ENV, "1").strip() == "0":
         return plain
-    return [{**plain[0], "precompile": True}, *plain]
+    first = [{**plain[0], "precompile": True}]
+    if (stack_buffers and device_type == "cpu"
+            and plain[0].get("options", {}).get("cpp_wrapper")):
+        from .stack_buffers import stack_buffers_options
+
+        # The wrapper is swapped in around the ahead-of-time trace only (Precompiled).
+        first.insert(0, {**_with_inductor_options(plain[0], stack_buffers_options()),
+                         "precompile": True, "stack_buffers": True})
+    return [*first, *plain]
 
 
 @functools.lru_cache(maxsize=256)
@@ -342,7 +361,8 @@ class Precompiled:
     Args:
         own: a function ``own(*args)`` with its own code object (:func:`with_own_code`),
             whose closure holds ``fn`` and ``kwargs``.
-        options: ``torch.compile`` keyword arguments (``options``, ``mode``).
+        options: ``torch.compile`` keyword arguments (``options``, ``mode``), and
+            ``stack_buffers: True`` to trace with :func:`.stack_buffers.stack_buffers_codegen`.
         name: used in the file names.
         max_entries: traces per instance before giving up (raises, like a recompile limit).
     """
@@ -351,6 +371,8 @@ class Precompiled:
                  max_entries: int = 16) -> None:
         self.own = own
         self.options = dict(options)
+        # Stack buffers (compile_candidates): inductor's wrapper swapped for the trace.
+        self.stack_buffers = bool(self.options.pop("stack_buffers", False))
         self.name = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
         self.max_entries = max_entries
         code = own.__code__
@@ -450,7 +472,8 @@ class Precompiled:
             # faster_codegen: inductor's per-operation code generation costs, repaired for
             # the trace (compile_time.py; the same generated code).
             with warnings.catch_warnings(), faster_codegen(), \
-                    mock.patch.object(output_graph, "unique_id", stable_unique_id):
+                    mock.patch.object(output_graph, "unique_id", stable_unique_id), \
+                    (stack_buffers_codegen() if self.stack_buffers else nullcontext()):
                 # torch 2.13's ahead-of-time path imports a module that uses the deprecated
                 # torch.jit.script_method: not the caller's concern.
                 warnings.filterwarnings("ignore", category=DeprecationWarning,
@@ -547,6 +570,8 @@ class CompiledFunction:
             ``inline_narrow`` is given), else ``inline_narrow``.
         memory_planning: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
             False.
+        stack_buffers: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
+            False.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -564,6 +589,7 @@ class CompiledFunction:
         inline_narrow: bool | None = None,
         inline_short: bool | None = None,
         memory_planning: bool | None = None,
+        stack_buffers: bool | None = None,
         enabled: bool = True,
         share_with: CompiledFunction | None = None,
     ) -> None:
@@ -586,6 +612,9 @@ class CompiledFunction:
         self.memory_planning: bool = (
             bool(memory_planning) if memory_planning is not None
             else share_with.memory_planning if share_with is not None else False)
+        self.stack_buffers: bool = (
+            bool(stack_buffers) if stack_buffers is not None
+            else share_with.stack_buffers if share_with is not None else False)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.
@@ -612,7 +641,8 @@ class CompiledFunction:
             return entry[1]
         candidates = compile_candidates(self.mode, device_type, self.fast_tanh,
                                         self.inline_matvec, self.inline_narrow,
-                                        self.inline_short, self.memory_planning)
+                                        self.inline_short, self.memory_planning,
+                                        self.stack_buffers)
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)

@@ -19,6 +19,7 @@ from torch import nn
 from i2ris_torch.config import ControlLimits, MPPIConfig
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mppi import MPPI, adaptive_temperature, softmin_weights
+from i2ris_torch.control.stack_buffers import STACK_OPTION
 from tests.helpers import LinearModel
 
 H = 8
@@ -463,9 +464,12 @@ def test_compiled_equals_eager(layout):
     g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
     with warnings.catch_warnings(record=True):  # a fallback warning means "skip" below
         warnings.simplefilter("always")
-        for _ in range(2):
-            rc = compiled(x, target, generator=g1, theta=theta)
-            re = eager(x, target, generator=g2, theta=theta)
+        rc_first = compiled(x, target, generator=g1, theta=theta)
+        kept = {n: getattr(rc_first, n).clone()
+                for n in ("U", "predicted", "sample_costs", "weights")}
+        eager(x, target, generator=g2, theta=theta)
+        rc = compiled(x, target, generator=g1, theta=theta)
+        re = eager(x, target, generator=g2, theta=theta)
     if not compiled.compiled:
         pytest.skip("torch.compile is not available on this machine (fell back to eager)")
     for name in ("u", "U", "cost", "predicted", "sample_costs", "weights", "ess",
@@ -481,16 +485,22 @@ def test_compiled_equals_eager(layout):
         from i2ris_torch.control.compiled import CompiledFunction
         from i2ris_torch.control.mppi import mppi_step
 
-        assert compiled._step.memory_planning and compiled._step._compiled["cpu"][0] == 0
-        pooled_off = MPPI(RBFForm(2), MPPIConfig(compile=True, **cfg), QuadraticCost())
-        own = pooled_off._step
-        pooled_off._step = pooled_off._step_threads = CompiledFunction(
+        # And it first tries stack buffers (docs/method.md §5): the outputs stay the caller's
+        # (the first call's result is unchanged by the second) and the numbers are those of
+        # the step compiled with neither, bit for bit.
+        assert compiled._step.memory_planning and compiled._step.stack_buffers
+        assert compiled._step._compiled["cpu"][0] == 0
+        for name in ("U", "predicted", "sample_costs", "weights"):
+            assert torch.equal(getattr(rc_first, name), kept[name]), name
+        plain = MPPI(RBFForm(2), MPPIConfig(compile=True, **cfg), QuadraticCost())
+        own = plain._step
+        plain._step = plain._step_threads = CompiledFunction(
             mppi_step, "MPPI", settings=own.settings, mode=own.mode, fast_tanh=own.fast_tanh,
-            inline_matvec=own.inline_matvec, memory_planning=False)
+            inline_matvec=own.inline_matvec, memory_planning=False, stack_buffers=False)
         g3 = torch.Generator().manual_seed(0)
         for _ in range(2):
-            ro = pooled_off(x, target, generator=g3, theta=theta)
-        assert pooled_off.compiled
+            ro = plain(x, target, generator=g3, theta=theta)
+        assert plain.compiled
         for name in ("U", "predicted", "sample_costs", "weights"):
             assert torch.equal(getattr(ro, name), getattr(rc, name)), name
 
@@ -502,8 +512,10 @@ def test_memory_planning_is_for_small_steps():
     assert uses_memory_planning(_cfg(num_samples=MEMORY_PLANNING_MAX // 8, horizon=8))
     assert not uses_memory_planning(_cfg(num_samples=MEMORY_PLANNING_MAX // 8 + 1, horizon=8))
     assert not uses_memory_planning(_cfg(num_samples=4096, horizon=20))
-    assert MPPI(RBFForm(1), _cfg(num_samples=20, horizon=20))._step.memory_planning
-    assert not MPPI(RBFForm(1), _cfg(num_samples=1024, horizon=10))._step.memory_planning
+    small = MPPI(RBFForm(1), _cfg(num_samples=20, horizon=20))._step
+    assert small.memory_planning and small.stack_buffers
+    large = MPPI(RBFForm(1), _cfg(num_samples=1024, horizon=10))._step
+    assert not large.memory_planning and not large.stack_buffers
 
 
 # ------------------------------------------------------------------------------------------
@@ -710,12 +722,15 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     ref = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=False), QuadraticCost())
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         r = ctrl(x, target, generator=torch.Generator().manual_seed(0))
-    # C++-wrapper inductor with pooled buffers (memory planning: a small step) ahead of time,
-    # then as plain torch.compile, then without the pool, then plain inductor, each with the
-    # decomposed tanh (fast_tanh, default on)
-    assert not ctrl.compiled and len(calls) == 4
-    assert [c["options"].get("memory_planning", False) for c in calls] == [True, True, False,
-                                                                            False]
+    # C++-wrapper inductor with stack buffers ahead of time (a small step; pooled where they
+    # do not fit), then with pooled buffers ahead of time and as plain torch.compile, then
+    # without the pool, then plain inductor, each with the decomposed tanh (fast_tanh,
+    # default on)
+    assert not ctrl.compiled and len(calls) == 5
+    assert [c["options"].get("memory_planning", False) for c in calls] == [True, True, True,
+                                                                            False, False]
+    assert [c["options"].get(STACK_OPTION, False) for c in calls] == [True, False, False,
+                                                                       False, False]
     assert all(c["options"]["cpp.use_decompose_tanh"] for c in calls)
     # and inductor's one-row matrix-product pass (the rollout of the returned sequence)
     assert all("decompose_mm_pass" in c["options"]["post_grad_fusion_options"] for c in calls)
@@ -723,7 +738,7 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(compile=True, fast_tanh=False),
              QuadraticCost())(x, target, generator=torch.Generator().manual_seed(0))
-    assert len(calls) == 4 and not any("cpp.use_decompose_tanh" in c.get("options", {})
+    assert len(calls) == 5 and not any("cpp.use_decompose_tanh" in c.get("options", {})
                                        for c in calls)
     torch.testing.assert_close(r.U, ref(x, target, generator=torch.Generator().manual_seed(0)).U)
     with warnings.catch_warnings():
