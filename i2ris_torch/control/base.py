@@ -31,6 +31,7 @@ __all__ = [
     "per_dof_cost",
     "project_controls",
     "rollout",
+    "running_sum",
     "shift_warm_start",
     "standard_normal",
 ]
@@ -134,6 +135,38 @@ def shift_warm_start(U: Tensor) -> Tensor:
     the tail is re-optimised (or resampled) at the next step anyway.
     """
     return torch.cat([U[:, 1:], U[:, -1:]], dim=1)
+
+
+#: Longest dim :func:`running_sum` writes out as additions (longer ones stay ``cumsum``).
+RUNNING_SUM_MAX = 64
+
+
+def running_sum(x: Tensor, dim: int) -> Tensor:
+    """``x.cumsum(dim)``, written out as additions inside a compiled CPU graph.
+
+    In a graph inductor compiles for the CPU, ``cumsum`` is a call of aten's kernel, and a
+    graph with such a call keeps every buffer on the heap (``control/stack_buffers.py``;
+    ``docs/method.md`` §5, stack buffers). Written out, the sums fuse with the code around
+    them. The numbers are aten's bit for bit: like its CPU kernel, each running sum adds the
+    elements in order from the first one, float32 accumulated in float64 and each sum rounded
+    once. Eagerly (one kernel instead of ``3n`` small ops), on other devices, for other dtypes
+    and for dims longer than :data:`RUNNING_SUM_MAX` it is ``cumsum`` itself.
+
+    Args:
+        x: tensor with the summed dim of length ``n``.
+        dim: the dim to sum along.
+    """
+    n = x.shape[dim]
+    if (not torch.compiler.is_compiling() or x.device.type != "cpu" or n > RUNNING_SUM_MAX
+            or x.dtype not in (torch.float32, torch.float64)):
+        return x.cumsum(dim)
+    parts = x.unbind(dim)
+    acc = parts[0].to(torch.float64)
+    sums = [acc.to(x.dtype)]
+    for part in parts[1:]:
+        acc = acc + part.to(torch.float64)
+        sums.append(acc.to(x.dtype))
+    return torch.stack(sums, dim)
 
 
 def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tensor) -> Tensor:

@@ -61,7 +61,14 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits, MPCConfig
 from ..types import ControlResult
-from .base import ControllerBase, GeneratorLike, Solution, project_controls, shift_warm_start
+from .base import (
+    ControllerBase,
+    GeneratorLike,
+    Solution,
+    project_controls,
+    running_sum,
+    shift_warm_start,
+)
 from .compiled import CompiledFunction, canonical_strides
 from .cost import QuadraticCost
 from .optim import (
@@ -150,8 +157,12 @@ class GradientMPC(ControllerBase):
         self._cost_is_joint: bool | None = None
         # One on/off state and one compile mode for all graphs (they fall back to eager
         # together, with one warning).
+        # Stack buffers (docs/method.md §5): the B = 1 solve took 0.45x the time; a batch's
+        # iteration block is too large for the stack and keeps heap buffers (not pooled: the
+        # pool made the B = 1 solve 1.14x slower).
         self._objective_fn = CompiledFunction(self._objective, "GradientMPC", enabled=cfg.compile,
-                                              mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh)
+                                              mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh,
+                                              stack_buffers=True)
         one = self._objective_fn
         self._direction_fn = CompiledFunction(lbfgs_direction, "GradientMPC", share_with=one)
         # The parallel-line-search path (docs/method.md §6): start, blocks of iterations and
@@ -203,7 +214,7 @@ class GradientMPC(ControllerBase):
             targets = self.expand_target(x, target.detach().to(x.dtype)).clone()
             theta = None if theta is None else theta.detach().to(x.dtype).clone()
             U0 = self._nominal(x).detach().clone()
-            P0 = inverse_reparametrize_controls(U0, self.limits, theta).cumsum(dim=1)
+            P0 = running_sum(inverse_reparametrize_controls(U0, self.limits, theta), 1)
             per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
             if c.hold_start:
                 P0 = self._better_start(P0, x, targets, theta, per_dof)
@@ -338,7 +349,7 @@ class GradientMPC(ControllerBase):
             lim = self.limits
             U = reparametrize_controls(V, lim, None)
             start = theta.clamp(lim.motor_min, lim.motor_max).unsqueeze(1).unsqueeze(1)
-            angle = torch.cat([start.expand(B, T, 1, D), start + U.detach().cumsum(2)], 2)
+            angle = torch.cat([start.expand(B, T, 1, D), start + running_sum(U.detach(), 2)], 2)
             a = lim.max_increment
             near.append(((angle > lim.motor_max - a) | (angle < lim.motor_min + a)).any())
             return U
@@ -405,10 +416,10 @@ class GradientMPC(ControllerBase):
         are evaluated as two trial points of one call; each row keeps the cheaper
         (the hold start only where strictly cheaper, as in :meth:`_better_start`).
         """
-        P0 = inverse_reparametrize_controls(U0, self.limits, theta).cumsum(dim=1)
+        P0 = running_sum(inverse_reparametrize_controls(U0, self.limits, theta), 1)
         if self.cfg.hold_start:
             zero = inverse_reparametrize_controls(torch.zeros_like(U0), self.limits, theta)
-            P = torch.stack([P0, zero.cumsum(dim=1)], dim=1)  # (B, 2, H, D)
+            P = torch.stack([P0, running_sum(zero, 1)], dim=1)  # (B, 2, H, D)
         else:
             P = P0.unsqueeze(1)
         Xt = self._to_rows(P, per_dof)
@@ -501,7 +512,7 @@ class GradientMPC(ControllerBase):
         (module docstring, non-convexity) and would keep the solver there step after step;
         holding the motor is the natural fallback (one extra rollout)."""
         zero = inverse_reparametrize_controls(torch.zeros_like(P0), self.limits, theta)
-        P_hold = zero.cumsum(dim=1)
+        P_hold = running_sum(zero, 1)
         J_warm = self.evaluate(x, self._controls(P0, theta), targets)
         J_hold = self.evaluate(x, self._controls(P_hold, theta), targets)
         if per_dof:

@@ -58,6 +58,7 @@ from .base import (
     per_dof_cost,
     project_controls,
     rollout,
+    running_sum,
     shift_warm_start,
     standard_normal,
 )
@@ -182,7 +183,7 @@ def mppi_step(
             scaled = noise_std * noise
         if sampling == "random_walk" and j == 0:
             # Paper Algorithm 1: u_k^i = u_{k-1}^i + sigma N(0, 1), starting at u_prev.
-            samples = u_prev[:, None, None, :] + scaled.cumsum(dim=2)
+            samples = u_prev[:, None, None, :] + running_sum(scaled, 2)
         else:
             # Later iterations refine the previous iteration's mean: Gaussian around it.
             samples = centre[:, None] + scaled

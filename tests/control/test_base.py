@@ -20,6 +20,7 @@ from i2ris_torch.control.base import (
     per_dof_cost,
     project_controls,
     rollout,
+    running_sum,
     shift_warm_start,
     standard_normal,
 )
@@ -337,9 +338,58 @@ def test_compile_candidates(monkeypatch):
     assert pooled == [{"options": {"cpp_wrapper": True, "memory_planning": True}},
                       {"options": {"cpp_wrapper": True}}, {}]
     assert compile_candidates("auto", "cuda", memory_planning=True) == [{}]
+    # stack_buffers: ahead-of-time traces of the first C++-wrapper setting only (pooled as
+    # with memory_planning where the stack does not fit), before all others
+    from i2ris_torch.control.stack_buffers import STACK_OPTION, StackBuffersMarker
+
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
+    stacked = compile_candidates("auto", "cpu", memory_planning=True, stack_buffers=True)
+    assert stacked[0] == {"options": {"cpp_wrapper": True, "memory_planning": True,
+                                      STACK_OPTION: True,
+                                      "post_grad_custom_pre_pass": (StackBuffersMarker(),)},
+                          "precompile": True, "stack_buffers": True}
+    assert stacked[1:] == compile_candidates("auto", "cpu", memory_planning=True)
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    assert compile_candidates("auto", "cpu", stack_buffers=True) == [cpp, {}]
     no_short = compile_candidates(None, "cpu", inline_narrow=True, inline_short=False)
     assert no_short == [{"options": {"post_grad_custom_post_pass": (
         NarrowProducts(max_short_inner=0),)}}]
+
+
+def _running_sum(x: torch.Tensor, dim: int) -> torch.Tensor:
+    return running_sum(x, dim)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_running_sum_is_cumsum_bit_for_bit_eager_and_compiled(monkeypatch, dtype):
+    """Written out as additions in a compiled CPU graph (no aten call, so the graph's buffers
+    can go on the stack), accumulated as aten's CPU kernel does: float32 in float64."""
+    from torch._functorch import config as functorch_config
+    from torch._inductor import config as inductor_config
+
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
+    g = torch.Generator().manual_seed(0)
+    cases = [((1, 20, 2), 1), ((3, 8, 20, 2), 2), ((7, 3), 0), ((2, 5, 1), 1), ((2, 65), 1)]
+    for shape, dim in cases:
+        for scale in (1e-3, 1.0, 1e4):
+            x = (scale * torch.randn(shape, generator=g, dtype=torch.float64)).to(dtype)
+            want = torch.cumsum(x, dim)
+            assert torch.equal(running_sum(x, dim), want)  # eager: cumsum itself
+            fn = CompiledFunction(_running_sum, "RunningSum", mode="auto")
+            with inductor_config.patch(fx_graph_cache=False), \
+                    functorch_config.patch(enable_autograd_cache=False):
+                got = fn(x, dim)
+            assert fn.compiled and torch.equal(got, want), (shape, dim, scale)
+    if dtype == torch.float32:
+        # 1e8 + 1 + 1 + ... in float32 stays 1e8 (its spacing there is 8); aten's float64
+        # accumulator reaches 1e8 + 8 after eight ones, and so must the written-out sums.
+        x = torch.tensor([[1e8] + [1.0] * 19])
+        want = torch.cumsum(x, 1)
+        assert want[0, 8] == 1e8 + 8
+        fn = CompiledFunction(_running_sum, "RunningSum", mode="auto")
+        with inductor_config.patch(fx_graph_cache=False), \
+                functorch_config.patch(enable_autograd_cache=False):
+            assert torch.equal(fn(x, 1), want)
 
 
 def _linear_rows(m: nn.Module, x: torch.Tensor) -> torch.Tensor:

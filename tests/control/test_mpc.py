@@ -27,6 +27,7 @@ from i2ris_torch.control.optim import (
     reparametrize_controls,
     torch_lbfgs,
 )
+from i2ris_torch.control.stack_buffers import STACK_OPTION, StackBuffersMarker
 from tests.helpers import LinearModel, eager_cfg
 
 H = 20
@@ -523,12 +524,15 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     assert mpc.compiled
     with pytest.warns(RuntimeWarning, match="torch.compile failed") as record:
         res = mpc(x, x + 0.5)
-    # compile_mode auto on CPU: inductor's C++ wrapper ahead of time, then as plain
-    # torch.compile, then plain inductor, then eager; fast_tanh (default on) in every one.
+    # compile_mode auto on CPU: inductor's C++ wrapper ahead of time with stack buffers
+    # (docs/method.md §5), then without them, then as plain torch.compile, then plain
+    # inductor, then eager; fast_tanh (default on) in every one.
     assert len(record) == 1 and not mpc.compiled
     tanh = {"cpp.use_decompose_tanh": True}
-    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True, **tanh}] * 2 + [tanh]
-    assert [c.get("fullgraph", False) for c in calls] == [True, False, False]
+    stack = {STACK_OPTION: True, "post_grad_custom_pre_pass": (StackBuffersMarker(),)}
+    assert [c.get("options") for c in calls] == [
+        {"cpp_wrapper": True, **tanh, **stack}] + [{"cpp_wrapper": True, **tanh}] * 2 + [tanh]
+    assert [c.get("fullgraph", False) for c in calls] == [True, True, False, False]
     assert torch.equal(res.U, ref.U) and torch.equal(res.cost, ref.cost)
     # fast_tanh off: the same settings without it, for every graph of the solver.
     calls.clear()
@@ -536,7 +540,8 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     assert not exact._block_fn.fast_tanh and mpc._block_fn.fast_tanh
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         exact.double()(x, x + 0.5)
-    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True}] * 2 + [None]
+    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True, **stack}] + [
+        {"cpp_wrapper": True}] * 2 + [None]
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
