@@ -409,9 +409,10 @@ class MPPIConfig(_Validated):
     to rounding (docs/method.md §5, narrow products), and so does one with at most four
     summed terms and at most 16,384 outputs (a model's first ``nn.Linear`` on state and
     control: broadcast products fused with its ``tanh``; docs/method.md §5, short products).
-    A compiled step with ``num_samples · horizon <= 4096`` first tries inductor's pooled
-    buffers (``memory_planning``: one allocation per call instead of one per intermediate
-    buffer, the same numbers; docs/method.md §5, memory planning).
+    A compiled step with ``num_samples · horizon <= 4096`` first tries its intermediate
+    buffers in arrays on the C stack, and where they do not fit inductor's pooled buffers
+    (``memory_planning``: one allocation per call instead of one per intermediate buffer);
+    the same numbers either way (docs/method.md §5, stack buffers and memory planning).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):
@@ -507,7 +508,8 @@ class MPCConfig(_Validated):
     stopped row is masked, so the iterates are those of 1 per call up to float32 rounding;
     measured 0.62x IPOPT's time per step against 0.79x at 1, ``eval/bench_mpc.py``).
     ``compile_mode`` and ``fast_tanh`` as in :class:`MPPIConfig` (``auto``: inductor's C++
-    wrapper on CPU).
+    wrapper on CPU, every graph first tried with its intermediate buffers on the C stack,
+    which fit at B = 1; docs/method.md §5, stack buffers).
     ``trial_gradients`` (parallel line search): ``accepted`` evaluates the trial steps
     forward only and the gradient once, at the accepted point; ``all`` takes value and
     gradient at every trial in one pass. Same iterates up to rounding. ``accepted`` has less
