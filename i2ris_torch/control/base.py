@@ -30,6 +30,7 @@ __all__ = [
     "finite_flags",
     "per_dof_cost",
     "project_controls",
+    "RUNNING_SUM_MAX",
     "rollout",
     "running_sum",
     "shift_warm_start",
@@ -147,10 +148,11 @@ def running_sum(x: Tensor, dim: int) -> Tensor:
     In a graph inductor compiles for the CPU, ``cumsum`` is a call of aten's kernel, and a
     graph with such a call keeps every buffer on the heap (``control/stack_buffers.py``;
     ``docs/method.md`` §5, stack buffers). Written out, the sums fuse with the code around
-    them. The numbers are aten's bit for bit: like its CPU kernel, each running sum adds the
-    elements in order from the first one, float32 accumulated in float64 and each sum rounded
-    once. Eagerly (one kernel instead of ``3n`` small ops), on other devices, for other dtypes
-    and for dims longer than :data:`RUNNING_SUM_MAX` it is ``cumsum`` itself.
+    them. The numbers are aten's bit for bit: like its CPU kernel, the elements are added in
+    order to a sum that starts at +0, float32 accumulated in float64 and each sum rounded
+    once. Eagerly (one kernel instead of ``3n`` small ops), on other devices, for other
+    dtypes, for empty dims and for dims longer than :data:`RUNNING_SUM_MAX` it is ``cumsum``
+    itself.
 
     Args:
         x: tensor with the summed dim of length ``n``.
@@ -158,10 +160,11 @@ def running_sum(x: Tensor, dim: int) -> Tensor:
     """
     n = x.shape[dim]
     if (not torch.compiler.is_compiling() or x.device.type != "cpu" or n > RUNNING_SUM_MAX
-            or x.dtype not in (torch.float32, torch.float64)):
+            or n == 0 or x.dtype not in (torch.float32, torch.float64)):
         return x.cumsum(dim)
     parts = x.unbind(dim)
-    acc = parts[0].to(torch.float64)
+    # aten starts from +0, so a leading -0.0 sums to +0.0 there too.
+    acc = parts[0].to(torch.float64) + 0.0
     sums = [acc.to(x.dtype)]
     for part in parts[1:]:
         acc = acc + part.to(torch.float64)

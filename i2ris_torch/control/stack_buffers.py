@@ -38,12 +38,12 @@ from typing import Any
 import torch
 from torch._inductor.custom_graph_pass import CustomGraphPass
 
-__all__ = ["STACK_BUFFERS_MAX_BYTES", "StackBuffersMarker", "stack_buffers_codegen",
-           "stack_buffers_options"]
+__all__ = ["STACK_BUFFERS_MAX_BYTES", "STACK_OPTION", "StackBuffersMarker",
+           "stack_buffers_codegen", "stack_buffers_options"]
 
 #: Most bytes of intermediate buffers one call may hold on the C stack (inductor's own limit,
-#: 102,400 elements, also applies). A call runs on the caller's thread, whose stack is 8 MiB
-#: by default on Linux.
+#: 102,400 elements after reuse, also applies). A call runs on the caller's thread, whose
+#: stack is 8 MiB by default on Linux (threads that Python starts get 16 MiB on macOS).
 STACK_BUFFERS_MAX_BYTES = 512 * 1024
 
 #: Inductor's setting that the wrapper reads (and that keys inductor's cache).
@@ -169,6 +169,19 @@ def _wrapper_class() -> type:
                 # Inductor's path would return tensors aliasing thread-local copies.
                 raise RuntimeError(
                     f"stack buffers: graph outputs share stack storage {sorted(stacked)}")
+            # The same in the C++ compiler, independently of the bookkeeping above: every
+            # tensor output must be a tensor handle, the condition under which inductor's
+            # return path releases it to the caller instead of a thread-local copy.
+            for ref, node in zip(output_refs, V.graph.graph_outputs, strict=False):
+                if ref == "nullptr" or isinstance(node, (ir.ShapeAsConstantBuffer,
+                                                         ir.NoneAsConstantBuffer)):
+                    continue
+                kind = f"std::decay_t<decltype({ref})>"
+                self.wrapper_call.writeline(
+                    f"static_assert(std::is_same_v<{kind}, RAIIAtenTensorHandle> || "
+                    f"std::is_same_v<{kind}, AtenTensorHandle> || "
+                    f"std::is_same_v<{kind}, ConstantHandle>, "
+                    f"\"stack buffers: a graph output on the stack\");")
             counters["inductor"]["stack_buffers"] += len(self.stack_allocated_buffers)
             super().generate_return(output_refs)
 
@@ -178,9 +191,12 @@ def _wrapper_class() -> type:
 
 @contextlib.contextmanager
 def stack_buffers_codegen() -> Iterator[None]:
-    """Within the block, inductor's C++ wrapper for the CPU is :class:`StackBuffersWrapper`
-    (it takes effect for graphs compiled with :func:`stack_buffers_options`; it behaves as
-    inductor's own wrapper for the others). Restored on exit."""
+    """Within the block, inductor's C++ wrapper for the CPU is :class:`StackBuffersWrapper`;
+    restored on exit. It puts buffers on the stack only in graphs compiled with
+    :func:`stack_buffers_options`; other graphs compiled meanwhile get inductor's
+    ``CppWrapperCpuArrayRef`` without stack buffers instead of ``CppWrapperCpu`` (heap
+    buffers, fewer shape asserts). The switch is process-wide, not per thread: it is meant
+    for the project's own ahead-of-time trace, one graph at a time."""
     from torch._inductor.codegen import common
 
     common.init_backend_registration()

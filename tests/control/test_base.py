@@ -390,6 +390,14 @@ def test_running_sum_is_cumsum_bit_for_bit_eager_and_compiled(monkeypatch, dtype
         with inductor_config.patch(fx_graph_cache=False), \
                 functorch_config.patch(enable_autograd_cache=False):
             assert torch.equal(fn(x, 1), want)
+        assert fn.compiled
+    # aten's sum starts at +0: a leading -0.0 gives +0.0; an empty dim gives an empty result
+    x = torch.tensor([[-0.0, -0.0, 1.0], [-0.0, 2.0, -2.0]], dtype=dtype)
+    fn = CompiledFunction(_running_sum, "RunningSum", mode="auto")
+    got = fn(x, 1)
+    assert fn.compiled and torch.equal(torch.signbit(got), torch.signbit(torch.cumsum(x, 1)))
+    empty = torch.zeros(2, 0, dtype=dtype)
+    assert CompiledFunction(_running_sum, "RunningSum", mode="auto")(empty, 1).shape == (2, 0)
 
 
 def _linear_rows(m: nn.Module, x: torch.Tensor) -> torch.Tensor:

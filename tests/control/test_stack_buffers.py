@@ -13,6 +13,8 @@ from torch._dynamo.utils import counters
 from torch._functorch import config as functorch_config
 from torch._inductor import config as inductor_config
 
+from i2ris_torch.control import stack_buffers
+from i2ris_torch.control.base import running_sum
 from i2ris_torch.control.compiled import CompiledFunction, compile_candidates
 from i2ris_torch.control.stack_buffers import (
     STACK_OPTION,
@@ -123,9 +125,12 @@ def test_threads_each_get_their_own_buffers(monkeypatch, tmp_path):
     def work(seed: int) -> None:
         x, w = _inputs(seed)
         want = _several_outputs(x, w)
+        kept = []  # every call's outputs, checked again after all calls of every thread
         for _ in range(50):
             with torch.no_grad():
                 got = fn(x, w)
+            kept.append(got)
+        for got in kept:
             if not all(torch.allclose(a, b, rtol=1e-12, atol=1e-12)
                        for a, b in zip(got, want, strict=True)):
                 errors.append(f"seed {seed}")
@@ -152,3 +157,49 @@ def test_codegen_switch_restores_inductors_wrapper():
     with pytest.raises(KeyError), stack_buffers_codegen():
         raise KeyError("propagates")
     assert common.device_codegens["cpu"] is before
+
+
+def _summed(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    y = torch.softmax(x, dim=0)
+    return running_sum(torch.softmax(y * x, dim=1), 1), y.sum()
+
+
+def test_running_sum_keeps_a_graph_on_the_stack(monkeypatch, tmp_path):
+    """``cumsum`` would be a call of aten's kernel, which keeps every buffer on the heap."""
+    monkeypatch.setenv("I2RIS_TORCH_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
+    fn = CompiledFunction(_summed, "StackSum", mode="auto", stack_buffers=True)
+    x = _inputs(4, rows=3, cols=20)[0].float()
+    (s, total), found = _call(fn, x)
+    assert found > 0 and fn._compiled["cpu"][0] == 0
+    # (the sums themselves are aten's bit for bit, tests/control/test_base.py; the compiled
+    # softmax before them rounds differently from the eager one)
+    y = torch.softmax(x, dim=0)
+    torch.testing.assert_close(s, torch.cumsum(torch.softmax(y * x, dim=1), 1), rtol=1e-6,
+                               atol=1e-6)
+
+
+@pytest.mark.parametrize("broken", ["python check", "cxx check"])
+def test_an_output_on_the_stack_fails_to_compile_and_the_next_setting_runs(
+        monkeypatch, tmp_path, broken):
+    """Negative controls. With the outputs no longer kept off the stack the generated code
+    would return outputs aliasing thread-local copies: the Python check refuses it; with the
+    bookkeeping itself broken (so the Python check passes) the C++ ``static_assert`` does. In
+    both cases the graph compiles with the next setting and the outputs stay the caller's."""
+    from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
+
+    wrapper = stack_buffers._wrapper_class()
+    if broken == "python check":
+        monkeypatch.setattr(wrapper, "can_stack_allocate_buffer",
+                            CppWrapperCpuArrayRef.can_stack_allocate_buffer)
+    else:
+        monkeypatch.setattr(wrapper, "_output_storages", lambda self: set())
+    fn = _compile(monkeypatch, tmp_path)
+    x, w = _inputs(5)
+    first, _ = _call(fn, x, w)
+    assert fn._compiled["cpu"][0] > 0  # the stack setting failed, the next one runs
+    kept = [t.clone() for t in first]
+    _call(fn, *_inputs(6))
+    for a, b, want in zip(first, kept, _several_outputs(x, w), strict=True):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a, want, rtol=1e-12, atol=1e-12)
