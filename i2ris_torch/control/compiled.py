@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from .compile_time import faster_codegen
-from .stack_buffers import stack_buffers_codegen
+from .stack_buffers import stack_buffers_codegen, stack_buffers_options
 
 __all__ = [
     "CompiledFunction",
@@ -189,8 +189,6 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     first = [{**plain[0], "precompile": True}]
     if (stack_buffers and device_type == "cpu"
             and plain[0].get("options", {}).get("cpp_wrapper")):
-        from .stack_buffers import stack_buffers_options
-
         # The wrapper is swapped in around the ahead-of-time trace only (Precompiled).
         first.insert(0, {**_with_inductor_options(plain[0], stack_buffers_options()),
                          "precompile": True, "stack_buffers": True})

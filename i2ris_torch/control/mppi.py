@@ -374,6 +374,7 @@ class MPPI(ControllerBase):
                                       mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh,
                                       inline_matvec=cfg.inline_matvec,
                                       memory_planning=uses_memory_planning(cfg),
+                                      # the same small steps: stack first, else the pool
                                       stack_buffers=uses_memory_planning(cfg),
                                       enabled=cfg.compile)
         # `auto` on several threads keeps the row-major step (docs/method.md §5): chosen per
