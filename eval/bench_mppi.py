@@ -3,7 +3,7 @@
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--models identifier,user_mlp] [--exact-tanh]
                               [--matvec-ab | --layout-ab | --narrow-ab | --short-ab |
-                               --memplan-ab | --stack-ab]
+                               --memplan-ab | --stack-ab | --tail-ab]
                               [--theta]
                               [--out eval/results/bench_mppi.json]
 
@@ -44,6 +44,9 @@ which the library tries where ``num_samples · horizon <= 4096``).
 ``--stack-ab`` does the same for the step's stack buffers (``control/stack_buffers.py``:
 intermediate buffers in arrays on the C stack, tried first where memory planning is; the
 pooled buffers on both sides where the stack buffers do not apply).
+``--tail-ab`` does the same for inductor's tail vectorisation in the step
+(``cpp.enable_loop_tail_vec``; the library turns it off where the step runs row-major, on
+where it runs samples-innermost, docs/method.md §5).
 ``--layout-ab`` does the same for the samples-innermost states and costs
 after the rollout (``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with
 ``M >= 64`` and the identifier use that layout, the others compile the same step twice).
@@ -147,6 +150,7 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
                theta: bool = False, inline_narrow: bool | None = None,
                inline_short: bool | None = None, memory_planning: bool | None = None,
                stack_buffers: bool | None = None,
+               tail_vectorisation: bool | None = None,
                **layout: bool) -> tuple[Callable[[], Any], float, bool]:
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
     compile time is returned) and whether it runs compiled. ``theta``: pass motor angles
@@ -156,7 +160,9 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
     narrow-product pass (``None``: as ``inline_matvec``, the library's default);
     ``inline_short`` that of its short products (``None``: as ``inline_narrow``);
     ``memory_planning`` the step's pooled buffers and ``stack_buffers`` its stack buffers
-    (``None``: the library's choice, ``mppi.uses_memory_planning``)."""
+    (``None``: the library's choice, ``mppi.uses_memory_planning``); ``tail_vectorisation``
+    inductor's masked loop tails in the step (``None``: the library's choice, off where the
+    step runs row-major)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.compiled import CompiledFunction
     from i2ris_torch.control.cost import QuadraticCost
@@ -168,7 +174,8 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
     if (layout or inline_narrow is not None or inline_short is not None
-            or memory_planning is not None or stack_buffers is not None):
+            or memory_planning is not None or stack_buffers is not None
+            or tail_vectorisation is not None):
         own = ctrl._step
         ctrl._step = ctrl._step_threads = CompiledFunction(
             mppi_step, "MPPI", settings={**own.settings, **layout}, mode=own.mode,
@@ -177,6 +184,8 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
             memory_planning=(own.memory_planning if memory_planning is None
                              else memory_planning),
             stack_buffers=own.stack_buffers if stack_buffers is None else stack_buffers,
+            tail_vectorisation=(own.tail_vectorisation if tail_vectorisation is None
+                                else tail_vectorisation),
             enabled=compile_)
     x, target = _inputs(batch, device)
     angles = torch.zeros(batch, 2, device=device) if theta else None
@@ -280,7 +289,8 @@ AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
             "narrow": ("narrow products", "inline_narrow"),
             "short": ("short products", "inline_short"),
             "memplan": ("memory planning", "memory_planning"),
-            "stack": ("stack buffers", "stack_buffers")}
+            "stack": ("stack buffers", "stack_buffers"),
+            "tail": ("tail vectorisation", "tail_vectorisation")}
 #: ``_ours_step`` keywords held fixed on both sides of an A/B: the narrow products alone, as
 #: measured before the short products existed.
 AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
@@ -289,7 +299,7 @@ AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
 def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
         args: argparse.Namespace) -> list[dict[str, Any]]:
     """``--matvec-ab`` / ``--layout-ab`` / ``--narrow-ab`` / ``--short-ab`` / ``--memplan-ab`` /
-    ``--stack-ab``:
+    ``--stack-ab`` / ``--tail-ab``:
     the compiled step with the switch on (the default) and off, and pytorch_mppi,
     interleaved: rounds of ~0.1 s blocks of each in turn, so that the machine's drift over
     minutes falls on all three alike. Medians over all calls.
@@ -301,7 +311,8 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
     ``memplan``: the step's pooled buffers (``memory_planning`` of its ``CompiledFunction``,
     on and off whatever the problem's size); ``stack``: the step's stack buffers
     (``stack_buffers`` of its ``CompiledFunction``, on and off whatever the size; pooled buffers
-    as the library chooses on both sides)."""
+    as the library chooses on both sides); ``tail``: inductor's masked loop tails in the step
+    (``tail_vectorisation`` of its ``CompiledFunction``, on and off whatever the layout)."""
     keyword = AB_KINDS[kind][1]
     rows = []
     rounds = 3 if args.quick else 12
@@ -408,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="A/B of the step's pooled buffers (inductor's memory_planning)")
     parser.add_argument("--stack-ab", action="store_true",
                         help="A/B of the step's stack buffers (control/stack_buffers.py)")
+    parser.add_argument("--tail-ab", action="store_true",
+                        help="A/B of inductor's tail vectorisation in the step (module docstring)")
     parser.add_argument("--layout-ab", action="store_true",
                         help="instead of the table: the compiled step with the samples-innermost "
                              "states and costs on and off and pytorch_mppi, interleaved")

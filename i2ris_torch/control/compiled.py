@@ -53,6 +53,11 @@ CACHE_DIR_ENV = "I2RIS_TORCH_CACHE_DIR"
 #: ``2 / (1 + exp(-2x)) - 1`` in vectorised CPU code instead of Sleef's 1-ULP ``tanh``.
 FAST_TANH_OPTION = "cpp.use_decompose_tanh"
 
+#: Inductor setting that ``tail_vectorisation=False`` turns off
+#: (:func:`compile_candidates`): a loop shorter than one vector, or the rest of one, then runs
+#: as scalar code instead of masked vector loads and stores.
+TAIL_VEC_OPTION = "cpp.enable_loop_tail_vec"
+
 #: Inductor's post-grad pass that writes a matrix product of one row (CPU: ``mm``/``addmm``
 #: with a first operand of one row, ``bmm`` of batch one; inductor's own thresholds) as a
 #: product and a sum, which fuse with the code around them instead of a GEMM call
@@ -104,7 +109,8 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
                        inline_narrow: bool | None = None,
                        inline_short: bool | None = None,
                        memory_planning: bool = False,
-                       stack_buffers: bool = False) -> list[dict[str, Any]]:
+                       stack_buffers: bool = False,
+                       tail_vectorisation: bool = True) -> list[dict[str, Any]]:
     """``torch.compile`` keyword sets to try, best first.
 
     ``auto`` on CPU uses inductor's C++ wrapper: the generated graph then allocates its
@@ -137,6 +143,13 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     model's first ``nn.Linear`` on the state and control) becomes broadcast products fused
     with the code around it (``docs/method.md`` §5, short products).
 
+    ``tail_vectorisation=False`` on CPU adds :data:`TAIL_VEC_OPTION` off to every setting:
+    loops shorter than one vector (the ``D = 2`` DoFs innermost of a row-major ``(B, M, H,
+    D)`` rollout) and the remainders of longer ones run as scalar code instead of masked
+    vector loads and stores. Masked stores are slow on AMD's cores (microcoded ``vmaskmovps``
+    on AVX2); a row-major MPPI step on a user's MLP took 0.55x the time on an AVX2 EPYC
+    (``docs/method.md`` §5, tail vectorisation). Other devices ignore it.
+
     ``memory_planning`` on CPU first tries the first setting with inductor's
     ``memory_planning``: the graph's intermediate buffers carved from one pool per call
     instead of one ``malloc`` each, the same kernels and numbers. On small problems glibc's
@@ -161,6 +174,7 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
             ``inline_narrow``).
         memory_planning: try inductor's pooled buffers first on CPU.
         stack_buffers: try stack arrays for intermediate buffers first on CPU.
+        tail_vectorisation: False: scalar loop tails on CPU.
 
     Returns:
         keyword dicts for ``torch.compile`` (besides ``dynamic=False``).
@@ -175,6 +189,8 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     if device_type == "cpu":
         if fast_tanh:
             extra[FAST_TANH_OPTION] = True
+        if not tail_vectorisation:
+            extra[TAIL_VEC_OPTION] = False
         if inline_matvec:
             extra.update(_matvec_options())
         narrow = inline_matvec if inline_narrow is None else inline_narrow
@@ -570,6 +586,8 @@ class CompiledFunction:
             False.
         stack_buffers: see :func:`compile_candidates`; ``None``: ``share_with``'s, else
             False.
+        tail_vectorisation: see :func:`compile_candidates`; ``None``: ``share_with``'s,
+            else True.
         enabled: False runs eagerly and never compiles.
         share_with: another instance whose on/off state this one shares, so that the
             functions of one controller fall back together, with one warning.
@@ -588,6 +606,7 @@ class CompiledFunction:
         inline_short: bool | None = None,
         memory_planning: bool | None = None,
         stack_buffers: bool | None = None,
+        tail_vectorisation: bool | None = None,
         enabled: bool = True,
         share_with: CompiledFunction | None = None,
     ) -> None:
@@ -613,6 +632,9 @@ class CompiledFunction:
         self.stack_buffers: bool = (
             bool(stack_buffers) if stack_buffers is not None
             else share_with.stack_buffers if share_with is not None else False)
+        self.tail_vectorisation: bool = (
+            bool(tail_vectorisation) if tail_vectorisation is not None
+            else share_with.tail_vectorisation if share_with is not None else True)
         # One mutable flag, shared with ``share_with``: True once compilation is off.
         self._off: list[bool] = share_with._off if share_with is not None else [not enabled]
         # Per device type: index of the torch.compile settings in use and the compiled fn.
@@ -640,7 +662,7 @@ class CompiledFunction:
         candidates = compile_candidates(self.mode, device_type, self.fast_tanh,
                                         self.inline_matvec, self.inline_narrow,
                                         self.inline_short, self.memory_planning,
-                                        self.stack_buffers)
+                                        self.stack_buffers, self.tail_vectorisation)
         if start >= len(candidates):
             return None
         own = with_own_code(self.fn, getattr(self.fn, "__name__", self.name), self.settings)

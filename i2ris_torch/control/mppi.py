@@ -376,6 +376,9 @@ class MPPI(ControllerBase):
                                       memory_planning=uses_memory_planning(cfg),
                                       # the same small steps: stack first, else the pool
                                       stack_buffers=uses_memory_planning(cfg),
+                                      # row-major: the D DoFs innermost, scalar tails
+                                      # (docs/method.md §5, tail vectorisation)
+                                      tail_vectorisation=layout,
                                       enabled=cfg.compile)
         # `auto` on several threads keeps the row-major step (docs/method.md §5): chosen per
         # call, since the thread count can change after construction.
@@ -383,7 +386,7 @@ class MPPI(ControllerBase):
         if layout and cfg.samples_innermost == "auto":
             self._step_threads = CompiledFunction(
                 mppi_step, "MPPI", settings={**settings, "samples_innermost": False},
-                mode=cfg.compile_mode, share_with=self._step)
+                mode=cfg.compile_mode, tail_vectorisation=False, share_with=self._step)
 
     def reset(self, batch_size: int, num_dofs: int = 2) -> None:
         """Zero the nominal sequence and the previous control, and set the per-DoF sampling

@@ -351,6 +351,13 @@ def test_compile_candidates(monkeypatch):
     assert stacked[1:] == compile_candidates("auto", "cpu", memory_planning=True)
     monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "0")
     assert compile_candidates("auto", "cpu", stack_buffers=True) == [cpp, {}]
+    # tail_vectorisation=False: inductor's masked loop tails off in every CPU setting
+    from i2ris_torch.control.compiled import TAIL_VEC_OPTION
+
+    scalar_tails = compile_candidates("auto", "cpu", tail_vectorisation=False)
+    assert scalar_tails == [{"options": {"cpp_wrapper": True, TAIL_VEC_OPTION: False}},
+                            {"options": {TAIL_VEC_OPTION: False}}]
+    assert compile_candidates("auto", "cuda", tail_vectorisation=False) == [{}]
     no_short = compile_candidates(None, "cpu", inline_narrow=True, inline_short=False)
     assert no_short == [{"options": {"post_grad_custom_post_pass": (
         NarrowProducts(max_short_inner=0),)}}]
@@ -497,3 +504,34 @@ def test_cost_weights_are_1d_buffers_and_old_0d_state_dicts_load():
     targets = torch.zeros(3, 5, 2)
     assert torch.equal(loaded(states, controls, targets), cost(states, controls, targets))
     assert repr(loaded) == "QuadraticCost(Q=0.3, R=0.7, Q_H=11.0)"
+
+
+def _dof_update(U: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    # A row-major rollout's state update: (M, D = 2) slices of (M, H, D), D innermost.
+    return x + U[:, 3] * (60.0 + 10.0 * torch.tanh(U[:, 5]))
+
+
+@pytest.mark.parametrize("tails", [True, False])
+def test_tail_vectorisation_switch_reaches_the_generated_code(tails):
+    """``tail_vectorisation=False`` compiles the 2-lane DoF loop as scalar code (no masked
+    ``loadu(ptr, 2)``), with the same numbers as eager (docs/method.md §5)."""
+    from torch._inductor import config as inductor_config
+    from torch._inductor.cpu_vec_isa import pick_vec_isa
+    from torch._inductor.utils import run_and_get_code
+
+    from i2ris_torch.control.compiled import compile_candidates
+
+    if not pick_vec_isa():
+        pytest.skip("inductor finds no vector ISA here: no vector code either way")
+    options = compile_candidates(None, "cpu", tail_vectorisation=tails)[0].get("options", {})
+    torch._dynamo.reset()
+    g = torch.Generator().manual_seed(0)
+    U, x = torch.randn(64, 20, 2, generator=g), torch.randn(64, 2, generator=g)
+    fn = torch.compile(_dof_update, dynamic=False, options=options)
+    with inductor_config.patch(force_disable_caches=True), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out, code = run_and_get_code(fn, U, x)
+    torch._dynamo.reset()
+    torch.testing.assert_close(out, _dof_update(U, x), rtol=1e-6, atol=1e-5)
+    masked = "static_cast<int64_t>(2L));" in "".join(code)
+    assert masked == tails

@@ -496,7 +496,8 @@ def test_compiled_equals_eager(layout):
         own = plain._step
         plain._step = plain._step_threads = CompiledFunction(
             mppi_step, "MPPI", settings=own.settings, mode=own.mode, fast_tanh=own.fast_tanh,
-            inline_matvec=own.inline_matvec, memory_planning=False, stack_buffers=False)
+            inline_matvec=own.inline_matvec, memory_planning=False, stack_buffers=False,
+            tail_vectorisation=own.tail_vectorisation)
         g3 = torch.Generator().manual_seed(0)
         for _ in range(2):
             ro = plain(x, target, generator=g3, theta=theta)
@@ -516,6 +517,23 @@ def test_memory_planning_is_for_small_steps():
     assert small.memory_planning and small.stack_buffers
     large = MPPI(RBFForm(1), _cfg(num_samples=1024, horizon=10))._step
     assert not large.memory_planning and not large.stack_buffers
+
+
+def test_tail_vectorisation_follows_the_layout():
+    """Masked loop tails are off where the step runs row-major (the DoFs innermost) and on
+    where it runs samples-innermost (docs/method.md §5, tail vectorisation); the step for
+    several threads is row-major."""
+    row_major = MPPI(RBFForm(1), _cfg(num_samples=64, horizon=10, samples_innermost="never"))
+    assert not row_major._step.tail_vectorisation
+    inner = MPPI(RBFForm(1), _cfg(num_samples=64, horizon=10, samples_innermost="always"))
+    assert inner._step.tail_vectorisation and inner._step_threads is inner._step
+
+    class Flagged(RBFForm):
+        samples_innermost = True
+
+    auto = MPPI(Flagged(1), _cfg(num_samples=64, horizon=10, samples_innermost="auto"))
+    assert auto._step.tail_vectorisation
+    assert auto._step_threads is not auto._step and not auto._step_threads.tail_vectorisation
 
 
 # ------------------------------------------------------------------------------------------
