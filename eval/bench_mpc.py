@@ -381,6 +381,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": "cpu",
         "device_name": platform.processor() or platform.machine(),
         "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "python": platform.python_version(),
         "threads": 1,
         "default_threads": default_threads,

@@ -572,6 +572,7 @@ def _write(args: argparse.Namespace, result: dict[str, Any], device: torch.devic
         "device_name": (torch.cuda.get_device_name(device) if device.type == "cuda"
                         else platform.processor() or platform.machine()),
         "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "python": platform.python_version(),
         "default_threads": default_threads,
         "quick": args.quick,

@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(json.dumps({
         "config": args.config, "threads": args.threads, "steps": args.steps,
         "machine": platform.platform(), "processor": platform.processor(),
-        "torch": torch.__version__, "rows": rows}, indent=2) + "\n")
+        "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(), "rows": rows}, indent=2) + "\n")
     print(f"wrote {out}")
     return 0
 

@@ -42,7 +42,6 @@ import numpy as np
 import torch
 
 from .config import ConfigError, ControllerSpec, RunConfig, dump_config
-from .control.base import ControllerBase
 from .factory import LoopParts, build_loop, build_model, build_plant, run_dtype
 from .logging import Logger, NullLogger, TensorBoardLogger, final_metrics, log_episodes, run_hparams
 from .metrics import timing_summary
@@ -479,12 +478,7 @@ def _compile_job(cfg: RunConfig, job: CompileJob, steps: int) -> float:
     index = names.index(job.controller)
     runner = BatchRunner(cfg)
     reference = runner.reference[: job.batch, : steps + 1].contiguous()
-    parts = runner.loop_parts(index)
-    # Also the graphs that only some steps of the run call (the MPC's exact motor-range
-    # map, needed near the motor range): else the run builds them itself, one after another.
-    if isinstance(parts.controller, ControllerBase):
-        parts.controller.trace_all_graphs = True
-    _loop(cfg.experiment.controllers[index], cfg, runner.setup, parts,
+    _loop(cfg.experiment.controllers[index], cfg, runner.setup, runner.loop_parts(index),
           reference, runner.theta0[: job.batch], cfg.experiment.seeds[0], None)
     return time.perf_counter() - start
 

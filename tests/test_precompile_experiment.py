@@ -174,22 +174,3 @@ def test_cli_rejects_a_bad_worker_count(tmp_path):
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--compile-workers" in lines[0] and "'two'" in lines[0]
     assert not (tmp_path / "runs").exists()
-
-
-def test_a_compile_job_runs_every_graph_the_run_may_call(monkeypatch):
-    """The worker's controller traces the graphs that only some steps call (the MPC's exact
-    motor-range map): ``trace_all_graphs`` is set before its steps run."""
-    import torch
-
-    import i2ris_torch.experiment as experiment
-
-    seen: list[bool] = []
-    monkeypatch.setattr(experiment, "_loop",
-                        lambda spec, cfg, setup, parts, *rest: seen.append(
-                            parts.controller.trace_all_graphs))
-    threads = torch.get_num_threads()
-    try:
-        experiment._compile_job(load_config(SMOKE, TINY), CompileJob("MPPI", 1, 1), 1)
-    finally:
-        torch.set_num_threads(threads)
-    assert seen == [True]

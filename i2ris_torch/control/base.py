@@ -236,10 +236,6 @@ class ControllerBase(nn.Module, ABC):
     U: Tensor
     #: True: ``_solve`` returns the finiteness flags computed in its graph.
     _finite_in_step: ClassVar[bool] = False
-    #: Set by a precompile worker (``experiment.precompile``): every call also runs the
-    #: graphs that only some steps need (the gradient MPC's exact motor-range map), so that
-    #: the worker traces them and the run does not build them itself. Results are unchanged.
-    trace_all_graphs: bool = False
 
     def __init__(
         self, dynamics: nn.Module, cost: nn.Module, horizon: int, limits: ControlLimits

@@ -283,9 +283,6 @@ class GradientMPC(ControllerBase):
             # evaluated point, so values, gradients and hence iterates are exactly those of
             # the exact map (docs/method.md §6), at a fraction of its cost: its sequential
             # clamps were 60 % of an iteration. Otherwise solve again with the exact map.
-            # With trace_all_graphs (a precompile worker) the exact map's graphs run too, and
-            # the result is still the first one that holds.
-            kept: BatchedOptimResult | None = None
             for exact in ((False, True) if theta is not None else (True,)):
                 flags: list[Tensor] = []
 
@@ -305,12 +302,8 @@ class GradientMPC(ControllerBase):
                                      c.tolerance_change, c.history_size,
                                      c.max_step if c.max_step > 0 else None, start=(f, g),
                                      block=block, iterations_per_call=c.iterations_per_call)
-                if kept is None and (exact or not (flags and bool(torch.stack(flags).any()))):
-                    kept = res
-                if kept is not None and (exact or not self.trace_all_graphs):
+                if exact or not (flags and bool(torch.stack(flags).any())):
                     break
-            assert kept is not None  # the exact map's pass always holds
-            res = kept
             out = self._finish_fn(canonical_strides(res.x), canonical_strides(res.grad),
                                   res.iterations, res.evaluations, x, targets, theta, per_dof)
         U, cost, states, warm, iters, evals, grad_norm, per_row = out

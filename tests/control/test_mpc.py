@@ -561,33 +561,3 @@ def test_rolled_increments_equal_diff_bit_for_bit(shape, dim, dtype):
     (g_rolled,) = torch.autograd.grad((torch.sin(rolled) * W).sum(), P)
     (g_plain,) = torch.autograd.grad((torch.sin(plain) * W).sum(), P)
     assert torch.equal(g_rolled, g_plain)
-
-
-@pytest.mark.parametrize("near_limit", [False, True])
-def test_trace_all_graphs_runs_the_exact_map_with_the_same_result(near_limit):
-    """A precompile worker sets ``trace_all_graphs``: the exact motor-range map's iteration
-    blocks run even where the increment-only map sufficed (so the worker traces them), and
-    the result is the one without it, bit for bit (docs/method.md §6)."""
-    plant = LinearModel()
-    limits = ControlLimits(max_increment=0.2, motor_min=-3.5, motor_max=3.5)
-    x = torch.tensor([[40.0, -40.0]], dtype=F64)
-    theta = torch.tensor([[3.3, -3.4]] if near_limit else [[0.0, 0.5]], dtype=F64)
-    target = torch.tensor([[42.0, -41.0]], dtype=F64)
-    results, maps = [], []
-    for trace_all in (False, True):
-        mpc = GradientMPC(plant, eager_cfg(horizon=H), paper_cost(), limits=limits).double()
-        mpc.trace_all_graphs = trace_all
-        seen: list[bool] = []
-        block = mpc._block_fn
-
-        def spy(*args, block=block, seen=seen):
-            seen.append(bool(args[-1]))  # the block's last argument: the exact map
-            return block(*args)
-
-        mpc._block_fn = spy
-        results.append(mpc(x, target, theta=theta))
-        maps.append(set(seen))
-    # Near the motor range the exact map runs anyway; far from it only when tracing all.
-    assert maps == ([{False, True}, {False, True}] if near_limit else [{False}, {False, True}])
-    for name in ("u", "U", "cost", "iterations"):
-        assert torch.equal(getattr(results[0], name), getattr(results[1], name)), name
