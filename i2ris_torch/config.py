@@ -413,6 +413,10 @@ class MPPIConfig(_Validated):
     buffers in arrays on the C stack, and where they do not fit inductor's pooled buffers
     (``memory_planning``: one allocation per call instead of one per intermediate buffer);
     the same numbers either way (docs/method.md §5, stack buffers and memory planning).
+    A step that runs row-major (``samples_innermost`` resolved to off) compiles with
+    inductor's tail vectorisation off: its ``D``-wide state updates as scalar loops instead
+    of masked vector loads and stores, 0.85-0.88x the time on an AVX2 EPYC, equal to
+    rounding (docs/method.md §5, tail vectorisation).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives
     the plain step bit for bit):
