@@ -222,12 +222,15 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
     x, _ = _inputs(batch, device)
     g = torch.Generator().manual_seed(1)
     U = (SIGMA * torch.randn(batch, samples, horizon, 2, generator=g)).to(device)
-    if uses_samples_innermost(MPPIConfig(num_samples=samples, horizon=horizon), dyn):
+    inner = uses_samples_innermost(MPPIConfig(num_samples=samples, horizon=horizon), dyn)
+    if inner:
         # The layout the step hands to the model (MPPIConfig.samples_innermost: auto).
         U = samples_innermost_layout(U)
     cfg = MPPIConfig()
+    # The step's tail setting too: scalar loop tails where it runs row-major.
     fn = CompiledFunction(rollout, f"bench-rollout-{model}", mode=cfg.compile_mode,
-                          fast_tanh=cfg.fast_tanh, inline_matvec=cfg.inline_matvec)
+                          fast_tanh=cfg.fast_tanh, inline_matvec=cfg.inline_matvec,
+                          tail_vectorisation=inner)
     with torch.no_grad():
         fn(dyn, x, U)
         median, reps = _median_us(lambda: fn(dyn, x, U), device, args.min_reps,
@@ -300,7 +303,8 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
         args: argparse.Namespace) -> list[dict[str, Any]]:
     """``--matvec-ab`` / ``--layout-ab`` / ``--narrow-ab`` / ``--short-ab`` / ``--memplan-ab`` /
     ``--stack-ab`` / ``--tail-ab``:
-    the compiled step with the switch on (the default) and off, and pytorch_mppi,
+    the compiled step with the switch on and off (the default is on, except ``tail``: off
+    where the step runs row-major), and pytorch_mppi,
     interleaved: rounds of ~0.1 s blocks of each in turn, so that the machine's drift over
     minutes falls on all three alike. Medians over all calls.
     ``matvec``: ``MPPIConfig.inline_matvec``; ``layout``: ``mppi_step``'s ``costs_innermost``

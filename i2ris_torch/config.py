@@ -415,7 +415,7 @@ class MPPIConfig(_Validated):
     the same numbers either way (docs/method.md §5, stack buffers and memory planning).
     A step that runs row-major (``samples_innermost`` resolved to off) compiles with
     inductor's tail vectorisation off: its ``D``-wide state updates as scalar loops instead
-    of masked vector loads and stores, 0.85-0.88x the time on an AVX2 EPYC, equal to
+    of masked vector loads and stores, 0.85-1.00x the time on an AVX2 EPYC, equal to
     rounding (docs/method.md §5, tail vectorisation).
 
     Search adaptation (docs/method.md §5 and §11 item 13; every default is off and gives

@@ -147,7 +147,7 @@ def compile_candidates(mode: str | None, device_type: str, fast_tanh: bool = Fal
     loops shorter than one vector (the ``D = 2`` DoFs innermost of a row-major ``(B, M, H,
     D)`` rollout) and the remainders of longer ones run as scalar code instead of masked
     vector loads and stores. Masked stores are slow on AMD's cores (microcoded ``vmaskmovps``
-    on AVX2); a row-major MPPI step on a user's MLP took 0.55x the time on an AVX2 EPYC
+    on AVX2); a row-major MPPI step on a user's MLP took 0.85x the time on an AVX2 EPYC
     (``docs/method.md`` §5, tail vectorisation). Other devices ignore it.
 
     ``memory_planning`` on CPU first tries the first setting with inductor's

@@ -477,7 +477,7 @@ def test_compiled_function_falls_back_once_and_keeps_user_errors(monkeypatch):
     assert not off.compiled and torch.equal(off(t), 5.0 * t)
 
 
-def test_shared_instance_inherits_the_compile_mode():
+def test_shared_instance_inherits_the_compile_mode(monkeypatch):
     """One controller's graphs compile with one mode unless a graph names its own."""
     def double(t):
         return 2.0 * t
@@ -490,6 +490,17 @@ def test_shared_instance_inherits_the_compile_mode():
     assert CompiledFunction(double, "Toy", share_with=tanh).fast_tanh
     assert not CompiledFunction(double, "Toy", fast_tanh=False, share_with=tanh).fast_tanh
     assert not CompiledFunction(double, "Toy").fast_tanh
+    # tail_vectorisation: inherited, overridable, and handed to the compiler's settings
+    from i2ris_torch.control.compiled import TAIL_VEC_OPTION, Precompiled
+
+    scalar = CompiledFunction(double, "Toy", mode="auto", tail_vectorisation=False)
+    assert not CompiledFunction(double, "Toy", share_with=scalar).tail_vectorisation
+    assert CompiledFunction(double, "Toy", tail_vectorisation=True,
+                            share_with=scalar).tail_vectorisation
+    assert CompiledFunction(double, "Toy").tail_vectorisation
+    monkeypatch.setenv("I2RIS_TORCH_PRECOMPILE", "1")
+    fn = scalar._compiled_for("cpu")  # built, not yet traced
+    assert isinstance(fn, Precompiled) and fn.options["options"][TAIL_VEC_OPTION] is False
 
 
 def test_cost_weights_are_1d_buffers_and_old_0d_state_dicts_load():
@@ -507,8 +518,11 @@ def test_cost_weights_are_1d_buffers_and_old_0d_state_dicts_load():
 
 
 def _dof_update(U: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    # A row-major rollout's state update: (M, D = 2) slices of (M, H, D), D innermost.
-    return x + U[:, 3] * (60.0 + 10.0 * torch.tanh(U[:, 5]))
+    # A row-major rollout's state update: (M, D = 2) slices of (M, H, D), D innermost. At
+    # least 10 operations: inductor leaves a loop shorter than a quarter vector with fewer
+    # unvectorised anyway (its select_tiling; 2 < 16 / 4 on AVX-512).
+    g = 60.0 + 10.0 * torch.tanh(0.5 * U[:, 5] + 0.1 * x)
+    return x + U[:, 3] * g - 0.25 * U[:, 7] * U[:, 7] + 0.01 * x * x
 
 
 @pytest.mark.parametrize("tails", [True, False])
