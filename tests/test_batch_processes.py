@@ -6,6 +6,7 @@ entry point's ``--batch-processes``."""
 from __future__ import annotations
 
 import csv
+import os
 import pickle
 import subprocess
 import sys
@@ -157,18 +158,25 @@ def test_cli_rejects_a_bad_batch_processes(tmp_path):
         "error: --batch-processes must be a whole number >= 1 or auto, got '0'"]
 
 
-def _workers_running() -> list[str]:
-    """Command lines of live batch workers on this machine."""
+MARK = "I2RIS_TEST_RUN"
+
+
+def _workers_running(mark: str) -> list[str]:
+    """Command lines of live batch workers that inherited ``MARK=mark`` from the run under
+    test, so that the runs of other tests (parallel pytest workers) are not counted."""
     found = []
+    entry = f"{MARK}={mark}".encode()
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
             cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            if "i2ris_torch.run_worker" not in cmd or "i2ris_batches_" not in cmd:
+                continue
+            if entry in (proc / "environ").read_bytes().split(b"\0"):
+                found.append(cmd)
         except OSError:
             continue
-        if "i2ris_torch.run_worker" in cmd and "i2ris_batches_" in cmd:
-            found.append(cmd)
     return found
 
 
@@ -186,21 +194,24 @@ def test_sigint_to_the_run_stops_its_workers(tmp_path):
     import signal
     import time
 
+    mark = str(tmp_path)
     with (tmp_path / "stderr").open("w") as err:
-        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=err,
+                                env={**os.environ, MARK: mark})
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None and not _workers_running():
+        while (time.monotonic() < deadline and proc.poll() is None
+               and not _workers_running(mark)):
             time.sleep(0.05)
         time.sleep(1.0)
         assert proc.poll() is None, "the run ended before it could be interrupted"
-        assert _workers_running(), "no worker started within 120 s"
+        assert _workers_running(mark), "no worker started within 120 s"
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(timeout=60)
     stderr = (tmp_path / "stderr").read_text()
     assert rc == 130, stderr
     assert "Traceback" not in stderr and "interrupted" in stderr
     time.sleep(0.5)
-    assert _workers_running() == []
+    assert _workers_running(mark) == []
     if (run_dir / "results.csv").is_file():
         rows = _table(run_dir)
         counts: dict[str, int] = {}
