@@ -2,6 +2,7 @@
 
     python eval/check_determinism.py [--calls 200] [--batch 5] [--horizon 10]
                                      [--config configs/tuned.yaml]
+                                     [--trial-gradients auto] [--processes 0]
                                      [--out eval/results/determinism.json]
 
 Calls each compiled function ``--calls`` times on the same inputs, with a few allocations
@@ -23,6 +24,12 @@ the distinct results bit for bit. A deterministic graph gives 1. Cases:
 * ``mppi_step``: one compiled MPPI step from the same reset state and generator seed, with
   ``--config``'s MPPI settings (the paper preset without it).
 
+``--trial-gradients`` sets the MPC's ``trial_gradients``. ``--processes K`` also runs the
+first ``mpc_solve`` with ``theta`` once in each of ``K`` fresh Python processes: within one
+process an over-read of a stack buffer can meet the same bytes at every call, so a count of
+1 over calls does not rule out results that change from process to process (seen with
+``--batch 1 --trial-gradients accepted``, docs/method.md §11, trap 15).
+
 Every input lies in a buffer followed by zeros at even calls and by 1e6 at odd ones (what
 an over-read of the input meets). Over-reads of inductor's own buffers meet whatever lies
 next to them, so a count above 1 proves the nondeterminism and a count of 1 only bounds it.
@@ -37,6 +44,7 @@ import dataclasses
 import hashlib
 import json
 import platform
+import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -76,11 +84,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=5)
     parser.add_argument("--horizon", type=int, default=10)
     parser.add_argument("--config", default=None, help="run config whose identifier to use")
+    parser.add_argument("--trial-gradients", choices=("auto", "accepted", "all"),
+                        default="auto", help="the MPC's trial_gradients")
+    parser.add_argument("--processes", type=int, default=0,
+                        help="fresh processes for the first solve with theta (0: off)")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
+    parser.add_argument("--child-solve", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     for name in ("calls", "batch", "horizon"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.processes < 0:
+        raise ValueError(f"--processes must be >= 0, got {args.processes}")
 
     from i2ris_torch.config import MPCConfig, MPPIConfig
     from i2ris_torch.control.cost import QuadraticCost
@@ -100,8 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         return (torch.sin(V) * W).sum()
 
     rows = []
-    for name, rolled, tail in (("pattern", False, True), ("pattern", False, False),
-                               ("pattern, rolled", True, True)):
+    patterns = () if args.child_solve else (("pattern", False, True), ("pattern", False, False),
+                                            ("pattern, rolled", True, True))
+    for name, rolled, tail in patterns:
         grad = torch.compile(torch.func.grad(lambda P, r=rolled: objective(P, r)),
                              fullgraph=True, dynamic=False,
                              options={"cpp.enable_loop_tail_vec": tail})
@@ -120,12 +136,19 @@ def main(argv: list[str] | None = None) -> int:
         ident = RBFIdentifier(build_model(cfg), cfg.kalman, cfg.rbf.init, cfg.noise).float()
         mppi_cfg = dataclasses.replace(cfg.mppi, compile=True)
     ident.reset(B)
-    mpc = GradientMPC(ident, MPCConfig(horizon=H, compile=True), QuadraticCost(0.2, 0.6, 17.0))
+    mpc = GradientMPC(ident, MPCConfig(horizon=H, compile=True,
+                                       trial_gradients=args.trial_gradients),
+                      QuadraticCost(0.2, 0.6, 17.0))
     mpc.reset(B)
     x = 5.0 * torch.randn(B, 2, generator=g)
     targets = mpc.expand_target(x, x + 1.0).contiguous()
     U0 = 0.05 * torch.randn(B, H, 2, generator=g)
     theta = 0.3 * torch.randn(B, 2, generator=g)
+    if args.child_solve:
+        with torch.no_grad():
+            U = mpc(x, x + 1.0, theta=theta).U
+        print(hashlib.sha1(U.numpy().tobytes()).hexdigest())
+        return 0
     with torch.no_grad():
         for label, th in (("theta given (exact map)", theta), ("theta=None", None)):
             def start(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
@@ -142,8 +165,22 @@ def main(argv: list[str] | None = None) -> int:
                            theta=th).U
             rows.append({"case": "mpc_solve", "setting": label,
                          "distinct": distinct(solve, args.calls)})
+        if args.processes:
+            child = [sys.executable, str(Path(__file__).resolve()), "--batch", str(B),
+                     "--horizon", str(H), "--trial-gradients", args.trial_gradients,
+                     "--child-solve"] + ([] if args.config is None else ["--config", args.config])
+            hashes = set()
+            for _ in range(args.processes):
+                done = subprocess.run(child, capture_output=True, text=True, check=False)
+                if done.returncode != 0:
+                    raise RuntimeError(f"--processes: a child solve failed: "
+                                       f"{done.stderr.strip().splitlines()[-1:]}")
+                hashes.add(done.stdout.split()[-1])
+            rows.append({"case": "mpc_solve", "setting": "theta given, first call, one per "
+                         "fresh process", "distinct": len(hashes),
+                         "of": f"{args.processes} processes"})
         mppi = MPPI(ident, mppi_cfg, QuadraticCost(0.2, 0.6, 17.0))
-        preview = mpc.expand_target(x, target).contiguous()
+        preview = mppi.expand_target(x, target).contiguous()  # the MPPI's own horizon
         for label, th in (("theta given", theta), ("theta=None", None)):
             def step(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
                 mppi.reset(B)
@@ -156,10 +193,11 @@ def main(argv: list[str] | None = None) -> int:
                          "distinct": distinct(step, args.calls)})
 
     lines = ["| case | setting | distinct results |", "|---|---|---|"]
-    lines += [f"| {r['case']} | {r['setting']} | {r['distinct']} of {args.calls} calls |"
-              for r in rows]
+    lines += [f"| {r['case']} | {r['setting']} | {r['distinct']} of "
+              f"{r.get('of', f'{args.calls} calls')} |" for r in rows]
     table = "\n".join(lines)
-    print(f"B = {B}, H = {H}, N = {ident.num_basis} basis functions, float32, "
+    print(f"B = {B}, H = {H}, N = {ident.num_basis} basis functions, MPC trial_gradients "
+          f"{args.trial_gradients}, float32, "
           f"torch.set_num_threads(1), torch {torch.__version__}\n")
     print(table)
     out = {"benchmark": "determinism", "torch": torch.__version__,
@@ -167,7 +205,9 @@ def main(argv: list[str] | None = None) -> int:
            "device_name": platform.processor() or platform.machine(),
            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": 1,
            "settings": {"calls": args.calls, "B": B, "H": H, "config": args.config,
-                        "num_basis": ident.num_basis}, "rows": rows,
+                        "num_basis": ident.num_basis,
+                        "trial_gradients": args.trial_gradients,
+                        "processes": args.processes}, "rows": rows,
            "table_markdown": table}
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -41,3 +41,14 @@ def test_padded_keeps_values_and_fills_behind(script):
 def test_bad_counts_name_the_argument(script, flag):
     with pytest.raises(ValueError, match=flag):
         script.main([flag, "0"])
+
+
+def test_bad_process_count_names_the_argument(script):
+    with pytest.raises(ValueError, match="--processes"):
+        script.main(["--processes", "-1"])
+
+
+def test_bad_trial_gradients_is_rejected(script, capsys):
+    with pytest.raises(SystemExit) as err:
+        script.main(["--trial-gradients", "some"])
+    assert err.value.code == 2 and "--trial-gradients" in capsys.readouterr().err
