@@ -173,8 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             for _ in range(args.processes):
                 done = subprocess.run(child, capture_output=True, text=True, check=False)
                 if done.returncode != 0:
-                    raise RuntimeError(f"--processes: a child solve failed: "
-                                       f"{done.stderr.strip().splitlines()[-1:]}")
+                    last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+                    raise RuntimeError(f"--processes: a child solve failed: {last}")
                 hashes.add(done.stdout.split()[-1])
             rows.append({"case": "mpc_solve", "setting": "theta given, first call, one per "
                          "fresh process", "distinct": len(hashes),
