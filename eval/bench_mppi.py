@@ -216,20 +216,28 @@ def _floor(model: str, batch: int, samples: int, horizon: int, device: torch.dev
     from i2ris_torch.config import MPPIConfig
     from i2ris_torch.control.base import rollout
     from i2ris_torch.control.compiled import CompiledFunction
-    from i2ris_torch.control.mppi import samples_innermost_layout, uses_samples_innermost
+    from i2ris_torch.control.mppi import (
+        samples_innermost_layout,
+        uses_memory_planning,
+        uses_samples_innermost,
+    )
 
     dyn = _dynamics(model, batch, device)
     x, _ = _inputs(batch, device)
     g = torch.Generator().manual_seed(1)
     U = (SIGMA * torch.randn(batch, samples, horizon, 2, generator=g)).to(device)
-    inner = uses_samples_innermost(MPPIConfig(num_samples=samples, horizon=horizon), dyn)
+    step_cfg = MPPIConfig(num_samples=samples, horizon=horizon)
+    inner = uses_samples_innermost(step_cfg, dyn)
     if inner:
         # The layout the step hands to the model (MPPIConfig.samples_innermost: auto).
         U = samples_innermost_layout(U)
-    cfg = MPPIConfig()
-    # The step's tail setting too: scalar loop tails where it runs row-major.
-    fn = CompiledFunction(rollout, f"bench-rollout-{model}", mode=cfg.compile_mode,
-                          fast_tanh=cfg.fast_tanh, inline_matvec=cfg.inline_matvec,
+    # The step's buffer and tail settings too: stack buffers, else pooled ones, for small
+    # problems (without them the floor took longer than the whole step at M = 20), and
+    # scalar loop tails where the step runs row-major.
+    small = uses_memory_planning(step_cfg)
+    fn = CompiledFunction(rollout, f"bench-rollout-{model}", mode=step_cfg.compile_mode,
+                          fast_tanh=step_cfg.fast_tanh, inline_matvec=step_cfg.inline_matvec,
+                          memory_planning=small, stack_buffers=small,
                           tail_vectorisation=inner)
     with torch.no_grad():
         fn(dyn, x, U)
