@@ -10,7 +10,10 @@ adapts online or stays at its fitted (prior) weights is decided in one place,
 
 from __future__ import annotations
 
+import functools
+import hashlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -29,7 +32,7 @@ from .control.cost import QuadraticCost
 from .estimation.state import TipAngleEstimator
 from .models.hysteresis import HysteresisPlant
 from .models.plant import I2RISPlant
-from .models.rbf import RBFIdentifier, RBFModel
+from .models.rbf import RBFIdentifier, RBFModel, shipped_assets
 
 __all__ = ["build_plant", "build_model", "build_controller", "build_loop", "LoopParts", "run_dtype"]
 
@@ -92,20 +95,33 @@ def build_plant(cfg: RunConfig) -> I2RISPlant | HysteresisPlant:
     return plant.double()
 
 
+@functools.lru_cache(maxsize=4)
+def _file_sha256(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def build_model(cfg: RunConfig) -> RBFModel:
-    """The fitted RBF model: the shipped asset when its metadata records the configured
-    structure, else fitted on the shipped bench data with ``cfg.rbf`` (e.g. more basis
-    functions). A coupled model (``rbf.coupled``, docs/method.md §10) or another
-    ``plant.bench_data`` is always fitted on the configured bench data."""
-    from .data import load_bench_data
+    """The fitted RBF model: a shipped asset (:func:`~.models.rbf.shipped_assets`) whose
+    metadata records the configured structure and the shipped bench data's SHA-256, else
+    fitted on the shipped bench data with ``cfg.rbf`` (e.g. another number of basis
+    functions). An asset is the float64 fit of ``train/fit_identifier.py`` with the same
+    settings on the same data, so it gives the same model without scikit-learn's k-means at
+    start-up (~1.5 s per process, most of it the import). A coupled model (``rbf.coupled``,
+    docs/method.md §10) or another ``plant.bench_data`` is always fitted on the configured
+    bench data."""
+    from .data import DEFAULT_BENCH_CSV, load_bench_data
 
     if cfg.rbf.coupled or cfg.plant.bench_data != "default":
         x, u, x_next = _bench_data(cfg).transitions()
         return RBFModel.from_data(x, u, x_next, cfg.rbf)
-    shipped = RBFModel.asset_metadata().get("rbf", {})
     wanted = config_to_dict(cfg.rbf)
-    if all(shipped.get(k) == wanted[k] for k in _RBF_FIT_KEYS):
-        return RBFModel.pretrained(cfg.rbf.num_basis)
+    digest = _file_sha256(str(DEFAULT_BENCH_CSV))
+    for path in shipped_assets():
+        meta = RBFModel.asset_metadata(path)
+        fitted = meta.get("rbf", {})
+        if (meta.get("data_sha256") == digest and isinstance(fitted, dict)
+                and all(fitted.get(k) == wanted[k] for k in _RBF_FIT_KEYS)):
+            return RBFModel.load(path, cfg.rbf.num_basis)
     x, u, x_next = load_bench_data().transitions()
     return RBFModel.from_data(x, u, x_next, cfg.rbf)
 

@@ -26,6 +26,49 @@ def test_shipped_assets_are_used_when_their_metadata_matches():
     assert torch.equal(random_init.prior_weights, model.prior_weights)
 
 
+def test_every_shipped_identifier_is_its_fit_and_is_used_without_fitting(monkeypatch):
+    """Each shipped identifier asset (N = 10, and N = 15 for tuned.yaml) is bit for bit what
+    the fit on the shipped bench data gives at the run's dtype, and build_model loads it
+    instead of fitting (no scikit-learn k-means at start-up)."""
+    from i2ris_torch import factory
+    from i2ris_torch.data import load_bench_data
+    from i2ris_torch.models.rbf import shipped_assets
+
+    x, u, x_next = load_bench_data().transitions()
+    sizes = sorted(RBFModel.asset_metadata(p)["rbf"]["num_basis"] for p in shipped_assets())
+    assert sizes == [10, 15]
+    cfgs = [load_config(None, [f"rbf.num_basis={n}"]) for n in sizes]
+    fits = [RBFModel.from_data(x, u, x_next, c.rbf) for c in cfgs]
+
+    def no_fit(*_args, **_kwargs):
+        raise AssertionError("fitted although a shipped asset matches")
+
+    monkeypatch.setattr(factory.RBFModel, "from_data", no_fit)
+    for cfg, fit in zip(cfgs, fits, strict=True):
+        model = build_model(cfg)
+        assert model.num_basis == cfg.rbf.num_basis
+        pairs = zip(model.state_dict().items(), fit.state_dict().items(), strict=True)
+        for (k, a), (k2, b) in pairs:
+            assert k == k2 and a.dtype == b.dtype and torch.equal(a, b), k
+
+
+def test_shipped_identifier_is_not_used_for_other_bench_data(monkeypatch):
+    """An asset records the SHA-256 of the data it was fitted on: other data is fitted."""
+    from i2ris_torch import factory
+
+    fitted: list[int] = []
+    real = factory.RBFModel.from_data
+
+    def counting(*args, **kwargs):
+        fitted.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(factory.RBFModel, "from_data", counting)
+    monkeypatch.setattr(factory, "_file_sha256", lambda _path: "0" * 64)
+    model = build_model(load_config(None))
+    assert fitted == [1] and model.num_basis == 10
+
+
 def test_other_structure_is_fitted_on_the_bench_data():
     model = build_model(load_config(None, ["rbf.num_basis=12"]))
     assert model.num_basis == 12

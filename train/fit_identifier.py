@@ -6,6 +6,11 @@
 Consecutive bench rows give the transitions ``x[k] -> x[k+1]`` under ``u[k] = theta[k+1] -
 theta[k]``; k-means centres, widths ``d_max/sqrt(2N)`` and ridge-pretrained weights are written
 to ``<out>.pt`` (tensors) and ``<out>.json`` (the same numbers plus a fit summary).
+
+The shipped assets are ``identifier`` (the defaults, N = 10) and ``identifier_n15``
+(``python train/fit_identifier.py --config configs/tuned.yaml --out
+i2ris_torch/assets/identifier_n15``); a run uses whichever records its ``rbf`` fit settings and
+the bench data's SHA-256 (``i2ris_torch.factory.build_model``) and fits anything else.
 """
 
 from __future__ import annotations

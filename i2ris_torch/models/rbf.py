@@ -41,7 +41,8 @@ from ..estimation.kalman import kalman_update
 from ..noise import increment_variance
 from ..types import KalmanStep
 
-__all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS"]
+__all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
+           "shipped_assets"]
 
 # Noise presets of docs/method.md §4. ``paper``: the paper's P0 = I, Q' = 0.07 I, R' = 0.1
 # (R' in the ratio measurement's units). ``default``: P0 = I, a small random-walk Q' and R from
@@ -71,6 +72,14 @@ def _refresh_after_load(module: RBFModel, _incompatible_keys: Any) -> None:
 def shipped_asset() -> Path:
     """Path of the shipped identifier asset (``i2ris_torch/assets/identifier.pt``)."""
     return Path(str(resources.files("i2ris_torch") / "assets" / f"{_ASSET}.pt"))
+
+
+def shipped_assets() -> list[Path]:
+    """Paths of every shipped identifier asset: :func:`shipped_asset` (N = 10, the paper's
+    structure) first, then the other fitted structures, ``identifier_*.pt`` (e.g.
+    ``identifier_n15.pt`` for ``tuned.yaml``'s 15 basis functions), by name."""
+    folder = shipped_asset().parent
+    return [shipped_asset(), *sorted(folder.glob(f"{_ASSET}_*.pt"))]
 
 
 class RBFModel(nn.Module):
