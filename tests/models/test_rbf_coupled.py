@@ -181,3 +181,25 @@ def test_factory_fits_a_coupled_model_on_the_configured_data():
                                            "rbf.kmeans_n_init=2"]))
     assert isinstance(model, CoupledRBFModel)
     assert type(build_model(load_config(None))) is RBFModel  # default: the shipped asset
+
+
+def test_factory_never_loads_a_coupled_asset_for_a_decoupled_config(tmp_path, models,
+                                                                      monkeypatch):
+    """A coupled asset with the default fit settings and the shipped data's hash, listed
+    first among the shipped assets, is passed over: its buffers have the coupled layout."""
+    import hashlib
+
+    from i2ris_torch import factory
+    from i2ris_torch.config import config_to_dict
+    from i2ris_torch.data import DEFAULT_BENCH_CSV
+    from i2ris_torch.models.rbf import shipped_assets
+
+    _, cpl = models
+    digest = hashlib.sha256(DEFAULT_BENCH_CSV.read_bytes()).hexdigest()
+    cfg = load_config(None)
+    pt, _ = cpl.save(tmp_path / "identifier_coupled",
+                     {"rbf": config_to_dict(cfg.rbf), "data_sha256": digest})
+    monkeypatch.setattr(factory, "shipped_assets", lambda: [pt, *shipped_assets()])
+    model = build_model(cfg)
+    assert type(model) is RBFModel
+    assert torch.equal(model.centers, RBFModel.pretrained().centers)
