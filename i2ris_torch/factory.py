@@ -119,9 +119,9 @@ def build_model(cfg: RunConfig) -> RBFModel:
     for path in shipped_assets():
         meta = RBFModel.asset_metadata(path)
         fitted = meta.get("rbf", {})
-        # A coupled model's buffers have other shapes (docs/method.md §10): never this one.
-        if (meta.get("data_sha256") == digest and isinstance(fitted, dict)
-                and not meta.get("coupled") and not fitted.get("coupled")
+        # A coupled model (its save marks it) has other buffer shapes (docs/method.md §10).
+        if (meta.get("data_sha256") == digest and not meta.get("coupled")
+                and isinstance(fitted, dict)
                 and all(fitted.get(k) == wanted[k] for k in _RBF_FIT_KEYS)):
             return RBFModel.load(path, cfg.rbf.num_basis)
     x, u, x_next = load_bench_data().transitions()
