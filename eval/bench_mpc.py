@@ -18,8 +18,9 @@ solution; the plant is driven by GradientMPC (L-BFGS, eager). Solvers:
 * GradientMPC L-BFGS with the parallel line search (the default, docs/method.md §6) and
   with the sequential backtracking search (``parallel_line_search=False``, unless
   ``--no-sequential``), each eager and compiled (unless ``--no-compile``); compiled, also
-  with the trials evaluated forward only (``trial_gradients="accepted"``, the batch default)
-  and with one iteration per compiled call; and Adam (eager);
+  with the trials evaluated forward only (``trial_gradients="accepted"``, the batch default),
+  with one iteration per compiled call and without direct calls of its kept traces
+  (``Precompiled.direct = False``, docs/method.md §5); and Adam (eager);
 * MPPI, paper preset (M = 20, lambda = 0.01, sigma = 0.005, random walk), eager and compiled;
 * CasADi + IPOPT on the same identifier written symbolically from its buffers (exact
   Hessian, warm-started from the shifted previous solution, ``print_level 0``), unless
@@ -34,7 +35,8 @@ table and the MPC / MPPI time ratios, writes JSON.
 ``--batch B`` (default 25, 0: off) also times one call of the compiled parallel L-BFGS on
 ``B`` episodes at once (every step's problem with ``B`` fixed target offsets of up to ±1°,
 each episode warm-started from its own solution) and reports it against the B = 1 time of
-the same solver at the same steps.
+the same solver at the same steps, beside the same batched solves without direct calls
+(the two alternate which goes first at every step).
 """
 
 from __future__ import annotations
@@ -182,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
     from i2ris_torch.config import ControlLimits, MPCConfig, MPPIConfig
+    from i2ris_torch.control.compiled import Precompiled
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC
     from i2ris_torch.control.mppi import MPPI
@@ -207,6 +210,18 @@ def main(argv: list[str] | None = None) -> int:
         return lambda: GradientMPC(ident, MPCConfig(horizon=H, **kw), cost,
                                    limits=limits).to(dtype)
 
+    def no_direct(make: Callable[[], GradientMPC]) -> Callable[[], GradientMPC]:
+        """The controller with its kept traces always called through Dynamo's function
+        (``Precompiled.direct = False``, docs/method.md §5, direct calls)."""
+        def build() -> GradientMPC:
+            ctrl = make()
+            for fn in (ctrl._start_fn, ctrl._block_fn, ctrl._finish_fn):
+                impl = fn._compiled_for("cpu")
+                if isinstance(impl, Precompiled):
+                    impl.direct = False
+            return ctrl
+        return build
+
     def mppi(compile_: bool) -> Callable[[], MPPI]:
         return lambda: MPPI(ident, MPPIConfig(horizon=H, compile=compile_), cost,
                             limits=limits).to(dtype)
@@ -221,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                                    mpc(compile=True, trial_gradients="accepted"), dtype))
         solvers.append(TorchSolver("MPC L-BFGS (compiled, 1 it/call)",
                                    mpc(compile=True, iterations_per_call=1), dtype))
+        solvers.append(TorchSolver("MPC L-BFGS (compiled, no direct calls)",
+                                   no_direct(mpc(compile=True)), dtype))
     if not args.no_sequential:
         solvers.append(TorchSolver("MPC L-BFGS sequential LS (eager)",
                                    mpc(parallel_line_search=False), dtype))
@@ -247,10 +264,13 @@ def main(argv: list[str] | None = None) -> int:
         ident_b.reset(args.batch)
         batched = GradientMPC(ident_b, MPCConfig(horizon=H, compile=True), cost,
                               limits=limits).to(dtype)
+        batched_nd = no_direct(lambda: GradientMPC(ident_b, MPCConfig(horizon=H, compile=True),
+                                                   cost, limits=limits).to(dtype))()
         # Fixed per-episode target offsets in [-1, 1] deg (the same at every step).
         offsets = torch.linspace(-1.0, 1.0, args.batch, dtype=torch.float64).unsqueeze(-1) \
             * torch.tensor([[1.0, -0.5]], dtype=torch.float64)
     batch_times: list[float] = []
+    batch_times_nd: list[float] = []  # the same solves without direct calls, alternated
     batch_iters: list[float] = []
     batch_cost_gap: list[float] = []  # cost of the episode at offset 0
 
@@ -259,9 +279,15 @@ def main(argv: list[str] | None = None) -> int:
         Bb = args.batch
         ident_b.weights = ident.weights.expand(Bb, -1, -1).clone()
         xb, tb = z.expand(Bb, -1).to(dtype), (target + offsets).to(dtype)
-        t0 = time.perf_counter()
-        res = batched(xb, tb, theta=theta.expand(Bb, -1).to(dtype))
-        batch_times.append(time.perf_counter() - t0)
+        thb = theta.expand(Bb, -1).to(dtype)
+        # The two alternate which goes first, so that neither always follows the other.
+        for ctrl, log in ((batched, batch_times), (batched_nd, batch_times_nd))[::(
+                1 if len(batch_times) % 2 == 0 else -1)]:
+            t0 = time.perf_counter()
+            out = ctrl(xb, tb, theta=thb)
+            log.append(time.perf_counter() - t0)
+            if ctrl is batched:
+                res = out
         batch_iters.append(float(res.iterations.max()))
         # The episode at offset 0 (the middle one, B odd) is scored against IPOPT below.
         mid = Bb // 2
@@ -281,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     if batched is not None:
         solve_batch(z, ref[1:2], plant.theta)
         batched.reset(args.batch)
-        batch_times.clear(), batch_iters.clear(), batch_cost_gap.clear()
+        batched_nd.reset(args.batch)
+        batch_times.clear(), batch_times_nd.clear(), batch_iters.clear(), batch_cost_gap.clear()
 
     names = [s.name for s in solvers]
     times = {n: [] for n in names}
@@ -364,7 +391,8 @@ def main(argv: list[str] | None = None) -> int:
         batch_summary = {"B": args.batch, "median_us": float(np.median(bt)),
                          "mean_us": float(bt.mean()), "p90_us": float(np.percentile(bt, 90)),
                          "mean_iterations_max_over_episodes": float(np.mean(batch_iters)),
-                         "ratio_to_B1_median": float(np.median(bt) / one)}
+                         "ratio_to_B1_median": float(np.median(bt) / one),
+                         "no_direct_calls_median_us": float(np.median(batch_times_nd) * 1e6)}
         if not args.no_casadi:  # the episode at offset 0 solves IPOPT's problem
             bgap = (np.array(batch_cost_gap) - ref_cost) / np.abs(ref_cost)
             batch_summary |= {"mean_rel_gap_vs_ipopt": float(bgap.mean()),
@@ -372,7 +400,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nMPC L-BFGS (compiled), B = {args.batch} in one call: median "
               f"{batch_summary['median_us']:,.0f} µs, {batch_summary['ratio_to_B1_median']:.2f}x "
               f"its B = 1 median; mean iterations (max over episodes) "
-              f"{batch_summary['mean_iterations_max_over_episodes']:.1f}")
+              f"{batch_summary['mean_iterations_max_over_episodes']:.1f}; without direct "
+              f"calls {batch_summary['no_direct_calls_median_us']:,.0f} µs")
     if casadi_err is not None:
         print(f"\nCasADi vs torch identifier: max |f_hat difference| = {casadi_err:.2e} deg/rad")
 

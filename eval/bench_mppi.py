@@ -3,7 +3,7 @@
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--models identifier,user_mlp] [--exact-tanh]
                               [--matvec-ab | --layout-ab | --narrow-ab | --short-ab |
-                               --memplan-ab | --stack-ab | --tail-ab]
+                               --memplan-ab | --stack-ab | --tail-ab | --direct-ab]
                               [--theta]
                               [--out eval/results/bench_mppi.json]
 
@@ -47,6 +47,9 @@ pooled buffers on both sides where the stack buffers do not apply).
 ``--tail-ab`` does the same for inductor's tail vectorisation in the step
 (``cpp.enable_loop_tail_vec``; the library turns it off where the step runs row-major, on
 where it runs samples-innermost, docs/method.md §5).
+``--direct-ab`` does the same for the step's direct calls (``control/direct_call.py``: after
+its first call, the kept trace's graph called straight into inductor's code instead of
+through AOTAutograd's runtime wrapper and Dynamo's profiler records; the same outputs).
 ``--layout-ab`` does the same for the samples-innermost states and costs
 after the rollout (``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with
 ``M >= 64`` and the identifier use that layout, the others compile the same step twice).
@@ -151,6 +154,7 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
                inline_short: bool | None = None, memory_planning: bool | None = None,
                stack_buffers: bool | None = None,
                tail_vectorisation: bool | None = None,
+               direct_calls: bool | None = None,
                **layout: bool) -> tuple[Callable[[], Any], float, bool]:
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
     compile time is returned) and whether it runs compiled. ``theta``: pass motor angles
@@ -162,9 +166,11 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
     ``memory_planning`` the step's pooled buffers and ``stack_buffers`` its stack buffers
     (``None``: the library's choice, ``mppi.uses_memory_planning``); ``tail_vectorisation``
     inductor's masked loop tails in the step (``None``: the library's choice, off where the
-    step runs row-major)."""
+    step runs row-major); ``direct_calls`` whether the step's kept trace is called straight
+    into inductor's code after its first call (``Precompiled.direct``; ``None``: the
+    library's default, on)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
-    from i2ris_torch.control.compiled import CompiledFunction
+    from i2ris_torch.control.compiled import CompiledFunction, Precompiled
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mppi import MPPI, mppi_step
 
@@ -187,6 +193,11 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
             tail_vectorisation=(own.tail_vectorisation if tail_vectorisation is None
                                 else tail_vectorisation),
             enabled=compile_)
+    if direct_calls is not None and compile_:
+        for fn in {ctrl._step, ctrl._step_threads}:
+            impl = fn._compiled_for(device.type)
+            if isinstance(impl, Precompiled):
+                impl.direct = direct_calls
     x, target = _inputs(batch, device)
     angles = torch.zeros(batch, 2, device=device) if theta else None
     g = torch.Generator(device=device).manual_seed(0)
@@ -301,7 +312,8 @@ AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
             "short": ("short products", "inline_short"),
             "memplan": ("memory planning", "memory_planning"),
             "stack": ("stack buffers", "stack_buffers"),
-            "tail": ("tail vectorisation", "tail_vectorisation")}
+            "tail": ("tail vectorisation", "tail_vectorisation"),
+            "direct": ("direct calls", "direct_calls")}
 #: ``_ours_step`` keywords held fixed on both sides of an A/B: the narrow products alone, as
 #: measured before the short products existed.
 AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
@@ -310,11 +322,12 @@ AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
 def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.device,
         args: argparse.Namespace) -> list[dict[str, Any]]:
     """``--matvec-ab`` / ``--layout-ab`` / ``--narrow-ab`` / ``--short-ab`` / ``--memplan-ab`` /
-    ``--stack-ab`` / ``--tail-ab``:
+    ``--stack-ab`` / ``--tail-ab`` / ``--direct-ab``:
     the compiled step with the switch on and off (the default is on, except ``tail``: off
     where the step runs row-major), and pytorch_mppi,
-    interleaved: rounds of ~0.1 s blocks of each in turn, so that the machine's drift over
-    minutes falls on all three alike. Medians over all calls.
+    interleaved: rounds of ~0.1 s blocks of each in turn, each round starting with the next
+    of the three (so that none always follows pytorch_mppi's blocks), so that the machine's
+    drift over minutes falls on all three alike. Medians over all calls.
     ``matvec``: ``MPPIConfig.inline_matvec``; ``layout``: ``mppi_step``'s ``costs_innermost``
     (the states and costs after a samples-innermost rollout kept ``M``-contiguous);
     ``narrow``: the narrow-product pass alone (``inline_narrow`` of the step's
@@ -324,7 +337,8 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
     on and off whatever the problem's size); ``stack``: the step's stack buffers
     (``stack_buffers`` of its ``CompiledFunction``, on and off whatever the size; pooled buffers
     as the library chooses on both sides); ``tail``: inductor's masked loop tails in the step
-    (``tail_vectorisation`` of its ``CompiledFunction``, on and off whatever the layout)."""
+    (``tail_vectorisation`` of its ``CompiledFunction``, on and off whatever the layout);
+    ``direct``: the direct calls of the step's kept trace (``Precompiled.direct``)."""
     keyword = AB_KINDS[kind][1]
     rows = []
     rounds = 3 if args.quick else 12
@@ -347,8 +361,13 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
                 _sync(device)
                 block[name] = max(2, int(0.1 / max(time.perf_counter() - t0, 1e-6)))
             times: dict[str, list[float]] = {name: [] for name in fns}
-            for _ in range(rounds):
-                for name, fn in fns.items():
+            names = list(fns)
+            for r in range(rounds):
+                # Each round starts with the next of them: a step right after pytorch_mppi's
+                # (whose ~1 s calls at (256, 256, 20) leave the caches and the heap to it) ran
+                # 1.3-1.6x slower there, and that must not always fall on the same one.
+                for name in names[r % len(names):] + names[:r % len(names)]:
+                    fn = fns[name]
                     for _ in range(block[name]):
                         t0 = time.perf_counter()
                         fn()
@@ -433,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="A/B of the step's stack buffers (control/stack_buffers.py)")
     parser.add_argument("--tail-ab", action="store_true",
                         help="A/B of inductor's tail vectorisation in the step (module docstring)")
+    parser.add_argument("--direct-ab", action="store_true",
+                        help="A/B of the step's direct calls (control/direct_call.py)")
     parser.add_argument("--layout-ab", action="store_true",
                         help="instead of the table: the compiled step with the samples-innermost "
                              "states and costs on and off and pytorch_mppi, interleaved")

@@ -22,7 +22,7 @@ protocols below, so a user's own robot, model or controller plugs in without sub
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -169,6 +169,16 @@ class ControlResult:
     iterations: Tensor | None = None
     grad_norm: Tensor | None = None
     extras: dict[str, Tensor] = field(default_factory=dict)
+
+    @classmethod
+    def _from_fields(cls, fields: dict[str, Any]) -> ControlResult:
+        """An instance holding ``fields``, a dict with every field (the hot path of a
+        controller that builds one per step). The generated ``__init__`` of a frozen
+        dataclass sets each field through ``object.__setattr__``: 2.5 µs against 1.0 µs
+        here, which an MPPI step of ~110 µs notices (``docs/method.md`` §5, direct calls)."""
+        result = object.__new__(cls)
+        object.__setattr__(result, "__dict__", fields)
+        return result
 
 
 @runtime_checkable

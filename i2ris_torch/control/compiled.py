@@ -29,9 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.autograd.profiler as _profiler
 from torch import Tensor, nn
 
 from .compile_time import faster_codegen
+from .direct_call import direct_function
 from .stack_buffers import stack_buffers_codegen, stack_buffers_options
 
 __all__ = [
@@ -324,15 +326,22 @@ def _sources_unchanged(sources: Any) -> bool:
 
 
 class _Entry:
-    """One ahead-of-time traced graph: its guards, closure locals and forward callable."""
+    """One ahead-of-time traced graph: its guards, closure locals and forward callables:
+    ``fn`` (Dynamo's function) and, after the first call, ``direct``
+    (:func:`.direct_call.direct_function`'s version of it) where that applies."""
 
-    __slots__ = ("aot", "check", "closure", "fn")
+    __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh")
 
     def __init__(self, aot: Any, closure: dict[str, Any]) -> None:
         self.aot = aot
-        self.check = aot._artifacts.guard_manager.check
+        manager = aot._artifacts.guard_manager
+        # The root's own check: the wrapper's method is one more Python call per step.
+        root = getattr(manager, "root", None)
+        self.check = getattr(root, "check", None) or manager.check
         self.closure = closure
         self.fn = aot.fn
+        self.direct: Callable[..., Any] | None = None
+        self.fresh = True  # not called yet
 
     def matches(self, args: tuple[Any, ...]) -> bool:
         local = dict(self.closure)
@@ -363,7 +372,9 @@ class Precompiled:
     under :func:`precompile_cache_dir`; a later process loads that file (tens of
     milliseconds) instead of retracing (seconds per graph on small machines). A call checks
     the guards of the graphs traced so far (~3 µs each, most recent first) and runs the
-    first that matches, without Dynamo's frame evaluation (~30-50 µs less per call).
+    first that matches, without Dynamo's frame evaluation (~30-50 µs less per call) and,
+    after that graph's first call, straight into inductor's code where that is the same call
+    (``direct``; ~16 µs less again at the smallest MPPI step).
 
     A kept trace is used only when its torch and Python versions and CPU capability match,
     the package's sources and those of every module it inlined code from are unchanged, and
@@ -379,11 +390,16 @@ class Precompiled:
             ``stack_buffers: True`` to trace with :func:`.stack_buffers.stack_buffers_codegen`.
         name: used in the file names.
         max_entries: traces per instance before giving up (raises, like a recompile limit).
+        direct: after a graph's first call, call it straight into inductor's code where
+            :func:`.direct_call.direct_function` applies (the same graph and outputs,
+            ``docs/method.md`` §5, direct calls); ``False``: always through Dynamo's function
+            (for A/B runs of ``eval/bench_mppi.py --direct-ab``).
     """
 
     def __init__(self, own: Callable[..., Any], options: Mapping[str, Any], name: str,
-                 max_entries: int = 16) -> None:
+                 max_entries: int = 16, direct: bool = True) -> None:
         self.own = own
+        self.direct = direct
         self.options = dict(options)
         # Stack buffers (compile_candidates): inductor's wrapper swapped for the trace.
         self.stack_buffers = bool(self.options.pop("stack_buffers", False))
@@ -408,10 +424,23 @@ class Precompiled:
             if entry.matches(args):
                 if i:
                     entries.insert(0, entries.pop(i))
-                return entry.fn(*args)
+                direct = entry.direct
+                if direct is not None and not _profiler._is_profiler_enabled:
+                    return direct(*args)
+                return self._run(entry, args)
         entry = self._entry(args)
         entries.insert(0, entry)
-        return entry.fn(*args)
+        return self._run(entry, args)
+
+    def _run(self, entry: _Entry, args: tuple[Any, ...]) -> Any:
+        """Dynamo's function (with the profiler on, and for the first call, after which the
+        direct call is made where it applies: ``docs/method.md`` §5, direct calls)."""
+        out = entry.fn(*args)
+        if entry.fresh:
+            entry.fresh = False
+            if self.direct:
+                entry.direct = direct_function(entry.fn)
+        return out
 
     def _key(self, args: tuple[Any, ...], package: bool = True) -> str:
         """What the trace is specialised on; ``package=False`` leaves out the package's
@@ -684,13 +713,14 @@ class CompiledFunction:
         i = self._device_arg
         if i >= len(args) or not isinstance(args[i], Tensor):
             i = self._device_arg = next(j for j, a in enumerate(args) if isinstance(a, Tensor))
-        fn = self._compiled_for(args[i].device.type)
+        device_type = args[i].device.type
+        compiled = self._compiled.get(device_type)  # inline: a method call costs ~0.3 µs
+        fn = compiled[1] if compiled is not None else self._compiled_for(device_type)
         while fn is not None:
             try:
                 out = fn(*args)
             except Exception as err:  # noqa: BLE001 - decided by the eager rerun below
                 eager = self.fn(*args, **self.settings)
-                device_type = args[i].device.type
                 fn = self._compiled_for(device_type, self._compiled[device_type][0] + 1)
                 if fn is None:
                     self._off[0] = True

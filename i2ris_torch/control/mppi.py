@@ -453,18 +453,13 @@ class MPPI(ControllerBase):
         finally:
             if grad:
                 torch._C._set_grad_enabled(True)
-        result = ControlResult(
-            u=out["u"],
-            U=out["U"],
-            cost=out["cost"],
-            predicted=out["predicted"],
-            sample_costs=out["sample_costs"],
-            weights=out["weights"],
-            ess=out["ess"],
-            temperature=out["temperature"],
-            extras={"samples": out["samples"], "all_invalid": out["all_invalid"],
-                    "noise_std": out["sigma"]},
-        )
+        result = ControlResult._from_fields({
+            "u": out["u"], "U": out["U"], "cost": out["cost"], "predicted": out["predicted"],
+            "sample_costs": out["sample_costs"], "weights": out["weights"], "ess": out["ess"],
+            "temperature": out["temperature"], "iterations": None, "grad_norm": None,
+            "extras": {"samples": out["samples"], "all_invalid": out["all_invalid"],
+                       "noise_std": out["sigma"]},
+        })
         buffers = {"U": out["U_next"], "u_prev": out["u"]}
         if sigma is not None:
             buffers["sigma"] = out["sigma"]

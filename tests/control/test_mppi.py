@@ -7,6 +7,7 @@ per-episode weights. Everything runs eager except the one compiled-equals-eager 
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 import warnings
@@ -80,6 +81,12 @@ def test_result_shapes_and_weights_sum_to_one(device, dtype, sampling, adaptive)
     assert r.cost.shape == (B, D) and r.ess.shape == (B, D) and r.temperature.shape == (B, D)
     assert r.sample_costs.shape == (B, M, D) and r.weights.shape == (B, M, D)
     assert r.extras["samples"].shape == (B, M, H, D)
+    # Built without the dataclass's __init__ (ControlResult._from_fields): every field set,
+    # the MPC's left None, still frozen.
+    assert set(vars(r)) == {f.name for f in dataclasses.fields(r)}
+    assert r.iterations is None and r.grad_norm is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.u = r.U  # type: ignore[misc]
     for t in (r.u, r.U, r.cost, r.predicted, r.weights, r.ess):
         assert t.dtype == dtype and t.device.type == device.type and torch.isfinite(t).all()
     assert (r.weights >= 0).all()

@@ -1,0 +1,165 @@
+"""A kept trace's graph called straight into inductor's code (``docs/method.md`` §5, direct
+calls).
+
+A call of a graph traced ahead of time (:class:`~.compiled.Precompiled`) runs Dynamo's
+bytecode, which gathers the graph's inputs (the call's tensors and the modules' buffers)
+and rebuilds the output dict, around a call of the graph through three layers that the
+controllers' graphs never use:
+
+- two ``torch._disable_dynamo`` functions that open and close a profiler record
+  ("Pregraph bytecode"), each through Dynamo's frame switch;
+- AOTAutograd's runtime wrapper, generated per graph, whose work is input mutations,
+  outputs that alias inputs, autograd and subclasses; for an inference graph with none of
+  them it only turns grad mode off around the call and counts the outputs;
+- inductor's ``CompiledFxGraph.__call__``: debug records, the autotune cache's first-call
+  context and a profiler record;
+- for a graph traced in this process (not loaded from disk), Dynamo's ``disable`` frame
+  switch and AOTAutograd's list of lifted parameters (empty when Dynamo inlines modules).
+
+At (B, M, H) = (1, 20, 20) these layers took ~16 µs of an MPPI step of ~122 µs on the 2-core
+AVX2 VM (``eval/bench_mppi.py --direct-ab``, interleaved in one process), and 0.96x the
+MPC's B = 1 solve (``eval/bench_mpc.py``). :func:`direct_function` returns the traced function
+with the same bytecode whose graph call goes straight to inductor's code, or ``None``
+where the graph's wrappers are not the plain inference wrappers recognised here: their
+generated code names only what grad mode and the output count need, the graph mutates no
+input and has no CUDA graphs. The caller keeps using the full path while torch's profiler
+is on (its records then appear as before) and for a graph's first call (AOTAutograd's
+first-call analysis of custom operators).
+"""
+
+from __future__ import annotations
+
+import types
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+__all__ = ["direct_function"]
+
+#: Every name the generated runtime wrapper of a plain inference graph uses (grad mode off
+#: around the call, the output count checked). Any other name (input mutations, aliased
+#: outputs, autocast, subclasses) means the wrapper does work that a direct call would skip.
+_PLAIN_WRAPPER_NAMES = frozenset({
+    "torch", "is_grad_enabled", "_C", "_set_grad_enabled", "isinstance", "tuple", "list",
+    "len", "AssertionError",
+})
+
+#: The global of Dynamo's bytecode that holds ``torch._dynamo.utils`` (profiler records).
+_DYNAMO_UTILS = "__import_torch_dot__dynamo_dot_utils"
+
+
+def _closure(fn: Any) -> dict[str, Any]:
+    """A function's closure variables by name (empty for anything else)."""
+    code = getattr(fn, "__code__", None)
+    cells = getattr(fn, "__closure__", None)
+    if code is None or cells is None:
+        return {}
+    try:
+        return {n: c.cell_contents for n, c in zip(code.co_freevars, cells, strict=True)}
+    except ValueError:  # an empty cell
+        return {}
+
+
+def _inductor_graph(graph: Any) -> Any | None:
+    """The ``CompiledFxGraph`` behind a kept trace's graph callable, where every layer in
+    between is a plain inference wrapper; else ``None``."""
+    from torch._inductor.output_code import CompiledFxGraph
+
+    forward = getattr(graph, "compiled_fn", None)
+    names = getattr(getattr(forward, "__code__", None), "co_names", None)
+    if names == ("list",):
+        # A trace loaded from disk: forward(*args) is compiled_fn(list(args)).
+        serializable = _closure(forward).get("compiled_fn")
+    else:
+        # A trace made in this process: Dynamo's disable() around AOTAutograd's forward,
+        # which puts the module's lifted parameters (none when Dynamo inlines modules, its
+        # default) before the arguments.
+        inner_forward = getattr(forward, "__wrapped__", None)
+        cells = _closure(inner_forward)
+        lifted = cells.get("params_buffers_flat")
+        if (getattr(getattr(inner_forward, "__code__", None), "co_names", None)
+                != ("extend", "AssertionError")
+                or not isinstance(lifted, list | tuple) or len(lifted) != 0):
+            return None
+        serializable = cells.get("compiled_fn")
+    # AOTAutograd's runtime wrapper, held as it is or in a SerializableCompiledFunction.
+    runtime = (serializable if isinstance(serializable, types.FunctionType)
+               else getattr(serializable, "compiled_fn", None))
+    cells = _closure(runtime)
+    inner = cells.get("_inner_compiled_fn")
+    codegen = cells.get("_codegen_runtime_wrapper")
+    if not isinstance(inner, CompiledFxGraph) or inner.current_callable is None:
+        return None
+    names = getattr(getattr(codegen, "__code__", None), "co_names", None)
+    if names is None or not set(names) <= _PLAIN_WRAPPER_NAMES:
+        return None
+    if inner.mutated_inputs or inner.cudagraph_info is not None or not inner._boxed_call:
+        return None
+    return inner
+
+
+def _graph_call(graph: Any) -> Callable[..., Any]:
+    """``graph``'s inductor code called with the inputs as one list (its boxed convention),
+    grad mode off as the runtime wrapper has it."""
+    run = graph.current_callable
+    grad_enabled = torch.is_grad_enabled
+    set_grad = torch._C._set_grad_enabled
+
+    def call(*inputs: Any) -> Any:
+        if not grad_enabled():
+            return run(list(inputs))
+        set_grad(False)
+        try:
+            return run(list(inputs))
+        finally:
+            set_grad(True)
+
+    return call
+
+
+class _NoRecords:
+    """``torch._dynamo.utils`` for Dynamo's bytecode, without its profiler records (used only
+    while the profiler is off, when they record nothing)."""
+
+    def __init__(self, utils: Any) -> None:
+        self._utils = utils
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._utils, name)
+
+    @staticmethod
+    def record_pregraph_bytecode_enter() -> None:
+        """No record: the profiler is off."""
+        return None
+
+    @staticmethod
+    def record_pregraph_bytecode_exit(cm: Any) -> None:
+        """No record to close."""
+        return None
+
+
+def direct_function(fn: Any) -> Callable[..., Any] | None:
+    """``fn`` (a kept trace's function, ``AOTCompiledFunction.fn``) with its graph called
+    straight into inductor's code, or ``None`` where that is not known to be the same call.
+
+    The returned function has ``fn``'s bytecode, closure and defaults and a copy of its
+    globals in which the graph and ``torch._dynamo.utils`` are replaced; ``fn`` is unchanged.
+    Call it only while the profiler is off (``torch.autograd.profiler._is_profiler_enabled``).
+    """
+    if not isinstance(fn, types.FunctionType):
+        return None
+    graphs = [n for n in fn.__code__.co_names if n.startswith("__compiled_fn")]
+    if len(graphs) != 1:
+        return None
+    inner = _inductor_graph(fn.__globals__.get(graphs[0]))
+    if inner is None:
+        return None
+    scope = dict(fn.__globals__)
+    scope[graphs[0]] = _graph_call(inner)
+    if _DYNAMO_UTILS in scope:
+        scope[_DYNAMO_UTILS] = _NoRecords(scope[_DYNAMO_UTILS])
+    direct = types.FunctionType(fn.__code__, scope, fn.__name__, fn.__defaults__,
+                                fn.__closure__)
+    direct.__kwdefaults__ = fn.__kwdefaults__
+    return direct
