@@ -426,7 +426,10 @@ class Precompiled:
                     entries.insert(0, entries.pop(i))
                 direct = entry.direct
                 if direct is not None and not _profiler._is_profiler_enabled:
-                    return direct(*args)
+                    try:
+                        return direct(*args)
+                    except Exception:  # noqa: BLE001 - never expected: Dynamo's path decides
+                        entry.direct = None
                 return self._run(entry, args)
         entry = self._entry(args)
         entries.insert(0, entry)
@@ -434,7 +437,9 @@ class Precompiled:
 
     def _run(self, entry: _Entry, args: tuple[Any, ...]) -> Any:
         """Dynamo's function (with the profiler on, and for the first call, after which the
-        direct call is made where it applies: ``docs/method.md`` §5, direct calls)."""
+        direct call is made where it applies: ``docs/method.md`` §5, direct calls). A direct
+        call that raises is never made again for that graph; the call is rerun this way,
+        which raises the error if it is the caller's."""
         out = entry.fn(*args)
         if entry.fresh:
             entry.fresh = False

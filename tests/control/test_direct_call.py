@@ -139,3 +139,19 @@ def test_mppi_and_mpc_steps_are_the_same_with_and_without_direct_calls(monkeypat
         for a, b in zip(on, off, strict=True):
             assert torch.equal(a.u, b.u) and torch.equal(a.U, b.U)
             assert torch.equal(a.cost, b.cost) and torch.equal(a.predicted, b.predicted)
+
+
+def test_a_direct_call_that_fails_falls_back_to_dynamos_function_for_good(cache):
+    m, x = Gain(), torch.ones(4, 2)
+    fn = CompiledFunction(affine, "DirectFails", settings={"k": 1.0})
+    expected = fn(m, x)
+    entry = _entry(fn)
+    calls = []
+
+    def broken(*args):
+        calls.append(1)
+        raise RuntimeError("a changed wrapper")
+
+    entry.direct = broken
+    assert _same(fn(m, x), expected) and _same(fn(m, x), expected)
+    assert calls == [1] and entry.direct is None and fn.compiled
