@@ -3,7 +3,7 @@ calls).
 
 A call of a graph traced ahead of time (:class:`~.compiled.Precompiled`) runs Dynamo's
 bytecode, which gathers the graph's inputs (the call's tensors and the modules' buffers)
-and rebuilds the output dict, around a call of the graph through three layers that the
+and rebuilds the output dict, around a call of the graph through layers that the
 controllers' graphs never use:
 
 - two ``torch._disable_dynamo`` functions that open and close a profiler record
