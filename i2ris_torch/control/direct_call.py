@@ -22,7 +22,8 @@ MPC's B = 1 solve (``eval/bench_mpc.py``). :func:`direct_function` returns the t
 with the same bytecode whose graph call goes straight to inductor's code, or ``None``
 where the graph's wrappers are not the plain inference wrappers recognised here: their
 generated code names only what grad mode and the output count need, the graph mutates no
-input and has no CUDA graphs. The caller keeps using the full path while torch's profiler
+input and runs on the CPU only (GPU graphs keep the full path: they have not been run this
+way). The caller keeps using the full path while torch's profiler
 is on (its records then appear as before) and for a graph's first call (AOTAutograd's
 first-call analysis of custom operators).
 """
@@ -95,6 +96,10 @@ def _inductor_graph(graph: Any) -> Any | None:
     if names is None or not set(names) <= _PLAIN_WRAPPER_NAMES:
         return None
     if inner.mutated_inputs or inner.cudagraph_info is not None or not inner._boxed_call:
+        return None
+    # CPU graphs only: the layers skipped here were read for inductor's C++ code; a GPU
+    # graph (its streams, CUDA graphs, autotuning on first calls) has not been run this way.
+    if set(getattr(inner, "device_types", ())) != {"cpu"}:
         return None
     return inner
 

@@ -155,3 +155,17 @@ def test_a_direct_call_that_fails_falls_back_to_dynamos_function_for_good(cache)
     entry.direct = broken
     assert _same(fn(m, x), expected) and _same(fn(m, x), expected)
     assert calls == [1] and entry.direct is None and fn.compiled
+
+
+def test_a_graph_off_the_cpu_keeps_dynamos_function(cache, monkeypatch):
+    """GPU graphs have not been run through the direct call: a graph that inductor compiled
+    for another device (its recorded device types) is left alone."""
+    m, x = Gain(), torch.ones(4, 2)
+    fn = CompiledFunction(affine, "DirectDevice", settings={"k": 1.0})
+    fn(m, x)
+    traced = _entry(fn).fn
+    name = next(n for n in traced.__code__.co_names if n.startswith("__compiled_fn"))
+    inner = direct_call._inductor_graph(traced.__globals__[name])
+    assert inner is not None and direct_call.direct_function(traced) is not None
+    monkeypatch.setattr(inner, "device_types", {"cuda"})
+    assert direct_call.direct_function(traced) is None
