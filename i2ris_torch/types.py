@@ -172,8 +172,9 @@ class ControlResult:
 
     @classmethod
     def _from_fields(cls, fields: dict[str, Any]) -> ControlResult:
-        """An instance holding ``fields``, a dict with every field (the hot path of a
-        controller that builds one per step). The generated ``__init__`` of a frozen
+        """An instance holding ``fields``, a dict with every field, which becomes the
+        instance's ``__dict__`` as it is (pass a fresh dict; the hot path of a controller that
+        builds one per step). The generated ``__init__`` of a frozen
         dataclass sets each field through ``object.__setattr__``: 2.5 µs against 1.0 µs
         here, which an MPPI step of ~110 µs notices (``docs/method.md`` §5, direct calls)."""
         result = object.__new__(cls)

@@ -439,12 +439,16 @@ class Precompiled:
         """Dynamo's function (with the profiler on, and for the first call, after which the
         direct call is made where it applies: ``docs/method.md`` §5, direct calls). A direct
         call that raises is never made again for that graph; the call is rerun this way,
-        which raises the error if it is the caller's."""
+        which raises the error if it is the caller's (a graph that draws random numbers
+        would then draw twice; the controllers' graphs draw none)."""
         out = entry.fn(*args)
         if entry.fresh:
             entry.fresh = False
             if self.direct:
-                entry.direct = direct_function(entry.fn)
+                try:
+                    entry.direct = direct_function(entry.fn)
+                except Exception:  # noqa: BLE001 - an unreadable wrapper: the full path
+                    entry.direct = None
         return out
 
     def _key(self, args: tuple[Any, ...], package: bool = True) -> str:

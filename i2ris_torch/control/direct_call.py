@@ -21,7 +21,8 @@ AVX2 VM (``eval/bench_mppi.py --direct-ab``, interleaved in one process), and 0.
 MPC's B = 1 solve (``eval/bench_mpc.py``). :func:`direct_function` returns the traced function
 with the same bytecode whose graph call goes straight to inductor's code, or ``None``
 where the graph's wrappers are not the plain inference wrappers recognised here: their
-generated code names only what grad mode and the output count need, the graph mutates no
+generated code loads only what grad mode and the output count need, as often as the plain
+wrapper does (a graph that leaves grad mode changed has one more load), the graph mutates no
 input and runs on the CPU only (GPU graphs keep the full path: they have not been run this
 way). The caller keeps using the full path while torch's profiler
 is on (its records then appear as before) and for a graph's first call (AOTAutograd's
@@ -30,7 +31,9 @@ first-call analysis of custom operators).
 
 from __future__ import annotations
 
+import dis
 import types
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -38,13 +41,31 @@ import torch
 
 __all__ = ["direct_function"]
 
-#: Every name the generated runtime wrapper of a plain inference graph uses (grad mode off
-#: around the call, the output count checked). Any other name (input mutations, aliased
-#: outputs, autocast, subclasses) means the wrapper does work that a direct call would skip.
-_PLAIN_WRAPPER_NAMES = frozenset({
-    "torch", "is_grad_enabled", "_C", "_set_grad_enabled", "isinstance", "tuple", "list",
-    "len", "AssertionError",
+#: How often the generated runtime wrapper of a plain inference graph loads each global or
+#: attribute (torch 2.13: grad mode off around the call, the output count checked). Any
+#: other name or count means the wrapper does work that a direct call would skip: input
+#: mutations, aliased outputs, autocast, subclasses, or grad mode left changed by the graph
+#: (one more ``torch._C._set_grad_enabled`` at its end).
+_PLAIN_WRAPPER_LOADS = Counter({
+    "torch": 4, "_C": 3, "_set_grad_enabled": 3, "is_grad_enabled": 1, "isinstance": 2,
+    "tuple": 1, "list": 2, "len": 2, "AssertionError": 1,
 })
+_LOADS = frozenset({"LOAD_GLOBAL", "LOAD_ATTR", "LOAD_METHOD", "LOAD_NAME", "LOAD_DEREF"})
+
+
+def _plain_wrapper(codegen: Any) -> bool:
+    """Whether AOTAutograd's generated wrapper is the plain inference one: the same loads
+    as :data:`_PLAIN_WRAPPER_LOADS` and no constants but flags, the output count and its
+    error message."""
+    code = getattr(codegen, "__code__", None)
+    if code is None:
+        return False
+    instructions = list(dis.get_instructions(code))
+    loads = Counter(i.argval for i in instructions if i.opname in _LOADS)
+    consts = [i.argval for i in instructions if i.opname == "LOAD_CONST"]
+    return loads == _PLAIN_WRAPPER_LOADS and all(
+        c is None or isinstance(c, bool | int) or (isinstance(c, str) and "outputs" in c)
+        for c in consts)
 
 #: The global of Dynamo's bytecode that holds ``torch._dynamo.utils`` (profiler records).
 _DYNAMO_UTILS = "__import_torch_dot__dynamo_dot_utils"
@@ -65,6 +86,7 @@ def _closure(fn: Any) -> dict[str, Any]:
 def _inductor_graph(graph: Any) -> Any | None:
     """The ``CompiledFxGraph`` behind a kept trace's graph callable, where every layer in
     between is a plain inference wrapper; else ``None``."""
+    from torch._functorch._aot_autograd.runtime_wrappers import SerializableCompiledFunction
     from torch._inductor.output_code import CompiledFxGraph
 
     forward = getattr(graph, "compiled_fn", None)
@@ -89,11 +111,13 @@ def _inductor_graph(graph: Any) -> Any | None:
                else getattr(serializable, "compiled_fn", None))
     cells = _closure(runtime)
     inner = cells.get("_inner_compiled_fn")
-    codegen = cells.get("_codegen_runtime_wrapper")
+    if isinstance(inner, SerializableCompiledFunction):
+        # A graph compiled in this process on an AOTAutograd cache miss: the serializable
+        # holder only forwards the call.
+        inner = inner.compiled_fn
     if not isinstance(inner, CompiledFxGraph) or inner.current_callable is None:
         return None
-    names = getattr(getattr(codegen, "__code__", None), "co_names", None)
-    if names is None or not set(names) <= _PLAIN_WRAPPER_NAMES:
+    if not _plain_wrapper(cells.get("_codegen_runtime_wrapper")):
         return None
     if inner.mutated_inputs or inner.cudagraph_info is not None or not inner._boxed_call:
         return None

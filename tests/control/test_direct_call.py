@@ -169,3 +169,35 @@ def test_a_graph_off_the_cpu_keeps_dynamos_function(cache, monkeypatch):
     assert inner is not None and direct_call.direct_function(traced) is not None
     monkeypatch.setattr(inner, "device_types", {"cuda"})
     assert direct_call.direct_function(traced) is None
+
+
+def test_a_graph_compiled_on_an_empty_inductor_cache_is_called_directly(cache, monkeypatch):
+    """On an AOTAutograd cache miss the inductor graph sits in a serializable holder inside
+    the runtime wrapper (a first run on a new machine): still a direct call."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(cache / "inductor"))
+    m, x = Gain(), torch.arange(8.0).reshape(4, 2)
+    fn = CompiledFunction(affine, "DirectCold", settings={"k": 3.0})
+    first = fn(m, x)
+    assert _entry(fn).direct is not None
+    assert _same(fn(m, x), first) and _same(first, affine(m, x, k=3.0))
+
+
+def grad_off(x: torch.Tensor) -> torch.Tensor:
+    torch.set_grad_enabled(False)  # left changed: AOTAutograd's wrapper sets it after the call
+    return x * 2.0
+
+
+def test_a_graph_that_leaves_grad_mode_changed_keeps_dynamos_function(cache):
+    fn = CompiledFunction(grad_off, "DirectGradMode")
+    try:
+        for _ in range(3):
+            torch.set_grad_enabled(True)
+            out = fn(torch.ones(3))
+            assert not torch.is_grad_enabled()  # as eagerly
+        assert torch.equal(out, torch.full((3,), 2.0))
+        impl = fn._compiled["cpu"][1]
+        # On an empty inductor cache the ahead-of-time trace of this function fails and
+        # plain torch.compile runs it, which has no direct calls either.
+        assert not isinstance(impl, Precompiled) or impl.entries[0].direct is None
+    finally:
+        torch.set_grad_enabled(True)
