@@ -171,15 +171,35 @@ def test_a_graph_off_the_cpu_keeps_dynamos_function(cache, monkeypatch):
     assert direct_call.direct_function(traced) is None
 
 
-def test_a_graph_compiled_on_an_empty_inductor_cache_is_called_directly(cache, monkeypatch):
+_COLD = """
+import torch
+from tests.control.test_direct_call import Gain, affine, _entry, _same
+from i2ris_torch.control.compiled import CompiledFunction
+m, x = Gain(), torch.arange(8.0).reshape(4, 2)
+fn = CompiledFunction(affine, "DirectCold", settings={"k": 3.0})
+first = fn(m, x)
+assert _entry(fn).direct is not None
+assert _same(fn(m, x), first) and _same(first, affine(m, x, k=3.0))
+print("direct")
+"""
+
+
+def test_a_graph_compiled_on_an_empty_inductor_cache_is_called_directly(tmp_path):
     """On an AOTAutograd cache miss the inductor graph sits in a serializable holder inside
-    the runtime wrapper (a first run on a new machine): still a direct call."""
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(cache / "inductor"))
-    m, x = Gain(), torch.arange(8.0).reshape(4, 2)
-    fn = CompiledFunction(affine, "DirectCold", settings={"k": 3.0})
-    first = fn(m, x)
-    assert _entry(fn).direct is not None
-    assert _same(fn(m, x), first) and _same(first, affine(m, x, k=3.0))
+    the runtime wrapper (a first run on a new machine): still a direct call. In a process of
+    its own, so that inductor's state for an empty cache stays out of the other tests."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "I2RIS_TORCH_PRECOMPILE": "1",
+           "I2RIS_TORCH_CACHE_DIR": str(tmp_path / "traces"),
+           "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-c", _COLD], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0 and done.stdout.strip() == "direct", done.stderr[-2000:]
 
 
 def grad_off(x: torch.Tensor) -> torch.Tensor:
