@@ -33,7 +33,7 @@ import torch.autograd.profiler as _profiler
 from torch import Tensor, nn
 
 from .compile_time import faster_codegen
-from .direct_call import direct_function
+from .direct_call import closure_vars, direct_function
 from .stack_buffers import stack_buffers_codegen, stack_buffers_options
 
 __all__ = [
@@ -405,9 +405,7 @@ class Precompiled:
         self.stack_buffers = bool(self.options.pop("stack_buffers", False))
         self.name = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
         self.max_entries = max_entries
-        code = own.__code__
-        cells = own.__closure__ or ()
-        self._closure = {n: c.cell_contents for n, c in zip(code.co_freevars, cells, strict=True)}
+        self._closure = closure_vars(own)
         self.entries: list[_Entry] = []
         self.loaded = 0  # traces read from disk (for tests and benchmarks)
         self.traced = 0  # traces made in this process

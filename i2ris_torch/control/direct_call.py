@@ -39,7 +39,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["direct_function"]
+__all__ = ["closure_vars", "direct_function"]
 
 #: How often the generated runtime wrapper of a plain inference graph loads each global or
 #: attribute (torch 2.13: grad mode off around the call, the output count checked). Any
@@ -71,7 +71,7 @@ def _plain_wrapper(codegen: Any) -> bool:
 _DYNAMO_UTILS = "__import_torch_dot__dynamo_dot_utils"
 
 
-def _closure(fn: Any) -> dict[str, Any]:
+def closure_vars(fn: Any) -> dict[str, Any]:
     """A function's closure variables by name (empty for anything else)."""
     code = getattr(fn, "__code__", None)
     cells = getattr(fn, "__closure__", None)
@@ -93,13 +93,13 @@ def _inductor_graph(graph: Any) -> Any | None:
     names = getattr(getattr(forward, "__code__", None), "co_names", None)
     if names == ("list",):
         # A trace loaded from disk: forward(*args) is compiled_fn(list(args)).
-        serializable = _closure(forward).get("compiled_fn")
+        serializable = closure_vars(forward).get("compiled_fn")
     else:
         # A trace made in this process: Dynamo's disable() around AOTAutograd's forward,
         # which puts the module's lifted parameters (none when Dynamo inlines modules, its
         # default) before the arguments.
         inner_forward = getattr(forward, "__wrapped__", None)
-        cells = _closure(inner_forward)
+        cells = closure_vars(inner_forward)
         lifted = cells.get("params_buffers_flat")
         if (getattr(getattr(inner_forward, "__code__", None), "co_names", None)
                 != ("extend", "AssertionError")
@@ -109,7 +109,7 @@ def _inductor_graph(graph: Any) -> Any | None:
     # AOTAutograd's runtime wrapper, held as it is or in a SerializableCompiledFunction.
     runtime = (serializable if isinstance(serializable, types.FunctionType)
                else getattr(serializable, "compiled_fn", None))
-    cells = _closure(runtime)
+    cells = closure_vars(runtime)
     inner = cells.get("_inner_compiled_fn")
     if isinstance(inner, SerializableCompiledFunction):
         # A graph compiled in this process on an AOTAutograd cache miss: the serializable
