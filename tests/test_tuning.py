@@ -309,10 +309,31 @@ def test_killed_worker_leaves_a_usable_study(tmp_path):
 
 
 def _sigint_self() -> None:
-    os.kill(os.getpid(), signal.SIGINT)
+    # raise_signal delivers to this (the main) thread at once; os.kill to the process may
+    # land on another of its threads, and Python would then run the handler a little later.
+    signal.raise_signal(signal.SIGINT)
+
+
+@pytest.fixture
+def python_sigint():
+    """The Ctrl-C tests below need what a process started from a shell has: SIGINT at
+    Python's own handler, not blocked on the main thread, and no held region left open.
+    A test-run worker may have been handed another disposition; the tests would then pass a
+    SIGINT to nothing and fail "DID NOT RAISE" (seen once in CI, not reproduced)."""
+    held = tuning._HeldInterrupts
+    assert held.depth == 0 and held.held is None, "an earlier test left a held region open"
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        if previous is not None:  # None: a handler not set from Python, nothing to restore
+            signal.signal(signal.SIGINT, previous)
 
 
 @pytest.mark.skipif(os.name != "posix", reason="SIGINT to this process")
+@pytest.mark.usefixtures("python_sigint")
 def test_ctrl_c_inside_a_storage_call_waits_for_the_call(tmp_path, monkeypatch):
     import optuna
     from sqlalchemy.orm import Session
@@ -343,6 +364,7 @@ def test_ctrl_c_inside_a_storage_call_waits_for_the_call(tmp_path, monkeypatch):
 
 
 @pytest.mark.skipif(os.name != "posix", reason="SIGINT to this process")
+@pytest.mark.usefixtures("python_sigint")
 def test_held_ctrl_c_is_raised_where_the_region_ends_or_the_objective_starts():
     held = tuning._HeldInterrupts
     reached = []
@@ -368,6 +390,7 @@ def test_held_ctrl_c_is_raised_where_the_region_ends_or_the_objective_starts():
 
 
 @pytest.mark.skipif(os.name != "posix", reason="SIGINT to this process")
+@pytest.mark.usefixtures("python_sigint")
 def test_ctrl_c_while_the_heartbeat_thread_starts_leaves_no_thread(tmp_path, monkeypatch):
     import threading
 
