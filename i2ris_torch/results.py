@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ __all__ = [
     "write_results_csv",
     "read_results_csv",
     "make_run_dir",
+    "check_output_file",
     "check_resume",
     "complete_rows",
 ]
@@ -151,11 +153,37 @@ def read_results_csv(path: str | Path) -> list[dict[str, Any]]:
     return rows
 
 
+def check_output_file(path: str | Path, arg: str = "--out") -> Path:
+    """``path`` as a file that a script can write when it has finished, checked before the
+    work starts, so that a long benchmark never ends in a failed write.
+
+    Raises:
+        ValueError: one line naming ``arg``, when ``path`` is a folder, or its folder is a
+            file or cannot be created or written.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{arg} {p}: is a folder; give a file name (e.g. {p / 'out.json'})")
+    folder = p.parent
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{arg} {p}: {existing} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{arg} {p}: cannot write in {existing}")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ValueError(f"{arg} {p}: the file is not writable")
+    return p
+
+
 def make_run_dir(root: str | Path, name: str, out: str | Path | None = None) -> Path:
     """A new run folder: ``out`` (must not exist or be empty) or ``root/name-<time>[-n]``."""
     if out is not None:
         p = Path(out)
-        if p.exists() and (not p.is_dir() or any(p.iterdir())):
+        if p.exists() and not p.is_dir():
+            raise ValueError(f"--out {p}: is a file, not a folder; choose a new folder")
+        if p.exists() and any(p.iterdir()):
             raise ValueError(f"--out {p}: folder exists and is not empty; choose a new one")
         p.mkdir(parents=True, exist_ok=True)
         return p
