@@ -58,6 +58,8 @@ NUM_POINTS = 200
 TUNING_REFERENCES = TUNING_NAMES
 PAPER_FIVE = ("horizontal_oval", "vertical_oval", "horizontal_infinity", "vertical_infinity",
               "star")
+# Suites of the final stage: the paper's five and configs/generalization.yaml's references.
+SUITES = ("paper", "gen")
 
 # Rows: name -> mppi overrides on top of configs/tuned.yaml.
 ROWS: dict[str, list[str]] = {
@@ -310,32 +312,51 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("stage", choices=["tune", "final", "time", "report"])
     ap.add_argument("--rows", default=",".join(ROWS))
-    ap.add_argument("--repeats", type=int, default=None)
-    ap.add_argument("--suites", default="paper,gen")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="repeats per reference and seed (default 2 for tune, 5 for final)")
+    ap.add_argument("--suites", default=",".join(SUITES), help="final: comma list of suites")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--force", action="store_true", help="rerun rows already in the JSON")
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    # Every check before the first row runs: a bad value must not surface after hours of rows.
+    if args.threads < 1:
+        print(f"error: --threads {args.threads}: must be >= 1", file=sys.stderr)
+        return 2
+    if args.repeats is not None and args.repeats < 1:
+        # Checked against None: `args.repeats or 2` would turn 0 into the default.
+        print(f"error: --repeats {args.repeats}: must be >= 1", file=sys.stderr)
+        return 2
     names = [n for n in args.rows.split(",") if n]
     unknown = [n for n in names if n not in ROWS]
-    if unknown:
-        ap.error(f"unknown rows {unknown}; known: {list(ROWS)}")
+    if unknown or not names:
+        print(f"error: --rows {args.rows}: unknown rows {unknown or 'none given'}; known: "
+              f"{', '.join(ROWS)}", file=sys.stderr)
+        return 2
+    suite_names = [s for s in args.suites.split(",") if s]
+    bad = [s for s in suite_names if s not in SUITES]
+    if bad or not suite_names:
+        print(f"error: --suites {args.suites}: unknown suites {bad or 'none given'}; known: "
+              f"{', '.join(SUITES)}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
     data = _load()
     if args.stage == "tune":
         for n in names:
             if n in data["tuning"] and not args.force:
                 continue
-            r = run_row(n, TUNING_SEEDS, args.repeats or 2, TUNING_REFERENCES)
+            r = run_row(n, TUNING_SEEDS, 2 if args.repeats is None else args.repeats,
+                        TUNING_REFERENCES)
             print(f"tune {n}: worst {r['worst']:.3f} ({r['worst_at']}) mean {r['mean']:.3f} "
                   f"[{r['wall_s']:.0f} s]", flush=True)
             _update(lambda d, n=n, r=r: d["tuning"].__setitem__(n, r))
     elif args.stage == "final":
         suites = {"paper": PAPER_FIVE, "gen": _generalization_refs()}
         for n in names:
-            for s in args.suites.split(","):
+            for s in suite_names:
                 if s in data["final"].get(n, {}) and not args.force:
                     continue
-                r = run_row(n, EVAL_SEEDS, args.repeats or 5, suites[s])
+                r = run_row(n, EVAL_SEEDS, 5 if args.repeats is None else args.repeats,
+                            suites[s])
                 print(f"final {n}/{s}: worst {r['worst']:.3f} ({r['worst_at']}) mean "
                       f"{r['mean']:.3f} [{r['wall_s']:.0f} s]", flush=True)
                 _update(lambda d, n=n, s=s, r=r: d["final"].setdefault(n, {}).__setitem__(s, r))

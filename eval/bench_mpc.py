@@ -9,11 +9,11 @@ identifier (adaptive: updated after every step; ``--frozen`` keeps its pretraine
 and the actuator limits of ``ControlLimits`` (motor angle given, so the motor range is kept).
 Everything runs on one CPU thread (``torch.set_num_threads(1)``), as the paper's table.
 
-A closed loop of ``--steps`` control steps tracks the start of the horizontal oval on the
-simulated plant (``I2RISPlant.pretrained()``, seeded noise, measurement feedback, the
-paper's held target). Every solver solves the *same* problem at every step (same state,
-target, motor angle and identifier weights), each warm-started from its own previous
-solution; the plant is driven by GradientMPC (L-BFGS, eager). Solvers:
+A closed loop of ``--steps`` control steps (at most 199) tracks the start of the horizontal
+oval (200 points) on the simulated plant (``I2RISPlant.pretrained()``, seeded noise,
+measurement feedback, the paper's held target). Every solver solves the *same* problem at
+every step (same state, target, motor angle and identifier weights), each warm-started from
+its own previous solution; the plant is driven by GradientMPC (L-BFGS, eager). Solvers:
 
 * GradientMPC L-BFGS with the parallel line search (the default, docs/method.md §6) and
   with the sequential backtracking search (``parallel_line_search=False``, unless
@@ -56,6 +56,8 @@ import torch
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_mpc.json"
 H, Q, R, QH = 20, 0.2, 0.6, 17.0
+REF_POINTS = 200  # points of the horizontal oval; step k targets point k + 1
+MAX_STEPS = REF_POINTS - 1
 
 
 class TorchSolver:
@@ -182,6 +184,27 @@ def main(argv: list[str] | None = None) -> int:
         if value < low:
             print(f"error: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    if args.steps > MAX_STEPS:
+        # Past the last point the target would be empty and the run fail after all its work.
+        print(f"error: --steps {args.steps}: at most {MAX_STEPS} (the reference has "
+              f"{REF_POINTS} points, step k targets point k + 1)", file=sys.stderr)
+        return 2
+    if (args.batch > 0 and not args.no_compile and not args.no_casadi
+            and (args.batch % 2 == 0 or args.batch == 1)):
+        # The batch's gap to IPOPT is that of its middle episode, whose target offset
+        # (linspace(-1, 1, B)) is 0 only for odd B >= 3: any other B gives a wrong gap.
+        print(f"error: --batch {args.batch}: must be 0 or odd and >= 3 (its middle episode, "
+              "at target offset 0, is scored against IPOPT; or pass --no-casadi)",
+              file=sys.stderr)
+        return 2
+    from i2ris_torch.results import check_output_file
+
+    try:
+        # Before any measurement, so that a long run never ends in a failed write.
+        path = check_output_file(args.out)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
     from i2ris_torch.config import ControlLimits, MPCConfig, MPPIConfig
     from i2ris_torch.control.compiled import Precompiled
@@ -296,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
                                                         mid:mid + 1]))[0][0]))
 
     plant = I2RISPlant.pretrained(dtype=torch.float64)
-    ref = torch.tensor(reference_trajectory("horizontal_oval", 200), dtype=torch.float64)
+    ref = torch.tensor(reference_trajectory("horizontal_oval", REF_POINTS), dtype=torch.float64)
     plant_gen = torch.Generator().manual_seed(args.seed)
     z = plant.reset(1, plant.motor_angle_for(ref[:1]), generator=plant_gen).measurement
 
@@ -428,7 +451,6 @@ def main(argv: list[str] | None = None) -> int:
         "per_step": {"cost": costs, "us": {n: [t * 1e6 for t in times[n]] for n in names}},
         "table_markdown": table,
     }
-    path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
     print(f"\nwrote {path}", file=sys.stderr)

@@ -502,6 +502,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     else:
         cases = CPU_CASES + (GPU_EXTRA if device.type == "cuda" else [])
+    from i2ris_torch.results import check_output_file
+
+    try:
+        # Before any measurement, so that a long run never ends in a failed write.
+        out = check_output_file(args.out)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     modes = [("eager", False, "auto", True), ("compiled", True, "auto", True)]
     if device.type == "cuda":
         modes.append(("cuda_graphs", True, "reduce-overhead", True))
@@ -518,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
             torch.set_num_threads(threads[0])
         rows = (_ab(ab, threads[0], cases, device, args) if ab
                 else _measure(threads[0], cases, modes, device, args))
-        Path(args.out).write_text(json.dumps(rows))
+        out.write_text(json.dumps(rows))
         return 0
     # One fresh process per thread count: switching torch.set_num_threads inside a process
     # made tiny eager ops (aten::exp on 400 elements) take milliseconds afterwards on this

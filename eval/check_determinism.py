@@ -91,17 +91,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
     parser.add_argument("--child-solve", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    # Bad arguments: one line and exit 2, as the other eval scripts (and argparse) do.
     for name in ("calls", "batch", "horizon"):
         if getattr(args, name) < 1:
-            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+            print(f"error: --{name} {getattr(args, name)}: must be >= 1", file=sys.stderr)
+            return 2
     if args.processes < 0:
-        raise ValueError(f"--processes must be >= 0, got {args.processes}")
+        print(f"error: --processes {args.processes}: must be >= 0 (0: off)", file=sys.stderr)
+        return 2
 
-    from i2ris_torch.config import MPCConfig, MPPIConfig
+    from i2ris_torch.config import ConfigError, MPCConfig, MPPIConfig, load_config
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC, _increments
     from i2ris_torch.control.mppi import MPPI
     from i2ris_torch.models.rbf import RBFIdentifier
+    from i2ris_torch.results import check_output_file
+
+    try:
+        # Before any compilation, so that a long run never ends in a failed write; a child
+        # solve prints its hash and writes nothing.
+        path = None if args.child_solve else check_output_file(args.out)
+        # Loaded here, not after the pattern cases, so that a bad config fails before them.
+        cfg = None if args.config is None else load_config(args.config)
+    except ConfigError as err:
+        print(f"error: --config: {err}", file=sys.stderr)  # err names the file
+        return 2
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
     torch.set_num_threads(1)
     B, H = args.batch, args.horizon
@@ -126,13 +143,11 @@ def main(argv: list[str] | None = None) -> int:
                                           args.calls)})
 
     mppi_cfg = MPPIConfig(compile=True)
-    if args.config is None:
+    if cfg is None:
         ident = RBFIdentifier.pretrained().float()
     else:
-        from i2ris_torch.config import load_config
         from i2ris_torch.factory import build_model
 
-        cfg = load_config(args.config)
         ident = RBFIdentifier(build_model(cfg), cfg.kalman, cfg.rbf.init, cfg.noise).float()
         mppi_cfg = dataclasses.replace(cfg.mppi, compile=True)
     ident.reset(B)
@@ -209,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
                         "trial_gradients": args.trial_gradients,
                         "processes": args.processes}, "rows": rows,
            "table_markdown": table}
-    path = Path(args.out)
+    assert path is not None  # the child solve returned above
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
     print(f"\nwrote {path}", file=sys.stderr)

@@ -15,6 +15,10 @@ prediction error by where the step lies: in a **reversal window** (the motor has
 and not yet moved ``2 r`` since, so the play state, hence the tip, stands still) or
 elsewhere. A model of ``(x, u)`` alone has no memory of the last direction and cannot tell
 the two apart.
+
+Runs on the CPU only (float64, a small batch of ``--repeats`` episodes): a config whose
+``experiment.device`` is another device is refused, because ``eval/run.py`` would draw that
+config's noise streams on that device, and CPU streams would not be the same episodes.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from i2ris_torch.config import ConfigError, load_config  # noqa: E402
 from i2ris_torch.control.oracle import PlantOracle  # noqa: E402
 from i2ris_torch.experiment import episode_generators  # noqa: E402
 from i2ris_torch.factory import build_loop, build_model, build_plant, run_dtype  # noqa: E402
-from i2ris_torch.results import episode_rows  # noqa: E402
+from i2ris_torch.results import check_output_file, episode_rows  # noqa: E402
 from i2ris_torch.sim import simulate  # noqa: E402
 from i2ris_torch.trajectories import resolve_references  # noqa: E402
 from i2ris_torch.tuning import worst_and_mean_ratio  # noqa: E402
@@ -43,7 +47,8 @@ from i2ris_torch.tuning import worst_and_mean_ratio  # noqa: E402
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("config", nargs="?", default=str(ROOT / "configs" / "realistic.yaml"))
+    parser.add_argument("config", nargs="?", default=str(ROOT / "configs" / "realistic.yaml"),
+                        help="run config; runs on the CPU only (experiment.device: cpu)")
     parser.add_argument("--repeats", type=int, default=None,
                         help="episodes per reference and seed (default the config's)")
     parser.add_argument("--references", default=None, help="comma-separated subset")
@@ -51,12 +56,29 @@ def main(argv: list[str] | None = None) -> int:
                         help="identifier diagnosis on the first N references (0: off)")
     parser.add_argument("--out", default=str(ROOT / "eval" / "results" / "oracle_realistic.json"))
     args = parser.parse_args(argv)
+    if args.diagnose < 0:
+        print(f"error: --diagnose {args.diagnose}: must be >= 0 (0: off)", file=sys.stderr)
+        return 2
+    try:
+        # Before any episode, so that a long run never ends in a failed write.
+        out = check_output_file(args.out)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     try:
         cfg = load_config(args.config)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     exp = cfg.experiment
+    try:
+        on_cpu = torch.device(exp.device).type == "cpu"
+    except RuntimeError:  # not a device string at all
+        on_cpu = False
+    if not on_cpu:
+        print(f"error: {args.config}: experiment.device {exp.device!r}: the oracle bound runs "
+              "on the CPU only (its noise streams would not be that device's)", file=sys.stderr)
+        return 2
     repeats = exp.repeats if args.repeats is None else args.repeats
     if repeats < 1:
         print(f"error: --repeats must be >= 1, got {repeats}", file=sys.stderr)
@@ -66,6 +88,10 @@ def main(argv: list[str] | None = None) -> int:
         refs = resolve_references(names, exp.num_points, exp.custom_references)
     except (ValueError, OSError) as err:
         print(f"error: {args.config}: experiment.references: {err}", file=sys.stderr)
+        return 2
+    if args.diagnose > len(refs):
+        print(f"error: --diagnose {args.diagnose}: only {len(refs)} references to diagnose",
+              file=sys.stderr)
         return 2
     plant = build_plant(cfg)
     oracle = PlantOracle(plant, cfg.limits)
@@ -95,7 +121,6 @@ def main(argv: list[str] | None = None) -> int:
     worst, mean = worst_and_mean_ratio(rows)
     print(f"worst {worst:.3f}, mean {mean:.3f} ({time.perf_counter() - t0:.0f} s)")
     diagnosis = diagnose(cfg, plant, refs, repeats, args.diagnose) if args.diagnose > 0 else None
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
         "config": str(args.config), "seeds": list(exp.seeds), "repeats": repeats,

@@ -168,6 +168,15 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except Exception as err:  # noqa: BLE001 - e.g. out of memory: one line, results kept
+        if bar is not None:
+            bar.close()
+        if args.debug:
+            traceback.print_exc()
+        first = (str(err).strip().splitlines() or [""])[0][:300]
+        print(f"error: {type(err).__name__}: {first} (finished results in {run_dir}; "
+              "--debug shows the traceback)", file=sys.stderr)
+        return 1
     if bar is not None:
         bar.close()
     for error in result.worker_errors:

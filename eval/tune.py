@@ -157,6 +157,10 @@ def main(argv: list[str] | None = None) -> int:
                                        if summary.mean_trial_s is not None else ""))
     if summary.best_number is None:
         print("no completed trial: no best.yaml")
+        if summary.first_error is not None and not c["complete"] and not c["pruned"]:
+            print(f"error: every finished trial failed; the first with {summary.first_error} "
+                  f"(study.csv's error column has each trial's)", file=sys.stderr)
+            return 1
     else:
         values = ", ".join(f"{n} {v:.4g}" for n, v in zip(setup.objective_names,
                                                            summary.best_values, strict=True))

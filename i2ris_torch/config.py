@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -574,6 +575,11 @@ def _default_controllers() -> tuple[ControllerSpec, ...]:
     )
 
 
+#: What ``experiment.device`` may say: a device type and an optional index (checked again
+#: by torch, and for availability, before a run starts: ``experiment.validate_config``).
+_DEVICE = re.compile(r"[a-z][a-z0-9_]*(:\d+)?")
+
+
 @dataclass(frozen=True)
 class ExperimentConfig(_Validated):
     """The tracking experiment (docs/method.md §8)."""
@@ -625,6 +631,13 @@ class ExperimentConfig(_Validated):
                 _fail(name, f"must not repeat a seed, got {list(values)!r}")
         if not self.seeds:
             _fail("seeds", "must name at least one evaluation seed")
+        if not self.references:
+            _fail("references", "must name at least one reference")
+        if not self.controllers:
+            _fail("controllers", "must list at least one controller")
+        if not _DEVICE.fullmatch(self.device):
+            _fail("device", f"must be a torch device such as 'cpu', 'cuda' or 'cuda:1', got "
+                            f"{self.device!r}")
         shared = sorted(set(self.seeds) & set(self.tuning_seeds))
         if shared:
             _fail("tuning_seeds", f"must be disjoint from the evaluation seeds; both hold "
@@ -649,6 +662,59 @@ class RunConfig(_Validated):
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        # The run folder is named after it (results.make_run_dir): a path would escape --root.
+        if not self.name.strip() or any(c in self.name for c in "/\\\0") \
+                or self.name.strip(".") == "":
+            _fail("name", f"must be a plain name for the run folder (no '/' or '\\'), got "
+                          f"{self.name!r}")
+        if self.experiment.dtype == "float32":
+            for key, value in _numbers(self):
+                _check_float32(key, value)
+            # Overrides hold the YAML's values (``1e-9`` is a string there): check them as
+            # the controller will read them.
+            for i, spec in enumerate(self.experiment.controllers):
+                prefix = f"experiment.controllers[{i}].overrides"
+                built = _build(MPPIConfig if spec.type == "mppi" else MPCConfig,
+                               spec.overrides, prefix)
+                for key, value in _numbers(built, prefix):
+                    if key[len(prefix) + 1:].split(".")[0] in spec.overrides:
+                        _check_float32(key, value)
+
+
+#: The float32 range: a setting outside it becomes inf or 0 in a float32 run, and the run
+#: then fails far from the setting (seen: ``limits.max_increment=1e300`` as an overflow in
+#: the controls' clamp, ``mppi.temperature=1e-300`` as "u must be finite").
+_F32_MAX = 3.4028234663852886e38
+_F32_TINY = 1.1754943508222875e-38
+
+
+def _numbers(obj: Any, prefix: str = "") -> list[tuple[str, float]]:
+    """Every float setting of a config tree (controller overrides included), dotted keys."""
+    out: list[tuple[str, float]] = []
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            out += _numbers(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name)
+    elif isinstance(obj, Mapping):
+        for k, v in obj.items():
+            out += _numbers(v, f"{prefix}.{k}")
+    elif isinstance(obj, (tuple, list)):
+        for i, v in enumerate(obj):
+            out += _numbers(v, f"{prefix}[{i}]")
+    elif isinstance(obj, float):
+        out.append((prefix, obj))
+    return out
+
+
+def _check_float32(key: str, value: float) -> None:
+    if abs(value) > _F32_MAX:
+        _fail(key, f"{value!r} is too large for a float32 run (|value| <= 3.4e38; "
+                   "or set experiment.dtype: float64)")
+    if value != 0.0 and abs(value) < _F32_TINY:
+        _fail(key, f"{value!r} is too small for a float32 run (0 or |value| >= 1.2e-38; "
+                   "or set experiment.dtype: float64)")
+
 
 # --------------------------------------------------------------------------------------------
 # Loader
@@ -663,6 +729,10 @@ def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: b
     seen: set[Any] = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
+        if not isinstance(key, (str, int, float, bool)) and key is not None:
+            line = key_node.start_mark.line + 1
+            raise ConfigError(f"a key must be a name, not a {type(key).__name__} "
+                              f"(line {line})")
         if key in seen:
             line = key_node.start_mark.line + 1
             raise ConfigError(f"duplicate key (line {line})", key=str(key))
@@ -734,6 +804,8 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
         raise ConfigError(f"override {item!r} has an empty key")
     try:
         value = yaml.load(raw, Loader=_UniqueKeyLoader) if raw.strip() else None
+    except ConfigError as err:
+        raise ConfigError(f"cannot parse value {raw!r}: {err.detail}", key=key) from None
     except yaml.YAMLError as err:
         raise ConfigError(f"cannot parse value {raw!r}: {err}", key=key) from None
     return key.split("."), value

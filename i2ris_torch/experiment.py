@@ -72,6 +72,7 @@ __all__ = [
     "run_experiment",
     "batch_processes",
     "validate_config",
+    "run_device",
     "check_resume",
     "make_run_dir",
     "read_results_csv",
@@ -115,7 +116,7 @@ class _Setup:
 
 def _prepare(cfg: RunConfig) -> _Setup:
     exp = cfg.experiment
-    device = torch.device(exp.device)
+    device = run_device(cfg)
     dtype = run_dtype(cfg)
     plant = build_plant(cfg).to(device)
     model = build_model(cfg).to(device=device, dtype=dtype)
@@ -821,6 +822,34 @@ def _run_timing(cfg: RunConfig, setup: _Setup,
             torch.set_num_threads(threads)
 
 
+def run_device(cfg: RunConfig, path: str | None = None) -> torch.device:
+    """``experiment.device`` as a torch device that this machine has.
+
+    Raises:
+        ConfigError: naming ``path`` and the key, for a name torch does not know or a device
+            this machine lacks (e.g. ``cuda`` without a GPU or CUDA build).
+    """
+    name = cfg.experiment.device
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"torch knows no device {name!r} (e.g. 'cpu', 'cuda', 'cuda:1')",
+                          key="experiment.device", path=path) from None
+    if device.type == "cpu":
+        return device
+    module = getattr(torch, device.type, None)
+    available = getattr(module, "is_available", None)
+    count = getattr(module, "device_count", None)
+    if available is None or not available():
+        raise ConfigError(f"{name!r} is not available on this machine (torch "
+                          f"{torch.__version__} sees no {device.type} device)",
+                          key="experiment.device", path=path)
+    if device.index is not None and count is not None and device.index >= count():
+        raise ConfigError(f"{name!r}: this machine has {count()} {device.type} device(s)",
+                          key="experiment.device", path=path)
+    return device
+
+
 def validate_config(cfg: RunConfig, path: str | Path | None = None) -> None:
     """Checks the YAML loader cannot make alone: every reference resolves (built-in name,
     custom key or CSV file) and all have one length. Cheap: call before making a run folder.
@@ -830,6 +859,7 @@ def validate_config(cfg: RunConfig, path: str | Path | None = None) -> None:
     """
     exp = cfg.experiment
     where = None if path is None else str(path)
+    run_device(cfg, where)
     for key, names in (("experiment.references", exp.references),
                        ("experiment.tuning_references", exp.tuning_references)):
         if not names:

@@ -91,7 +91,9 @@ def paired_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray
     x, y = x[keep], y[keep]
     n = int(x.size)
     if n < 2:
-        return PairedTest(n, float("nan"), float("nan"), float("nan"))
+        # One pair has a difference but no test; none has neither.
+        diff = float(x[0] - y[0]) if n == 1 else float("nan")
+        return PairedTest(n, diff, float("nan"), float("nan"))
     d = x - y
     if np.allclose(d, 0.0):
         return PairedTest(n, 0.0, 1.0, 1.0)

@@ -117,7 +117,8 @@ def results_markdown(
                     continue
                 ta = np.array([r["ms_per_step"] for r in a], dtype=float)
                 tb = np.array([r["ms_per_step"] for r in b], dtype=float)
-                ratio = float(np.nanmean(tb) / np.nanmean(ta)) if np.isfinite(ta).any() else np.nan
+                timed = np.isfinite(ta).any() and np.isfinite(tb).any()  # else no mean
+                ratio = float(np.nanmean(tb) / np.nanmean(ta)) if timed else np.nan
                 pt = paired_test(ta, tb)
                 pp = paired_test([r["rmse_pitch"] for r in a], [r["rmse_pitch"] for r in b])
                 py = paired_test([r["rmse_yaw"] for r in a], [r["rmse_yaw"] for r in b])

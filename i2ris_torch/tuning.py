@@ -52,6 +52,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import decimal
 import difflib
 import functools
 import json
@@ -73,7 +74,15 @@ from typing import Any, Literal
 
 import yaml
 
-from .config import ConfigError, ControllerSpec, RunConfig, config_to_dict, dump_config, load_config
+from .config import (
+    ConfigError,
+    ControllerSpec,
+    RunConfig,
+    _UniqueKeyLoader,
+    config_to_dict,
+    dump_config,
+    load_config,
+)
 
 if typing.TYPE_CHECKING:
     import optuna
@@ -160,24 +169,6 @@ class SpaceEntry:
         return out
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that rejects duplicate keys (a repeated entry would silently win)."""
-
-
-def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
-    seen: set[Any] = set()
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=deep)
-        if key in seen:
-            raise ConfigError(f"duplicate key (line {key_node.start_mark.line + 1})",
-                              key=str(key))
-        seen.add(key)
-    return loader.construct_mapping(node, deep=deep)
-
-
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
-
-
 def _setting_types() -> dict[str, Any]:
     """Every scalar setting of :class:`RunConfig` as ``{dotted key: annotation}``."""
     out: dict[str, Any] = {}
@@ -223,6 +214,17 @@ def _number(value: Any) -> bool:
         value)
 
 
+def _as_number(value: Any) -> Any:
+    """A numeric string as a float (PyYAML reads ``1e-3`` as a string, the config loader
+    takes it as a number), anything else as it is."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def _parse_entry(key: str, raw: Any, kind: str, fail: Callable[[str], typing.NoReturn]
                  ) -> SpaceEntry:
     if not isinstance(raw, Mapping):
@@ -250,7 +252,7 @@ def _parse_entry(key: str, raw: Any, kind: str, fail: Callable[[str], typing.NoR
         fail(f"missing {' and '.join(missing)}: give low and high, or choices")
     if kind not in ("int", "float"):
         fail(f"is not a numeric setting ({kind}); give choices instead of low/high")
-    low, high = raw["low"], raw["high"]
+    low, high = _as_number(raw["low"]), _as_number(raw["high"])
     for name, v in (("low", low), ("high", high)):
         if not _number(v):
             fail(f"{name} must be a finite number, got {v!r}")
@@ -266,12 +268,17 @@ def _parse_entry(key: str, raw: Any, kind: str, fail: Callable[[str], typing.NoR
         fail(f"type must be int or float, got {typ!r}")
     if kind == "int" and typ != "int":
         fail("is an integer setting; use type: int")
-    step = raw.get("step")
+    step = _as_number(raw.get("step"))
     if step is not None:
         if not _number(step) or step <= 0:
             fail(f"step must be a number > 0, got {step!r}")
         if log:
             fail("step cannot be combined with log")
+        # Optuna would lower high to the last point of the grid, with a warning only.
+        span = decimal.Decimal(str(high)) - decimal.Decimal(str(low))
+        if span % decimal.Decimal(str(step)) != 0:
+            fail(f"high - low must be a multiple of step, got low={low!r}, high={high!r}, "
+                 f"step={step!r}")
     if typ == "int":
         for name, v in (("low", low), ("high", high), ("step", step)):
             if v is not None and float(v) != int(v):
@@ -457,6 +464,8 @@ class StudySummary:
     mean_trial_s: float | None = None
     wall_s: float = 0.0
     interrupted: bool = False
+    #: The error of the first failed trial (``study.csv`` has every trial's), if any failed.
+    first_error: str | None = None
 
 
 def _redact(url: str) -> str:
@@ -1452,6 +1461,8 @@ def write_outputs(setup: StudySetup, *, plots: bool = True) -> StudySummary:
         summary.best_params = dict(best.params)
         summary.best_config = out / "best.yaml"
         _write_best(summary.best_config, setup, best)
+    summary.first_error = next((str(t.user_attrs.get("error") or "unknown error")
+                                for t in trials if t.state == TrialState.FAIL), None)
     durations = [d for t in trials if t.state == TrialState.COMPLETE
                  for d in [_duration(t)] if d is not None]
     summary.mean_trial_s = sum(durations) / len(durations) if durations else None

@@ -38,14 +38,16 @@ def test_padded_keeps_values_and_fills_behind(script):
 
 
 @pytest.mark.parametrize("flag", ["--calls", "--batch", "--horizon"])
-def test_bad_counts_name_the_argument(script, flag):
-    with pytest.raises(ValueError, match=flag):
-        script.main([flag, "0"])
+def test_bad_counts_name_the_argument(script, flag, capsys):
+    assert script.main([flag, "0"]) == 2  # a bad argument exits 2, as argparse's own
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{flag} 0" in err
 
 
-def test_bad_process_count_names_the_argument(script):
-    with pytest.raises(ValueError, match="--processes"):
-        script.main(["--processes", "-1"])
+def test_bad_process_count_names_the_argument(script, capsys):
+    assert script.main(["--processes", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--processes -1" in err
 
 
 def test_bad_trial_gradients_is_rejected(script, capsys):

@@ -79,6 +79,18 @@ def test_unknown_top_level_section(tmp_path):
         ("experiment.tuning_seeds=[0]", "experiment.tuning_seeds"),
         ("experiment.seeds=[1.5]", "experiment.seeds[0]"),
         ("experiment.repeats=0", "experiment.repeats"),
+        ("experiment.references=[]", "experiment.references"),
+        ("experiment.controllers=[]", "experiment.controllers"),
+        ("experiment.device=GPU 0", "experiment.device"),
+        ("experiment.device=cuda:x", "experiment.device"),
+        ("name=a/../../b", "name"),
+        ("name=..", "name"),
+        # Outside float32's range: inf or 0 in a float32 run, which then fails far away.
+        ("limits.max_increment=1e300", "limits.max_increment"),
+        ("cost.state_weight=1e39", "cost.state_weight"),
+        ("mppi.temperature=1e-300", "mppi.temperature"),
+        ("experiment.controllers=[{name: M, type: mppi, overrides: {temperature: 1e-300}}]",
+         "experiment.controllers[0].overrides.temperature"),
     ],
 )
 def test_bad_values_name_the_key(override, key):
@@ -93,6 +105,19 @@ def test_float_accepts_exponent_without_dot(tmp_path):
     assert cfg.mppi.temperature == pytest.approx(1e-9)
     cfg = load_config(None, ["mppi.noise_std=2e-3"])
     assert cfg.mppi.noise_std == pytest.approx(2e-3)
+
+
+def test_float32_range_applies_to_float32_runs_only():
+    cfg = load_config(None, ["limits.max_increment=1e300", "experiment.dtype=float64"])
+    assert cfg.limits.max_increment == 1e300
+    assert load_config(None, ["mppi.temperature=1e-30"]).mppi.temperature == 1e-30
+
+
+def test_a_key_that_is_a_list_or_mapping(tmp_path):
+    err = _error(_write(tmp_path, "? [a, b]\n: 2\n"))
+    assert "a key must be a name, not a list (line 1)" in str(err) and "c.yaml" in str(err)
+    err = _error(None, ["mppi={[a]: 1}"])
+    assert err.key == "mppi" and "not a list" in str(err)
 
 
 def test_empty_file(tmp_path):

@@ -35,7 +35,9 @@ def test_mean_std_and_paired_test_match_scipy():
     assert t.w_pvalue == pytest.approx(stats.wilcoxon(a, b).pvalue)
     assert t.mean_difference == pytest.approx((a - b).mean())
     assert paired_test(a, a).t_pvalue == 1.0
-    assert math.isnan(paired_test([1.0], [2.0]).t_pvalue)
+    one = paired_test([1.0], [2.5])
+    assert math.isnan(one.t_pvalue) and math.isnan(one.w_pvalue) and one.mean_difference == -1.5
+    assert math.isnan(paired_test([float("nan")], [1.0]).mean_difference)
     with pytest.raises(ValueError, match="equal shapes"):
         paired_test([1.0, 2.0], [1.0])
 

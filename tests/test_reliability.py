@@ -166,6 +166,37 @@ def test_cli_bad_override_names_the_key(tmp_path, capsys):
     assert rc == 2 and len(lines) == 1 and "key=value" in lines[0]
 
 
+@pytest.mark.parametrize("device,expected", [
+    ("banana", "torch knows no device 'banana'"),
+    ("cuda", "'cuda' is not available on this machine"),
+])
+def test_cli_device_this_machine_lacks_one_line_no_folder(tmp_path, capsys, device, expected):
+    if device == "cuda" and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    rc, lines = _main([str(SMOKE), "--set", f"experiment.device={device}", "--no-progress",
+                       "--root", str(tmp_path / "runs")], capsys)
+    assert rc == 2 and len(lines) == 1, lines
+    assert "experiment.device" in lines[0] and expected in lines[0] and str(SMOKE) in lines[0]
+    assert not (tmp_path / "runs").exists()  # checked before the run folder is made
+
+
+def test_cli_unexpected_failure_is_one_line_and_keeps_results(tmp_path, capsys, monkeypatch):
+    """An error the run cannot foresee (here: out of memory in the first batch) ends in one
+    line naming the run folder, not a traceback."""
+    from i2ris_torch import experiment
+
+    def out_of_memory(*args, **kwargs):
+        raise RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried to allocate "
+                           "160000000000 bytes.\nsecond line")
+
+    monkeypatch.setattr(experiment, "run_experiment", out_of_memory)
+    out = tmp_path / "run"
+    rc, lines = _main([str(SMOKE), "--no-progress", "--compile-workers", "0", "--out",
+                       str(out)], capsys)
+    assert rc == 1 and len(lines) == 1, lines
+    assert lines[0].startswith("error: RuntimeError: DefaultCPUAllocator") and str(out) in lines[0]
+
+
 def test_cli_debug_shows_the_traceback_in_process(tmp_path, capsys):
     path = tmp_path / "bad.yaml"
     path.write_text("mppi:\n  num_samples: 0\n")

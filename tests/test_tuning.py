@@ -119,6 +119,34 @@ def test_bad_space_names_file_and_key(tmp_path, text, key, words):
     assert words in str(info.value) and str(info.value).startswith(f"{path}: {key}: ")
 
 
+def test_space_numbers_as_yaml_reads_them_and_steps_that_fit(tmp_path):
+    spec = load_config(SMOKE).experiment.controllers[0]
+    # PyYAML reads 1e-3 (no dot) as a string; the config loader takes it as a number too.
+    path = _space(tmp_path, "mppi.noise_std: {low: 1e-3, high: 5e-2, log: true}")
+    (entry,) = tuning.load_space(path, SMOKE, FAST, spec)
+    assert (entry.low, entry.high, entry.log) == (1e-3, 5e-2, True)
+    path = _space(tmp_path, "mppi.noise_std: {low: 0.1, high: 0.3, step: 0.1}")
+    assert tuning.load_space(path, SMOKE, FAST, spec)[0].step == 0.1
+    # Optuna would shrink the range to [2, 2] with a warning only.
+    path = _space(tmp_path, "mppi.num_samples: {low: 2, high: 10, step: 100}")
+    with pytest.raises(ConfigError, match="high - low must be a multiple of step"):
+        tuning.load_space(path, SMOKE, FAST, spec)
+
+
+def test_cli_study_whose_every_trial_failed_exits_1(tmp_path, capsys, monkeypatch):
+    from i2ris_torch import experiment
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no memory left")
+
+    monkeypatch.setattr(experiment, "run_experiment", broken)
+    rc = _tune_main()([SMOKE, "--space", SPACE, *_sets(FAST), "--trials", "2", "--out",
+                       str(tmp_path / "study"), "--no-progress", "--no-plots"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "every finished trial failed" in err and "no memory left" in err, err
+    assert "Traceback" not in err
+
+
 def test_space_shadowed_by_controller_overrides(tmp_path):
     path = _space(tmp_path, "mppi.num_samples: {choices: [32, 64]}")
     cfg = load_config(SMOKE, [*FAST, "experiment.controllers=[{name: M, type: mppi, "

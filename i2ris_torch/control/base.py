@@ -196,9 +196,13 @@ def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tens
     ]).to(like.device)
 
 
-def finite_flags(x: Tensor, target: Tensor) -> Tensor:
-    """``(2,)`` bool: ``x`` all finite, ``target`` all finite (one tensor, one host read)."""
-    return torch.stack([torch.isfinite(x).all(), torch.isfinite(target).all()])
+def finite_flags(x: Tensor, target: Tensor, theta: Tensor | None = None) -> Tensor:
+    """``(2,)`` bool: ``x`` all finite, ``target`` all finite (one tensor, one host read);
+    ``(3,)`` with ``theta``'s flag last when it is given."""
+    flags = [torch.isfinite(x).all(), torch.isfinite(target).all()]
+    if theta is not None:
+        flags.append(torch.isfinite(theta).all())
+    return torch.stack(flags)
 
 
 #: What :meth:`ControllerBase._solve` returns: ``(result, buffers, inputs_finite)`` with
@@ -350,6 +354,9 @@ class ControllerBase(nn.Module, ABC):
         Raises:
             ValueError: naming the argument, the expected and the given shape.
         """
+        for name, value in (("x", x), ("target", target), ("theta", theta)):
+            if not isinstance(value, Tensor) and (value is not None or name != "theta"):
+                raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
         if x.ndim != 2:
             raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
         if not x.is_floating_point():
@@ -363,12 +370,15 @@ class ControllerBase(nn.Module, ABC):
 
     @staticmethod
     def raise_if_not_finite(flags: Tensor) -> None:
-        """Raise for non-finite inputs given ``finite_flags(x, target)`` (one host read)."""
-        ok_x, ok_target = flags.tolist()
-        if not ok_x:
+        """Raise for non-finite inputs given ``finite_flags(x, target[, theta])`` (one host
+        read)."""
+        ok = flags.tolist()
+        if not ok[0]:
             raise ValueError("x contains NaN or inf; pass a finite state estimate")
-        if not ok_target:
+        if not ok[1]:
             raise ValueError("target contains NaN or inf")
+        if len(ok) > 2 and not ok[2]:
+            raise ValueError("theta contains NaN or inf; pass the finite motor angles")
 
     def forward(
         self,
@@ -393,7 +403,7 @@ class ControllerBase(nn.Module, ABC):
         self.validate(x, target, theta)
         in_step = self._finite_in_step
         if not in_step:
-            self.raise_if_not_finite(finite_flags(x, target))
+            self.raise_if_not_finite(finite_flags(x, target, theta))
         result, buffers, flags = self._solve(x, target, generator, theta)
         if in_step:
             if flags is None:

@@ -150,12 +150,13 @@ def mppi_step(
         ``cost (B, D)``, ``samples (B, M, H, D)``, ``sample_costs / weights (B, M, D)``,
         ``ess / temperature (B, D)``, ``all_invalid (B, D)``, ``sigma (B, D)`` (the
         sampling std for the next step; ``noise_std`` everywhere without adaptation) and
-        ``inputs_finite (2,)`` (:func:`~.base.finite_flags` of ``x`` and ``targets``, read
-        back once by the caller); samples, costs, weights, ESS and temperature are those of
-        the last iteration. With ``samples_innermost`` (and ``costs_innermost``), samples,
-        sample costs and weights are permuted views of ``M``-contiguous memory.
+        ``inputs_finite (2,)`` (:func:`~.base.finite_flags` of ``x`` and ``targets``, and
+        ``(3,)`` with ``theta``'s flag when it is given, read back once by the caller);
+        samples, costs, weights, ESS and temperature are those of the last iteration. With
+        ``samples_innermost`` (and ``costs_innermost``), samples, sample costs and weights
+        are permuted views of ``M``-contiguous memory.
     """
-    inputs_finite = finite_flags(x, targets)
+    inputs_finite = finite_flags(x, targets, theta)
     horizon = eps.shape[-2]
     if targets.ndim == 2:
         targets = targets.unsqueeze(1).expand(-1, horizon, -1)

@@ -62,7 +62,7 @@ class HoldController(ControllerBase):
         U = self._nominal(x) + 0.01
         _, cost, states = self.evaluate(x, U, self.expand_target(x, target))
         result = ControlResult(u=U[:, 0], U=U, cost=cost, predicted=states)
-        flags = None if self.forget_flags else finite_flags(x, target)
+        flags = None if self.forget_flags else finite_flags(x, target, theta)
         return result, {"U": shift_warm_start(U)}, flags if self._finite_in_step else None
 
 
@@ -95,6 +95,10 @@ def test_validation_errors_name_the_argument_and_shape(make):
     for args, kw, msg in cases:
         with pytest.raises(ValueError, match=msg):
             ctrl(*args, **kw)
+    for args, kw, name in [(([[0.0, 0.0]] * 2, x), {}, "x"), ((x, x.tolist()), {}, "target"),
+                           ((x, x), {"theta": [[0.0, 0.0]] * 2}, "theta")]:
+        with pytest.raises(TypeError, match=f"{name} must be a torch.Tensor, got list"):
+            ctrl(*args, **kw)
     # Nothing was sized or written by a rejected call.
     assert ctrl.U.numel() == 0
     ctrl.reset(3)
@@ -118,11 +122,29 @@ def test_non_finite_inputs_raise_and_update_nothing(in_step):
         ctrl(bad, x)
     with pytest.raises(ValueError, match="target contains NaN or inf"):
         ctrl(x, torch.full((2, H, D), float("nan"), dtype=F64))
+    with pytest.raises(ValueError, match="theta contains NaN or inf"):
+        ctrl(x, x, theta=torch.full((2, D), float("nan"), dtype=F64))
     assert torch.equal(ctrl.U, U_before)
     # Checked up front: the hook never ran; checked in the step: it ran, nothing was kept.
-    assert ctrl.calls == calls + (2 if in_step else 0)
+    assert ctrl.calls == calls + (3 if in_step else 0)
     r = ctrl(x, x + 1)
     torch.testing.assert_close(r.U, U_before + 0.01, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: MPPI(LinearModel(), MPPIConfig(horizon=H, num_samples=8, compile=False)),
+    lambda: GradientMPC(LinearModel(), eager_cfg(horizon=H, max_iterations=5)),
+], ids=["mppi", "mpc"])
+def test_non_finite_motor_angles_raise_and_update_nothing(make):
+    """A NaN motor angle would turn into a NaN control through the motor-range clip."""
+    ctrl = make()
+    x = torch.zeros(1, D, dtype=F64)
+    ctrl(x, x + 1, theta=torch.zeros(1, D, dtype=F64))
+    U_before = ctrl.U.clone()
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="theta contains NaN or inf"):
+            ctrl(x, x + 1, theta=torch.tensor([[0.0, bad]], dtype=F64))
+    assert torch.equal(ctrl.U, U_before)
 
 
 def test_in_step_check_without_flags_is_an_error():
@@ -239,6 +261,7 @@ def test_finite_flags_values():
     assert finite_flags(x, x).tolist() == [True, True]
     assert finite_flags(bad, x).tolist() == [False, True]
     assert finite_flags(x, bad).tolist() == [True, False]
+    assert finite_flags(x, x, bad).tolist() == [True, True, False]
 
 
 def test_standard_normal_per_batch_and_per_episode_generators():

@@ -1,0 +1,226 @@
+"""Bad input to the eval scripts (``eval/bench_*.py``, ``oracle_bound.py``,
+``check_determinism.py``, ``ablation_mppi.py``): one line on stderr naming the argument,
+exit 2, and no measurement before the check (a long run must not end in a failed write).
+
+Every script runs in-process through its ``main(argv)``; the functions that would start the
+work are replaced by ones that raise :class:`Measured`, so a check that comes too late shows
+up as that exception instead of a benchmark run.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+import torch
+
+import i2ris_torch.factory
+import i2ris_torch.sim
+from i2ris_torch.models.rbf import RBFIdentifier
+from i2ris_torch.trajectories import reference_trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"  # 30 points, two references, CPU
+
+
+class Measured(Exception):
+    """Raised where a script would start measuring."""
+
+
+def _measured(*args: Any, **kwargs: Any) -> None:
+    raise Measured
+
+
+@functools.cache
+def _script(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(f"eval_{name}", ROOT / "eval" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(autouse=True)
+def _keep_threads():
+    # The scripts set torch's thread count for their timing; the test process keeps its own.
+    before = torch.get_num_threads()
+    yield
+    if torch.get_num_threads() != before:
+        torch.set_num_threads(before)
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str], *words: str) -> None:
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err, err
+    for w in words:
+        assert w in err, err
+
+
+def _config(tmp_path: Path, old: str, new: str) -> str:
+    """smoke.yaml with one line changed."""
+    text = SMOKE.read_text()
+    assert old in text
+    path = tmp_path / "cfg.yaml"
+    path.write_text(text.replace(old, new))
+    return str(path)
+
+
+def _no_work(name: str, monkeypatch: pytest.MonkeyPatch) -> ModuleType:
+    """The script with what starts its work replaced by :func:`_measured`."""
+    module = _script(name)
+    if name == "bench_mppi":
+        for attr in ("_measure", "_ab"):
+            monkeypatch.setattr(module, attr, _measured)
+        monkeypatch.setattr(module.subprocess, "run", _measured)  # the per-thread children
+    elif name == "bench_mpc":
+        monkeypatch.setattr(RBFIdentifier, "pretrained", _measured)  # its first step
+    elif name == "bench_throughput":
+        monkeypatch.setattr(i2ris_torch.factory, "build_loop", _measured)
+        monkeypatch.setattr(i2ris_torch.sim, "simulate", _measured)
+    elif name == "oracle_bound":
+        monkeypatch.setattr(module, "simulate", _measured)
+    elif name == "check_determinism":
+        monkeypatch.setattr(torch, "compile", _measured)
+        monkeypatch.setattr(module, "distinct", _measured)
+    elif name == "ablation_mppi":
+        for attr in ("run_row", "time_rows", "_update"):
+            monkeypatch.setattr(module, attr, _measured)
+    return module
+
+
+# The arguments that reach each script's output check (the rest at their defaults).
+OUT_SCRIPTS = {
+    "bench_mppi": [],
+    "bench_mpc": [],
+    "bench_throughput": ["--config", str(SMOKE)],
+    "oracle_bound": [str(SMOKE)],
+    "check_determinism": [],
+}
+
+
+@pytest.mark.parametrize("kind", ["folder", "below a file"])
+@pytest.mark.parametrize("name", list(OUT_SCRIPTS))
+def test_bad_out_fails_before_any_measurement(name, kind, tmp_path, monkeypatch, capsys):
+    main = _no_work(name, monkeypatch).main
+    if kind == "folder":
+        out = tmp_path / "results"
+        out.mkdir()
+    else:
+        (tmp_path / "a_file").write_text("x")
+        out = tmp_path / "a_file" / "out.json"
+    assert main([*OUT_SCRIPTS[name], "--out", str(out)]) == 2
+    _one_line_error(capsys, f"--out {out}")
+    assert not out.exists() or not any(out.iterdir())  # nothing written
+
+
+def test_bench_mpc_steps_limited_by_the_reference(monkeypatch, capsys, tmp_path):
+    module = _no_work("bench_mpc", monkeypatch)
+    # Step k targets point k + 1 of the reference: the last step can target the last point.
+    ref = reference_trajectory("horizontal_oval", module.REF_POINTS)
+    assert len(ref[module.MAX_STEPS:module.MAX_STEPS + 1]) == 1
+    out = str(tmp_path / "mpc.json")
+    assert module.main(["--steps", str(module.MAX_STEPS + 1), "--out", out]) == 2
+    _one_line_error(capsys, f"--steps {module.MAX_STEPS + 1}", f"at most {module.MAX_STEPS}")
+    with pytest.raises(Measured):  # the largest valid count gets to the work
+        module.main(["--steps", str(module.MAX_STEPS), "--out", out])
+
+
+def test_bench_mpc_batch_scored_against_ipopt_must_be_odd(monkeypatch, capsys, tmp_path):
+    module = _no_work("bench_mpc", monkeypatch)
+    out = str(tmp_path / "mpc.json")
+    for batch in ("4", "1"):
+        assert module.main(["--batch", batch, "--out", out]) == 2
+        _one_line_error(capsys, f"--batch {batch}")
+    with pytest.raises(Measured):  # no IPOPT gap, any batch times fine
+        module.main(["--batch", "4", "--no-casadi", "--out", out])
+
+
+def test_bench_throughput_steps_limited_by_the_config(monkeypatch, capsys, tmp_path):
+    main = _no_work("bench_throughput", monkeypatch).main
+    out = str(tmp_path / "t.json")
+    # smoke.yaml: 30 points = the start, 5 warm-up steps and at most 24 timed steps.
+    for steps in ("100", "25"):
+        assert main(["--config", str(SMOKE), "--steps", steps, "--out", out]) == 2
+        _one_line_error(capsys, f"--steps {steps}", "num_points 30", "at most 24")
+    with pytest.raises(Measured):
+        main(["--config", str(SMOKE), "--steps", "24", "--out", out])
+
+
+def test_bench_throughput_config_too_short_for_the_warm_up(monkeypatch, capsys, tmp_path):
+    main = _no_work("bench_throughput", monkeypatch).main
+    cfg = _config(tmp_path, "num_points: 30", "num_points: 6")
+    assert main(["--config", cfg, "--steps", "1", "--out", str(tmp_path / "t.json")]) == 2
+    _one_line_error(capsys, f"--config {cfg}", "num_points 6")
+
+
+@pytest.mark.parametrize("device", ["foo", "cuda:7"])
+def test_bench_throughput_unusable_device(device, monkeypatch, capsys, tmp_path):
+    if device.startswith("cuda") and torch.cuda.device_count() > 7:
+        pytest.skip("that GPU exists here")
+    main = _no_work("bench_throughput", monkeypatch).main
+    cfg = _config(tmp_path, "  repeats: 2\n", f"  repeats: 2\n  device: '{device}'\n")
+    assert main(["--config", cfg, "--out", str(tmp_path / "t.json")]) == 2
+    _one_line_error(capsys, "experiment.device")
+
+
+def test_oracle_bound_diagnose_and_device(monkeypatch, capsys, tmp_path):
+    main = _no_work("oracle_bound", monkeypatch).main
+    out = str(tmp_path / "o.json")
+    assert main([str(SMOKE), "--diagnose", "-1", "--out", out]) == 2
+    _one_line_error(capsys, "--diagnose -1")
+    assert main([str(SMOKE), "--diagnose", "3", "--out", out]) == 2  # two references
+    _one_line_error(capsys, "--diagnose 3", "only 2 references")
+    cfg = _config(tmp_path, "  repeats: 2\n", "  repeats: 2\n  device: cuda\n")
+    assert main([cfg, "--out", out]) == 2
+    _one_line_error(capsys, "experiment.device 'cuda'", "CPU only")
+    with pytest.raises(Measured):
+        main([str(SMOKE), "--diagnose", "2", "--out", out])
+
+
+def test_check_determinism_bad_config_fails_before_compiling(monkeypatch, capsys, tmp_path):
+    main = _no_work("check_determinism", monkeypatch).main
+    missing = tmp_path / "none.yaml"
+    assert main(["--config", str(missing), "--out", str(tmp_path / "d.json")]) == 2
+    _one_line_error(capsys, "--config", str(missing))
+
+
+@pytest.fixture
+def ablation(monkeypatch, tmp_path) -> ModuleType:
+    module = _no_work("ablation_mppi", monkeypatch)
+    # Its results files, so that a run that got too far would not touch eval/results.
+    monkeypatch.setattr(module, "OUT_JSON", tmp_path / "ablation.json")
+    monkeypatch.setattr(module, "OUT_MD", tmp_path / "ablation.md")
+    return module
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["tune", "--threads", "0"], ["--threads 0"]),
+    (["tune", "--repeats", "0"], ["--repeats 0"]),
+    (["final", "--repeats", "-1"], ["--repeats -1"]),
+    (["final", "--suites", "foo"], ["--suites foo", "paper, gen"]),
+    (["final", "--suites", "paper,foo"], ["--suites paper,foo", "paper, gen"]),
+    (["tune", "--rows", "tuned,nope"], ["--rows tuned,nope", "['nope']"]),
+])
+def test_ablation_bad_arguments(ablation, argv, words, capsys, tmp_path):
+    assert ablation.main([*argv, "--rows", "tuned"] if "--rows" not in argv else argv) == 2
+    _one_line_error(capsys, *words)
+    assert not (tmp_path / "ablation.md").exists()
+
+
+@pytest.mark.parametrize(("stage", "repeats"), [("tune", 2), ("final", 5)])
+def test_ablation_repeats_default_when_not_given(ablation, stage, repeats, monkeypatch):
+    seen = []
+
+    def run_row(name: str, seeds: tuple[int, ...], reps: int, refs: tuple[str, ...]) -> None:
+        seen.append(reps)
+        raise Measured
+
+    monkeypatch.setattr(ablation, "run_row", run_row)
+    with pytest.raises(Measured):
+        ablation.main([stage, "--rows", "tuned", "--force"])
+    assert seen == [repeats]
