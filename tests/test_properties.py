@@ -70,8 +70,10 @@ def _valid_value(tp: type, b: dict) -> st.SearchStrategy:
         return st.integers(lo_i, hi_i)
     lo_f = -1e6 if lo is None else lo
     hi_f = lo_f + 1e6 if hi is None else hi
+    # A float32 run (the default) also needs the value in float32's range (test_config.py).
     return st.floats(lo_f, hi_f, exclude_min="gt" in b, exclude_max="lt" in b,
-                     allow_nan=False, allow_infinity=False, allow_subnormal=False)
+                     allow_nan=False, allow_infinity=False, allow_subnormal=False).filter(
+        lambda v: v == 0.0 or abs(v) >= np.finfo(np.float32).tiny)
 
 
 def _invalid_value(tp: type, b: dict) -> st.SearchStrategy:
