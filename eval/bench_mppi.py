@@ -532,6 +532,7 @@ def main(argv: list[str] | None = None) -> int:
     # made tiny eager ops (aten::exp on 400 elements) take milliseconds afterwards on this
     # oversubscribed machine, and every compiled graph is built for its thread count.
     rows = []
+    failed: list[int] = []
     for n_threads in threads:
         with tempfile.TemporaryDirectory() as tmp:
             part = Path(tmp) / "rows.json"
@@ -544,15 +545,24 @@ def main(argv: list[str] | None = None) -> int:
             cmd += ["--theta"] if args.theta else []
             cmd += ["--models", ",".join(args.models)]
             cmd += ["--cases", ",".join("x".join(map(str, c)) for c in cases)]
-            subprocess.run(cmd, check=True)
+            done = subprocess.run(cmd, check=False)
+            if done.returncode != 0 or not part.is_file():
+                # Its own error is above; the other thread counts are still measured and kept.
+                print(f"error: the {n_threads}-thread measurement failed (exit "
+                      f"{done.returncode})", file=sys.stderr)
+                failed.append(n_threads)
+                continue
             rows += json.loads(part.read_text())
+    if not rows:
+        return 1
 
     if ab:
         table = _ab_table(ab, rows)
         print(table)
         name = AB_KINDS[ab][1]
         return _write(args, {"benchmark": f"mppi_step_{name}_ab", "rows": rows,
-                             "table_markdown": table}, device, default_threads)
+                             "table_markdown": table, "failed_threads": failed},
+                      device, default_threads) or (1 if failed else 0)
 
     head = ["model", "threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
     if device.type == "cuda":
@@ -601,7 +611,8 @@ def main(argv: list[str] | None = None) -> int:
             targets[f"{model}: (4096,1024,20) <= 2 ms on GPU"] = min(
                 gpu[m]["us"] for m in fast) <= 2000
     return _write(args, {"benchmark": "mppi_step", "rows": rows, "targets_met": targets,
-                         "table_markdown": table}, device, default_threads)
+                         "table_markdown": table, "failed_threads": failed},
+                  device, default_threads) or (1 if failed else 0)
 
 
 def _write(args: argparse.Namespace, result: dict[str, Any], device: torch.device,

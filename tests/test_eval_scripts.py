@@ -224,3 +224,35 @@ def test_ablation_repeats_default_when_not_given(ablation, stage, repeats, monke
     with pytest.raises(Measured):
         ablation.main([stage, "--rows", "tuned", "--force"])
     assert seen == [repeats]
+
+
+def test_bench_mppi_failed_child_is_one_line_and_keeps_the_other_rows(tmp_path, monkeypatch,
+                                                                      capsys):
+    """One thread count's child fails: its error line, the other's rows written, exit 1."""
+    import json
+    import subprocess
+
+    module = _script("bench_mppi")
+    real_run = subprocess.run  # also what platform.processor() calls
+
+    def child(cmd: list[str], *args: Any, **kwargs: Any) -> subprocess.CompletedProcess[str]:
+        if "--child" not in cmd:
+            return real_run(cmd, *args, **kwargs)
+        threads = cmd[cmd.index("--threads") + 1]
+        if threads == "1":
+            return subprocess.CompletedProcess(cmd, 3)
+        row = {"model": "identifier", "threads": int(threads), "B": 1, "M": 4, "H": 2,
+               "eager": {"us": 2.0}, "compiled": {"us": 1.0, "compiled": True,
+                                                  "first_call_s": 0.1},
+               "rollout_alone": {"us": 0.5}, "pytorch_mppi": None}
+        Path(cmd[cmd.index("--out") + 1]).write_text(json.dumps([row]))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(module.subprocess, "run", child)
+    out = tmp_path / "b.json"
+    rc = module.main(["--threads", "1,2", "--models", "identifier", "--cases", "1x4x2",
+                      "--no-peer", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "error: the 1-thread measurement failed (exit 3)" in err, err
+    written = json.loads(out.read_text())
+    assert [r["threads"] for r in written["rows"]] == [2] and written["failed_threads"] == [1]
