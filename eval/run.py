@@ -13,6 +13,7 @@ were not precompiled with this package, torch and CPU before, and not at all on 
 included (same results; the default, ``auto``, is one per core, at most one per batch;
 1: one after another). The single-episode timing runs always run alone, after them.
 Exit codes: 0 success, 2 bad input (one line on stderr; ``--debug`` shows the traceback),
+1 another failure such as running out of memory (one line; finished results kept),
 130 interrupted (finished results kept).
 """
 

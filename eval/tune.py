@@ -16,6 +16,7 @@ Writes study.csv, best.yaml (a full config for eval/run.py), summary.yaml, PNG p
 TensorBoard hparams (``<out>/tensorboard``) into the study folder; ``--evaluate`` then runs
 best.yaml on the evaluation seeds into ``<out>/evaluation``.
 Exit codes: 0 success, 2 bad input (one line on stderr; ``--debug`` shows the traceback),
+1 every finished trial failed (the first error on stderr, each trial's in ``study.csv``),
 130 interrupted (finished trials kept).
 """
 
