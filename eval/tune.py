@@ -16,7 +16,8 @@ Writes study.csv, best.yaml (a full config for eval/run.py), summary.yaml, PNG p
 TensorBoard hparams (``<out>/tensorboard``) into the study folder; ``--evaluate`` then runs
 best.yaml on the evaluation seeds into ``<out>/evaluation``.
 Exit codes: 0 success, 2 bad input (one line on stderr; ``--debug`` shows the traceback),
-1 every finished trial failed (the first error on stderr, each trial's in ``study.csv``),
+1 every finished trial failed (the first error on stderr, each trial's in ``study.csv``)
+or the study failed otherwise (one line; finished trials kept),
 130 interrupted (finished trials kept).
 """
 
@@ -148,6 +149,15 @@ def main(argv: list[str] | None = None) -> int:
         if bar is not None:
             bar.close()
         return _fail(err, args.debug)
+    except Exception as err:  # noqa: BLE001 - unforeseen (e.g. the storage): one line
+        if bar is not None:
+            bar.close()
+        if args.debug:
+            traceback.print_exc()
+        first = (str(err).strip().splitlines() or [""])[0][:300]
+        print(f"error: {type(err).__name__}: {first} (finished trials kept in "
+              f"{setup.study_dir}; --debug shows the traceback)", file=sys.stderr)
+        return 1
     if bar is not None:
         bar.close()
 

@@ -147,6 +147,18 @@ def test_cli_study_whose_every_trial_failed_exits_1(tmp_path, capsys, monkeypatc
     assert "Traceback" not in err
 
 
+def test_cli_unforeseen_study_failure_is_one_line_exit_1(tmp_path, capsys, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("database is locked\nsecond line")
+
+    monkeypatch.setattr(tuning, "run_study", broken)
+    rc = _tune_main()([SMOKE, "--space", SPACE, *_sets(FAST), "--trials", "1", "--out",
+                       str(tmp_path / "study"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("error: RuntimeError: database is locked (finished trials kept in")
+
+
 def test_space_shadowed_by_controller_overrides(tmp_path):
     path = _space(tmp_path, "mppi.num_samples: {choices: [32, 64]}")
     cfg = load_config(SMOKE, [*FAST, "experiment.controllers=[{name: M, type: mppi, "
