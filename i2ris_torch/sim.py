@@ -138,8 +138,18 @@ def simulate(
     Returns:
         :class:`SimResult`.
     """
-    if reference.ndim != 3:
-        raise ValueError(f"reference must have shape (B, T, D), got {tuple(reference.shape)}")
+    if not isinstance(reference, torch.Tensor) or reference.ndim != 3:
+        shape = tuple(reference.shape) if isinstance(reference, torch.Tensor) else reference
+        raise ValueError(f"reference must be a tensor of shape (B, T, D), got {shape!r}")
+    if reference.shape[1] < 2 or not reference.is_floating_point():
+        raise ValueError(f"reference must hold >= 2 points of floating-point angles, got "
+                         f"shape {tuple(reference.shape)} and dtype {reference.dtype}")
+    for name, value, allowed in (("target", target, ("hold", "preview")),
+                                 ("feedback", feedback, ("measurement", "estimate", None)),
+                                 ("identifier_input", identifier_input,
+                                  ("measurement", "estimate"))):
+        if value not in allowed:
+            raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
     if not 0.0 <= dropout_rate < 1.0:
         raise ValueError(f"dropout_rate must be in [0, 1), got {dropout_rate}")
     if identifier_input == "estimate" and estimator is None:

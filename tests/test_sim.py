@@ -92,3 +92,20 @@ def test_preview_targets_pad_with_the_last_point():
     ref = torch.arange(5.0)[None, :, None].expand(1, 5, 2)
     out = preview_targets(ref, k=2, horizon=4)
     assert out[0, :, 0].tolist() == [3.0, 4.0, 4.0, 4.0]
+
+
+def test_bad_arguments_name_themselves():
+    plant = LinearPlant(GAIN, q=0.0, r=0.0)
+    ref = torch.zeros(1, 5, 2, dtype=torch.float64)
+    cases = [
+        ({"reference": ref.tolist()}, "reference must be a tensor of shape"),
+        ({"reference": ref[:, :1]}, "reference must hold >= 2 points"),
+        ({"reference": ref.long()}, "floating-point angles"),
+        ({"target": "bogus"}, "target must be one of"),
+        ({"feedback": "bogus"}, "feedback must be one of"),
+        ({"identifier_input": "bogus"}, "identifier_input must be one of"),
+    ]
+    for kwargs, words in cases:
+        args = {"reference": ref, **kwargs}
+        with pytest.raises(ValueError, match=words):
+            simulate(plant, _controller("mppi"), args.pop("reference"), **args)

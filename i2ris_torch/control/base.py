@@ -93,10 +93,14 @@ def rollout(dynamics: Callable[[Tensor, Tensor], Tensor], x: Tensor, U: Tensor, 
     states = []
     for k in range(U.shape[-2]):
         nxt = dynamics(xk, U[..., k, :])
+        if k == 0 and not isinstance(nxt, Tensor):
+            raise TypeError(f"dynamics(x, u) must return a tensor, got {type(nxt).__name__}")
         if k == 0 and nxt.shape != xk.shape:  # static under compile: no graph op
             raise ValueError(
                 f"dynamics(x, u) must return shape {tuple(xk.shape)}, got {tuple(nxt.shape)}"
             )
+        if k == 0 and not nxt.is_floating_point():
+            raise TypeError(f"dynamics(x, u) must return floating-point states, got {nxt.dtype}")
         states.append(nxt)
         xk = nxt
     if samples_innermost and U.ndim == 4:
@@ -196,12 +200,19 @@ def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tens
     ]).to(like.device)
 
 
-def finite_flags(x: Tensor, target: Tensor, theta: Tensor | None = None) -> Tensor:
+def finite_flags(x: Tensor, target: Tensor, theta: Tensor | None = None,
+                 limits: ControlLimits | None = None) -> Tensor:
     """``(2,)`` bool: ``x`` all finite, ``target`` all finite (one tensor, one host read);
-    ``(3,)`` with ``theta``'s flag last when it is given."""
+    ``(3,)`` with ``theta``'s flag last when it is given: all finite and, with ``limits``,
+    inside ``[motor_min, motor_max]``. A motor angle outside its range cannot come from the
+    robot, and :func:`project_controls` would then step back into the range at once, past
+    ``max_increment``."""
     flags = [torch.isfinite(x).all(), torch.isfinite(target).all()]
     if theta is not None:
-        flags.append(torch.isfinite(theta).all())
+        if limits is None:
+            flags.append(torch.isfinite(theta).all())
+        else:  # NaN and inf fail the comparisons as well (the range is finite)
+            flags.append(((theta >= limits.motor_min) & (theta <= limits.motor_max)).all())
     return torch.stack(flags)
 
 
@@ -378,7 +389,9 @@ class ControllerBase(nn.Module, ABC):
         if not ok[1]:
             raise ValueError("target contains NaN or inf")
         if len(ok) > 2 and not ok[2]:
-            raise ValueError("theta contains NaN or inf; pass the finite motor angles")
+            raise ValueError("theta contains NaN or inf, or angles outside the motor range "
+                             "(limits.motor_min, limits.motor_max); pass the robot's motor "
+                             "angles")
 
     def forward(
         self,
@@ -403,7 +416,7 @@ class ControllerBase(nn.Module, ABC):
         self.validate(x, target, theta)
         in_step = self._finite_in_step
         if not in_step:
-            self.raise_if_not_finite(finite_flags(x, target, theta))
+            self.raise_if_not_finite(finite_flags(x, target, theta, self.limits))
         result, buffers, flags = self._solve(x, target, generator, theta)
         if in_step:
             if flags is None:

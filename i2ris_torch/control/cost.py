@@ -83,6 +83,14 @@ class QuadraticCost(nn.Module):
         Returns:
             ``(..., D)`` cost per DoF.
         """
+        # Static under compile (no graph op): a wrong horizon would sum silently, and integer
+        # states would cast the weights to integers (0.2 -> 0).
+        if states.shape[-2:] != controls.shape[-2:]:
+            raise ValueError(f"states and controls must have the same (H, D), got "
+                             f"{tuple(states.shape)} and {tuple(controls.shape)}")
+        if not (states.is_floating_point() and controls.is_floating_point()):
+            raise TypeError(f"states and controls must be floating-point, got {states.dtype} "
+                            f"and {controls.dtype}")
         err = states - targets  # (..., H, D)
         q = self.state_weight.to(states.dtype)
         r = self.control_weight.to(states.dtype)

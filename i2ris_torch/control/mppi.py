@@ -151,12 +151,13 @@ def mppi_step(
         ``ess / temperature (B, D)``, ``all_invalid (B, D)``, ``sigma (B, D)`` (the
         sampling std for the next step; ``noise_std`` everywhere without adaptation) and
         ``inputs_finite (2,)`` (:func:`~.base.finite_flags` of ``x`` and ``targets``, and
-        ``(3,)`` with ``theta``'s flag when it is given, read back once by the caller);
+        ``(3,)`` with ``theta``'s flag, finite and in the motor range, when it is given; read
+        back once by the caller);
         samples, costs, weights, ESS and temperature are those of the last iteration. With
         ``samples_innermost`` (and ``costs_innermost``), samples, sample costs and weights
         are permuted views of ``M``-contiguous memory.
     """
-    inputs_finite = finite_flags(x, targets, theta)
+    inputs_finite = finite_flags(x, targets, theta, limits)
     horizon = eps.shape[-2]
     if targets.ndim == 2:
         targets = targets.unsqueeze(1).expand(-1, horizon, -1)
@@ -344,6 +345,8 @@ class MPPI(ControllerBase):
         limits: ControlLimits | None = None,
     ) -> None:
         cfg = MPPIConfig() if cfg is None else cfg
+        if not isinstance(cfg, MPPIConfig):
+            raise ValueError(f"cfg must be an MPPIConfig, got {type(cfg).__name__}")
         limits = ControlLimits() if limits is None else limits
         super().__init__(dynamics, QuadraticCost() if cost is None else cost, cfg.horizon, limits)
         self.cfg = cfg

@@ -62,7 +62,7 @@ class HoldController(ControllerBase):
         U = self._nominal(x) + 0.01
         _, cost, states = self.evaluate(x, U, self.expand_target(x, target))
         result = ControlResult(u=U[:, 0], U=U, cost=cost, predicted=states)
-        flags = None if self.forget_flags else finite_flags(x, target, theta)
+        flags = None if self.forget_flags else finite_flags(x, target, theta, self.limits)
         return result, {"U": shift_warm_start(U)}, flags if self._finite_in_step else None
 
 
@@ -124,9 +124,11 @@ def test_non_finite_inputs_raise_and_update_nothing(in_step):
         ctrl(x, torch.full((2, H, D), float("nan"), dtype=F64))
     with pytest.raises(ValueError, match="theta contains NaN or inf"):
         ctrl(x, x, theta=torch.full((2, D), float("nan"), dtype=F64))
+    with pytest.raises(ValueError, match="outside the motor range"):
+        ctrl(x, x, theta=torch.full((2, D), 10.0, dtype=F64))  # the range is ±3.5 rad
     assert torch.equal(ctrl.U, U_before)
     # Checked up front: the hook never ran; checked in the step: it ran, nothing was kept.
-    assert ctrl.calls == calls + (3 if in_step else 0)
+    assert ctrl.calls == calls + (4 if in_step else 0)
     r = ctrl(x, x + 1)
     torch.testing.assert_close(r.U, U_before + 0.01, rtol=0, atol=0)
 
@@ -141,10 +143,13 @@ def test_non_finite_motor_angles_raise_and_update_nothing(make):
     x = torch.zeros(1, D, dtype=F64)
     ctrl(x, x + 1, theta=torch.zeros(1, D, dtype=F64))
     U_before = ctrl.U.clone()
-    for bad in (float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="theta contains NaN or inf"):
+    # 10 rad: outside the ±3.5 rad motor range, where the projection would step back into
+    # the range at once, past max_increment.
+    for bad in (float("nan"), float("inf"), 10.0, -3.6):
+        with pytest.raises(ValueError, match="theta contains NaN or inf, or angles outside"):
             ctrl(x, x + 1, theta=torch.tensor([[0.0, bad]], dtype=F64))
     assert torch.equal(ctrl.U, U_before)
+    ctrl(x, x + 1, theta=torch.tensor([[3.5, -3.5]], dtype=F64))  # the range's ends are in it
 
 
 def test_in_step_check_without_flags_is_an_error():
@@ -200,6 +205,18 @@ def test_rollout_rejects_dynamics_of_the_wrong_shape():
     with pytest.raises(ValueError, match=r"dynamics\(x, u\) must return shape \(2, 3, 2\), "
                                          r"got \(2, 3\)"):
         rollout(lambda x, u: (x + u).sum(-1), torch.zeros(2, D), torch.zeros(2, 3, H, D))
+    with pytest.raises(TypeError, match="must return a tensor, got tuple"):
+        rollout(lambda x, u: (x + u,), torch.zeros(2, D), torch.zeros(2, H, D))
+    with pytest.raises(TypeError, match="must return floating-point states, got torch.int64"):
+        rollout(lambda x, u: (x + u).long(), torch.zeros(2, D), torch.zeros(2, H, D))
+
+
+def test_quadratic_cost_rejects_mismatched_horizons_and_integer_inputs():
+    cost = QuadraticCost()
+    with pytest.raises(ValueError, match=r"same \(H, D\), got \(1, 5, 2\) and \(1, 4, 2\)"):
+        cost(torch.zeros(1, 5, D), torch.zeros(1, 4, D), torch.zeros(1, 1, D))
+    with pytest.raises(TypeError, match="must be floating-point, got torch.int64"):
+        cost(torch.ones(1, H, D, dtype=torch.long), torch.zeros(1, H, D), torch.zeros(1, 1, D))
 
 
 def test_per_dof_cost_broadcasts_a_joint_cost():
@@ -262,6 +279,10 @@ def test_finite_flags_values():
     assert finite_flags(bad, x).tolist() == [False, True]
     assert finite_flags(x, bad).tolist() == [True, False]
     assert finite_flags(x, x, bad).tolist() == [True, True, False]
+    limits = ControlLimits()
+    assert finite_flags(x, x, x + 3.5, limits).tolist() == [True, True, True]
+    assert finite_flags(x, x, x + 3.6, limits).tolist() == [True, True, False]
+    assert finite_flags(x, x, bad, limits).tolist() == [True, True, False]
 
 
 def test_standard_normal_per_batch_and_per_episode_generators():
