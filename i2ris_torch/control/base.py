@@ -12,6 +12,7 @@ Key symbols: ``B`` episodes, ``M`` samples, ``H`` horizon, ``D`` DoFs.
 
 from __future__ import annotations
 
+import operator
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from typing import ClassVar
@@ -39,6 +40,17 @@ __all__ = [
 
 #: One generator for the batch, one per episode, or the global generator (``None``).
 GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
+
+
+def _whole(name: str, value: object) -> int:
+    """``value`` as an ``int`` (numpy integers too); a ``TypeError`` naming ``name`` for a
+    float, a string or a bool."""
+    if isinstance(value, bool):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    try:
+        return operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        raise TypeError(f"{name} must be an integer, got {value!r}") from None
 
 
 def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = None) -> Tensor:
@@ -279,6 +291,8 @@ class ControllerBase(nn.Module, ABC):
             batch_size: B.
             num_dofs: D (2: pitch, yaw).
         """
+        batch_size = _whole("batch_size", batch_size)
+        num_dofs = _whole("num_dofs", num_dofs)
         if batch_size < 1 or num_dofs < 1:
             raise ValueError(
                 f"batch_size and num_dofs must be >= 1, got {batch_size}, {num_dofs}"

@@ -416,6 +416,10 @@ class I2RISPlant(PlantSimulation, nn.Module):
             ``(..., D)`` motor angles [rad] in ``x_target``'s dtype.
         """
         self._check_dofs("x_target", x_target)
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if not bool(torch.isfinite(x_target).all()):  # bisection would return a motor limit
+            raise ValueError("x_target contains NaN or inf")
         target = x_target.to(torch.float64)
         lo = torch.full_like(target, self.limits.motor_min)
         hi = torch.full_like(target, self.limits.motor_max)

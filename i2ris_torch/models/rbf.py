@@ -822,8 +822,13 @@ class RBFIdentifier(nn.Module):
         With ``init='pretrained'`` every episode copies the model's prior weights; with
         ``init='random'`` it draws the paper's ``w0 ~ N(0, I)`` from ``generator``.
         """
+        if isinstance(batch_size, bool) or not hasattr(batch_size, "__index__"):
+            raise TypeError(f"batch_size must be an integer, got {batch_size!r}")
+        batch_size = batch_size.__index__()  # numpy integers too
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
         D, N = self.num_dofs, self.num_basis
         ref = self.model.prior_weights.to(self.weights.dtype)
         if self.init == "random":

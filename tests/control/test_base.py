@@ -107,6 +107,11 @@ def test_validation_errors_name_the_argument_and_shape(make):
         ctrl(x, x)
     with pytest.raises(ValueError, match="batch_size and num_dofs must be >= 1, got 0, 2"):
         ctrl.reset(0)
+    for bad in (2.5, True, "2"):
+        with pytest.raises(TypeError, match="batch_size must be an integer"):
+            ctrl.reset(bad)
+    with pytest.raises(TypeError, match="num_dofs must be an integer"):
+        ctrl.reset(2, 2.0)
 
 
 @pytest.mark.parametrize("in_step", [False, True])

@@ -194,6 +194,8 @@ def test_noise_is_reproducible(realistic):
 
 def test_motor_angle_for_starts_at_rest_on_the_target(realistic):
     x = torch.tensor([[5.0, -3.0], [-12.0, 10.0], [0.0, 0.0], [8.0, 8.0]], dtype=F64)
+    with pytest.raises(ValueError, match="x_target contains NaN or inf"):
+        realistic.motor_angle_for(torch.tensor([[float("inf"), 0.0]], dtype=F64))
     theta = realistic.motor_angle_for(x)
     realistic.reset(4, theta)
     torch.testing.assert_close(realistic.model_output + realistic.load, x, rtol=0, atol=1e-8)

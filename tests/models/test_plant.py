@@ -265,6 +265,11 @@ def test_motor_angle_for_inverts_the_noise_free_plant(plant64: I2RISPlant) -> No
     quiet = I2RISPlant.pretrained(dtype=torch.float64, noise=QUIET)
     z = quiet.reset(3, theta0=theta).measurement
     torch.testing.assert_close(z, target, rtol=0, atol=1e-9)  # starts at rest on the target
+    # A NaN target would come back as a motor limit, a plausible-looking angle.
+    with pytest.raises(ValueError, match="x_target contains NaN or inf"):
+        plant64.motor_angle_for(torch.tensor([[float("nan"), 0.0]], dtype=torch.float64))
+    with pytest.raises(ValueError, match="iterations must be >= 1, got 0"):
+        plant64.motor_angle_for(target, iterations=0)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

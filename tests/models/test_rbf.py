@@ -267,6 +267,13 @@ def test_pretrain_is_ridge_least_squares():
 def test_reset_prior_copies_and_random_init_is_seeded(toy_model):
     m = copy.deepcopy(toy_model)
     prior = m.model.prior_weights
+    for bad in (2.5, True, "3"):
+        with pytest.raises(TypeError, match="batch_size must be an integer"):
+            m.reset(bad)
+    with pytest.raises(TypeError, match="generator must be a torch.Generator, got int"):
+        m.reset(2, generator=3)
+    m.reset(np.int64(3))  # numpy integers count
+    assert m.weights.shape[0] == 3
     m.reset(3)
     assert torch.equal(m.weights, prior.expand(3, 2, 10))
     m.weights[0].add_(1.0)  # each episode owns its copy
