@@ -560,9 +560,10 @@ def main(argv: list[str] | None = None) -> int:
         table = _ab_table(ab, rows)
         print(table)
         name = AB_KINDS[ab][1]
-        return _write(args, {"benchmark": f"mppi_step_{name}_ab", "rows": rows,
-                             "table_markdown": table, "failed_threads": failed},
-                      device, default_threads) or (1 if failed else 0)
+        _write(args, {"benchmark": f"mppi_step_{name}_ab", "rows": rows,
+                      "table_markdown": table, "failed_threads": failed},
+               device, default_threads)
+        return 1 if failed else 0
 
     head = ["model", "threads", "B", "M", "H", "ours eager [µs]", "ours compiled [µs]"]
     if device.type == "cuda":
@@ -610,9 +611,9 @@ def main(argv: list[str] | None = None) -> int:
         if gpu:
             targets[f"{model}: (4096,1024,20) <= 2 ms on GPU"] = min(
                 gpu[m]["us"] for m in fast) <= 2000
-    return _write(args, {"benchmark": "mppi_step", "rows": rows, "targets_met": targets,
-                         "table_markdown": table, "failed_threads": failed},
-                  device, default_threads) or (1 if failed else 0)
+    _write(args, {"benchmark": "mppi_step", "rows": rows, "targets_met": targets,
+                  "table_markdown": table, "failed_threads": failed}, device, default_threads)
+    return 1 if failed else 0
 
 
 def _write(args: argparse.Namespace, result: dict[str, Any], device: torch.device,

@@ -21,6 +21,7 @@ protocols below, so a user's own robot, model or controller plugs in without sub
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -36,6 +37,7 @@ __all__ = [
     "PlantStep",
     "ControlResult",
     "KalmanStep",
+    "whole_number",
 ]
 
 #: Names of the robot's DoFs, in the order of the last dimension ``D`` everywhere.
@@ -201,3 +203,18 @@ class Controller(Protocol):
     ) -> ControlResult:
         """``x (B, D)``, ``target (B, D)`` or ``(B, H, D)`` -> :class:`ControlResult`."""
         ...
+
+
+def whole_number(name: str, value: object) -> int:
+    """``value`` as an ``int``, as the protocols' ``reset(batch_size)`` take it (numpy
+    integers too).
+
+    Raises:
+        TypeError: naming ``name``, for a float, a string or a bool.
+    """
+    if isinstance(value, bool):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    try:
+        return operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        raise TypeError(f"{name} must be an integer, got {value!r}") from None

@@ -12,7 +12,6 @@ Key symbols: ``B`` episodes, ``M`` samples, ``H`` horizon, ``D`` DoFs.
 
 from __future__ import annotations
 
-import operator
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from typing import ClassVar
@@ -22,7 +21,7 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits
 from ..types import Controller as Controller  # the protocol; re-exported for older imports
-from ..types import ControlResult
+from ..types import ControlResult, whole_number
 
 __all__ = [
     "ControllerBase",
@@ -40,17 +39,6 @@ __all__ = [
 
 #: One generator for the batch, one per episode, or the global generator (``None``).
 GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
-
-
-def _whole(name: str, value: object) -> int:
-    """``value`` as an ``int`` (numpy integers too); a ``TypeError`` naming ``name`` for a
-    float, a string or a bool."""
-    if isinstance(value, bool):
-        raise TypeError(f"{name} must be an integer, got {value!r}")
-    try:
-        return operator.index(value)  # type: ignore[arg-type]
-    except TypeError:
-        raise TypeError(f"{name} must be an integer, got {value!r}") from None
 
 
 def project_controls(U: Tensor, limits: ControlLimits, theta: Tensor | None = None) -> Tensor:
@@ -291,8 +279,8 @@ class ControllerBase(nn.Module, ABC):
             batch_size: B.
             num_dofs: D (2: pitch, yaw).
         """
-        batch_size = _whole("batch_size", batch_size)
-        num_dofs = _whole("num_dofs", num_dofs)
+        batch_size = whole_number("batch_size", batch_size)
+        num_dofs = whole_number("num_dofs", num_dofs)
         if batch_size < 1 or num_dofs < 1:
             raise ValueError(
                 f"batch_size and num_dofs must be >= 1, got {batch_size}, {num_dofs}"
@@ -379,9 +367,12 @@ class ControllerBase(nn.Module, ABC):
         Raises:
             ValueError: naming the argument, the expected and the given shape.
         """
-        for name, value in (("x", x), ("target", target), ("theta", theta)):
-            if not isinstance(value, Tensor) and (value is not None or name != "theta"):
-                raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+        if not (isinstance(x, Tensor) and isinstance(target, Tensor)
+                and (theta is None or isinstance(theta, Tensor))):
+            for name, value in (("x", x), ("target", target), ("theta", theta)):
+                if not isinstance(value, Tensor) and (value is not None or name != "theta"):
+                    raise TypeError(f"{name} must be a torch.Tensor, got "
+                                    f"{type(value).__name__}")
         if x.ndim != 2:
             raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
         if not x.is_floating_point():

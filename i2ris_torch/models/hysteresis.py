@@ -644,10 +644,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
             ``(..., D)`` motor angles [rad] in ``x_target``'s dtype.
         """
         self._check_dofs("x_target", x_target)
-        if iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {iterations}")
-        if not bool(torch.isfinite(x_target).all()):  # bisection would return a motor limit
-            raise ValueError("x_target contains NaN or inf")
+        self._check_inversion(x_target, iterations)
         target = x_target.to(device=self._ref().device, dtype=torch.float64)
         r = self.play_width.to(torch.float64)
         lo0, hi0 = self.limits.motor_min, self.limits.motor_max

@@ -76,6 +76,15 @@ class PlantSimulation:
     load: Tensor
     _generator: torch.Generator | None
 
+    @staticmethod
+    def _check_inversion(x_target: Tensor, iterations: int) -> None:
+        """Arguments of ``motor_angle_for``: a NaN target would come back from the bisection
+        as a motor limit, a plausible-looking angle."""
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if not bool(torch.isfinite(x_target).all()):
+            raise ValueError("x_target contains NaN or inf")
+
     def _checked_increment(self, u: Tensor) -> Tensor:
         """``u (B, D)`` validated against the episode batch, in the plant's dtype/device."""
         if self.theta.shape[0] == 0:
@@ -416,10 +425,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
             ``(..., D)`` motor angles [rad] in ``x_target``'s dtype.
         """
         self._check_dofs("x_target", x_target)
-        if iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {iterations}")
-        if not bool(torch.isfinite(x_target).all()):  # bisection would return a motor limit
-            raise ValueError("x_target contains NaN or inf")
+        self._check_inversion(x_target, iterations)
         target = x_target.to(torch.float64)
         lo = torch.full_like(target, self.limits.motor_min)
         hi = torch.full_like(target, self.limits.motor_max)

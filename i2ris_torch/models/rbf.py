@@ -39,7 +39,7 @@ from torch import Tensor, nn
 from ..config import KalmanConfig, NoiseConfig, RBFConfig
 from ..estimation.kalman import kalman_update
 from ..noise import increment_variance
-from ..types import KalmanStep
+from ..types import KalmanStep, whole_number
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
@@ -822,9 +822,7 @@ class RBFIdentifier(nn.Module):
         With ``init='pretrained'`` every episode copies the model's prior weights; with
         ``init='random'`` it draws the paper's ``w0 ~ N(0, I)`` from ``generator``.
         """
-        if isinstance(batch_size, bool) or not hasattr(batch_size, "__index__"):
-            raise TypeError(f"batch_size must be an integer, got {batch_size!r}")
-        batch_size = batch_size.__index__()  # numpy integers too
+        batch_size = whole_number("batch_size", batch_size)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if generator is not None and not isinstance(generator, torch.Generator):
