@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from .noise import noise_floor
+from .types import require_tensor
 
 __all__ = [
     "rmse",
@@ -33,7 +34,11 @@ def rmse(error: Tensor, dim: int = -2) -> Tensor:
 
     Returns:
         ``error`` reduced over ``dim`` (e.g. ``(B, D)``); NaN only where every entry is NaN.
+
+    Raises:
+        TypeError: ``error`` is not a tensor.
     """
+    require_tensor("error", error)
     finite = torch.isfinite(error)
     sq = torch.where(finite, error, torch.zeros_like(error)).square()
     count = finite.sum(dim)

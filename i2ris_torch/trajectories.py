@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from .types import whole_number
+
 __all__ = [
     "REFERENCE_NAMES",
     "SUITE_NAMES",
@@ -524,7 +526,12 @@ def reference_trajectory(name: str, num_points: int = 200) -> np.ndarray:
 
     Returns:
         ``(T, 2)`` float64 array ``(pitch, yaw)`` in degrees.
+
+    Raises:
+        ValueError: an unknown name or fewer than 2 points.
+        TypeError: ``num_points`` is not an integer.
     """
+    num_points = whole_number("num_points", num_points)
     if name not in _BUILDERS and name not in _SUITES:
         raise ValueError(
             f"unknown reference {name!r}; choose one of {list(REFERENCE_NAMES)}, "
@@ -580,6 +587,10 @@ def resolve_references(
     :data:`SUITE_NAMES`, :data:`TUNING_NAMES`), a key of ``custom`` (a list of
     ``[pitch, yaw]`` points given in YAML) or the path of a CSV file.
     """
+    if isinstance(names, str):
+        # A bare string would be read as its characters ('s', 't', ...).
+        raise TypeError(f"names must be a sequence of reference names, got the string "
+                        f"{names!r}; pass [{names!r}]")
     custom = dict(custom or {})
     out: dict[str, np.ndarray] = {}
     for name in names:

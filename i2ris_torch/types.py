@@ -37,6 +37,7 @@ __all__ = [
     "PlantStep",
     "ControlResult",
     "KalmanStep",
+    "require_tensor",
     "whole_number",
 ]
 
@@ -218,3 +219,13 @@ def whole_number(name: str, value: object) -> int:
         return operator.index(value)  # type: ignore[arg-type]
     except TypeError:
         raise TypeError(f"{name} must be an integer, got {value!r}") from None
+
+
+def require_tensor(name: str, value: object) -> None:
+    """Raise a ``TypeError`` naming ``name`` unless ``value`` is a ``torch.Tensor``.
+
+    For the public functions whose inputs are used as tensors at once (a list or a numpy
+    array would otherwise fail inside with an ``AttributeError`` naming no argument).
+    """
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")

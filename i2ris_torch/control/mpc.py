@@ -60,7 +60,7 @@ import torch
 from torch import Tensor, nn
 
 from ..config import ControlLimits, MPCConfig
-from ..types import ControlResult
+from ..types import ControlResult, require_tensor
 from .base import (
     ControllerBase,
     GeneratorLike,
@@ -182,6 +182,7 @@ class GradientMPC(ControllerBase):
         Args:
             U: ``(B, H, D)`` increments [rad]; kept inside the limits at the next call.
         """
+        require_tensor("U", U)
         if U.ndim != 3 or U.shape[1] != self.horizon:
             raise ValueError(f"U must have shape (B, H={self.horizon}, D), got {tuple(U.shape)}")
         if not torch.isfinite(U).all():

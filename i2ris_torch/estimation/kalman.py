@@ -26,6 +26,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ..types import require_tensor
+
 __all__ = ["KalmanDiagnostics", "kalman_update"]
 
 
@@ -92,8 +94,19 @@ def kalman_update(
         :class:`KalmanDiagnostics`.
 
     Raises:
-        ValueError: inconsistent shapes (the message names the argument and its shape).
+        ValueError: inconsistent shapes (the message names the argument and its shape), or
+            a float ``Q`` or ``R`` that is negative or not finite.
+        TypeError: ``w``, ``P``, ``H``, ``z`` or ``mask`` is not a tensor.
     """
+    for name, value in (("w", w), ("P", P), ("H", H), ("z", z)):
+        require_tensor(name, value)
+    if mask is not None:
+        require_tensor("mask", mask)
+    for name, noise in (("Q", Q), ("R", R)):
+        # A float is checked here (no host read); a tensor Q is the caller's, and a tensor R
+        # gates the update per entry below.
+        if isinstance(noise, float | int) and not (0.0 <= noise < math.inf):
+            raise ValueError(f"{name} must be a finite variance >= 0, got {noise!r}")
     if w.dim() < 1:
         raise ValueError(f"w must have shape (..., N), got {tuple(w.shape)}")
     batch, n = w.shape[:-1], w.shape[-1]

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from ..config import EstimatorConfig, NoiseConfig
 from ..noise import measurement_variance
-from ..types import Dynamics
+from ..types import Dynamics, require_tensor
 
 __all__ = ["TipAngleEstimator"]
 
@@ -60,6 +60,7 @@ class TipAngleEstimator(nn.Module):
     @torch.no_grad()
     def reset(self, z0: Tensor) -> Tensor:
         """Start from a first measurement ``z0 (B, D)``; returns the estimate."""
+        require_tensor("z0", z0)
         if z0.ndim != 2:
             raise ValueError(f"z0 must have shape (B, D), got {tuple(z0.shape)}")
         if not torch.isfinite(z0).all():
@@ -79,6 +80,8 @@ class TipAngleEstimator(nn.Module):
         Returns:
             ``(B, D)`` the new estimate (also stored in ``self.x``).
         """
+        require_tensor("u", u)
+        require_tensor("z", z)
         if u.shape != self.x.shape or z.shape != self.x.shape:
             raise ValueError(
                 f"u and z must have shape {tuple(self.x.shape)}, got {tuple(u.shape)} and "

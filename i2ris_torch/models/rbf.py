@@ -39,7 +39,7 @@ from torch import Tensor, nn
 from ..config import KalmanConfig, NoiseConfig, RBFConfig
 from ..estimation.kalman import kalman_update
 from ..noise import increment_variance
-from ..types import KalmanStep, whole_number
+from ..types import KalmanStep, require_tensor, whole_number
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
@@ -245,6 +245,9 @@ class RBFModel(nn.Module):
         Returns:
             ``x_next`` with the broadcast shape of ``x`` and ``u`` [deg].
         """
+        if not (isinstance(x, Tensor) and isinstance(u, Tensor)):  # one test on the hot path
+            require_tensor("x", x)
+            require_tensor("u", u)
         shape = torch.broadcast_shapes(x.shape, u.shape)
         if len(shape) == 0 or shape[-1] != self.num_dofs:
             raise ValueError(f"x and u must have shape (..., {self.num_dofs}), got "
@@ -886,6 +889,9 @@ class RBFIdentifier(nn.Module):
         Returns:
             ``x_next`` with the broadcast shape of ``x`` and ``u`` [deg].
         """
+        if not (isinstance(x, Tensor) and isinstance(u, Tensor)):  # one test on the hot path
+            require_tensor("x", x)
+            require_tensor("u", u)
         return torch.addcmul(x, self.f_hat(x, u), u)
 
     def predict_next(self, x: Tensor, u: Tensor) -> Tensor:
@@ -916,6 +922,7 @@ class RBFIdentifier(nn.Module):
         """
         B, D = self.weights.shape[:2]
         for name, t in (("x", x), ("u", u), ("x_next", x_next)):
+            require_tensor(name, t)
             if t.shape != (B, D):
                 raise ValueError(
                     f"{name} must have shape ({B}, {D}) (batch of the last reset), "
