@@ -154,8 +154,9 @@ def main(argv: list[str] | None = None) -> int:
             bar.close()
         if args.debug:
             traceback.print_exc()
-        first = (str(err).strip().splitlines() or [""])[0][:300]
-        print(f"error: {type(err).__name__}: {first} (finished trials kept in "
+        from i2ris_torch.results import error_line
+
+        print(f"error: {error_line(err)} (finished trials kept in "
               f"{setup.study_dir}; --debug shows the traceback)", file=sys.stderr)
         return 1
     if bar is not None:

@@ -31,6 +31,7 @@ __all__ = [
     "make_run_dir",
     "check_output_file",
     "check_resume",
+    "error_line",
     "complete_rows",
 ]
 
@@ -151,6 +152,13 @@ def read_results_csv(path: str | Path) -> list[dict[str, Any]]:
             raise
         raise ValueError(f"{path}: bad value in results ({err})") from None
     return rows
+
+
+def error_line(err: BaseException, limit: int = 300) -> str:
+    """``"TypeName: first line of the message"`` (at most ``limit`` characters of it), for an
+    entry point that reports an unforeseen failure in one line."""
+    first = (str(err).strip().splitlines() or [""])[0][:limit]
+    return f"{type(err).__name__}: {first}"
 
 
 def check_output_file(path: str | Path, arg: str = "--out") -> Path:

@@ -256,3 +256,11 @@ def test_bench_mppi_failed_child_is_one_line_and_keeps_the_other_rows(tmp_path, 
     assert rc == 1 and "error: the 1-thread measurement failed (exit 3)" in err, err
     written = json.loads(out.read_text())
     assert [r["threads"] for r in written["rows"]] == [2] and written["failed_threads"] == [1]
+
+
+def test_error_line_is_the_type_and_first_line():
+    from i2ris_torch.results import error_line
+
+    assert error_line(MemoryError("out of memory\nat line 3")) == "MemoryError: out of memory"
+    assert error_line(RuntimeError("")) == "RuntimeError: "
+    assert error_line(ValueError("x" * 500)) == "ValueError: " + "x" * 300
