@@ -21,10 +21,11 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from .control.base import check_generator_like
 from .estimation.state import TipAngleEstimator
 from .metrics import rmse
 from .noise import noise_floor
-from .types import Controller, Identifier, Plant
+from .types import Controller, Identifier, Plant, require_generator
 
 __all__ = ["SimResult", "simulate", "preview_targets"]
 
@@ -150,6 +151,11 @@ def simulate(
                                   ("measurement", "estimate"))):
         if value not in allowed:
             raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+    for name, gen in (("plant_generator", plant_generator),
+                      ("identifier_generator", identifier_generator),
+                      ("dropout_generator", dropout_generator)):
+        require_generator(name, gen)
+    check_generator_like("control_generator", control_generator)
     if not 0.0 <= dropout_rate < 1.0:
         raise ValueError(f"dropout_rate must be in [0, 1), got {dropout_rate}")
     if identifier_input == "estimate" and estimator is None:

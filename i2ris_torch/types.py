@@ -37,6 +37,7 @@ __all__ = [
     "PlantStep",
     "ControlResult",
     "KalmanStep",
+    "require_generator",
     "require_tensor",
     "whole_number",
 ]
@@ -219,6 +220,14 @@ def whole_number(name: str, value: object) -> int:
         return operator.index(value)  # type: ignore[arg-type]
     except TypeError:
         raise TypeError(f"{name} must be an integer, got {value!r}") from None
+
+
+def require_generator(name: str, value: object) -> None:
+    """Raise a ``TypeError`` naming ``name`` unless ``value`` is a ``torch.Generator`` or
+    ``None`` (a seed or a list passed as a generator would otherwise fail later, inside the
+    first draw, with an ``AttributeError`` naming no argument)."""
+    if value is not None and not isinstance(value, torch.Generator):
+        raise TypeError(f"{name} must be a torch.Generator or None, got {type(value).__name__}")
 
 
 def require_tensor(name: str, value: object) -> None:

@@ -77,3 +77,54 @@ def test_resolve_references_rejects_a_bare_string():
     with pytest.raises(TypeError, match=r"got the string 'star'; pass \['star'\]"):
         resolve_references("star", 200)
     assert list(resolve_references(("star",), 20)) == ["star"]
+
+
+NOT_GENERATORS = [5, "seed", [torch.Generator()]]
+
+
+def _plants():
+    from i2ris_torch.models.hysteresis import HysteresisPlant
+    from i2ris_torch.models.plant import I2RISPlant
+
+    try:
+        return [I2RISPlant.pretrained(), HysteresisPlant.pretrained()]
+    except FileNotFoundError:
+        pytest.skip("plant asset missing")
+
+
+@pytest.mark.parametrize("value", NOT_GENERATORS, ids=["int", "str", "list"])
+def test_plant_generator_must_be_a_generator(value):
+    for plant in _plants():
+        with pytest.raises(TypeError, match=r"^generator must be a torch\.Generator or None"):
+            plant.reset(2, generator=value)
+        plant.reset(2, generator=torch.Generator().manual_seed(0))
+        theta = plant.theta.clone()
+        with pytest.raises(TypeError, match=r"^generator must be a torch\.Generator or None"):
+            plant.step(torch.full((2, 2), 0.01), generator=value)
+        assert torch.equal(plant.theta, theta)  # nothing updated
+
+
+@pytest.mark.parametrize("value", [5, "seed", [5, 6]], ids=["int", "str", "list of ints"])
+def test_controller_generator_must_be_generator_like(identifier, value):
+    from i2ris_torch.config import MPPIConfig
+    from i2ris_torch.control.mppi import MPPI
+
+    ctrl = MPPI(LinearModel(), MPPIConfig(compile=False))
+    ctrl.reset(2)
+    with pytest.raises(TypeError, match=r"^generator must be a torch\.Generator, a sequence"):
+        ctrl(torch.zeros(2, 2), torch.ones(2, 2), generator=value)
+    gens = [torch.Generator().manual_seed(i) for i in range(2)]
+    assert ctrl(torch.zeros(2, 2), torch.ones(2, 2), generator=gens).u.shape == (2, 2)
+
+
+@pytest.mark.parametrize("name", ["plant_generator", "identifier_generator",
+                                  "dropout_generator", "control_generator"])
+def test_simulate_names_a_bad_generator(name):
+    from i2ris_torch.config import MPPIConfig
+    from i2ris_torch.control.mppi import MPPI
+    from i2ris_torch.sim import simulate
+
+    plant = _plants()[0]
+    ctrl = MPPI(LinearModel(), MPPIConfig(compile=False))
+    with pytest.raises(TypeError, match=rf"^{name} must be a torch\.Generator"):
+        simulate(plant, ctrl, torch.zeros(2, 5, 2), **{name: 7})

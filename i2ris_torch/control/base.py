@@ -26,6 +26,7 @@ from ..types import ControlResult, whole_number
 __all__ = [
     "ControllerBase",
     "GeneratorLike",
+    "check_generator_like",
     "Solution",
     "finite_flags",
     "per_dof_cost",
@@ -176,6 +177,17 @@ def running_sum(x: Tensor, dim: int) -> Tensor:
     return torch.stack(sums, dim)
 
 
+def check_generator_like(name: str, value: object) -> None:
+    """Raise a ``TypeError`` naming ``name`` unless ``value`` is a :data:`GeneratorLike`: one
+    ``torch.Generator``, a sequence of them or ``None``."""
+    if value is None or isinstance(value, torch.Generator):
+        return
+    if (not isinstance(value, Sequence) or isinstance(value, str)
+            or not all(isinstance(g, torch.Generator) for g in value)):
+        raise TypeError(f"{name} must be a torch.Generator, a sequence of them or None, got "
+                        f"{type(value).__name__}")
+
+
 def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tensor) -> Tensor:
     """``N(0, 1)`` noise of ``shape = (B, ...)`` in ``like``'s dtype, on ``like``'s device.
 
@@ -189,6 +201,7 @@ def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tens
     if isinstance(generator, torch.Generator):
         eps = torch.randn(shape, generator=generator, device=generator.device, dtype=like.dtype)
         return eps if eps.device == like.device else eps.to(like.device)  # a no-op .to: ~1 µs
+    check_generator_like("generator", generator)
     if len(generator) != shape[0]:
         raise ValueError(
             f"generator must be one torch.Generator or B={shape[0]} generators, "

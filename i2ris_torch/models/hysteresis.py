@@ -56,7 +56,7 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
-from ..types import DOF_NAMES, PlantStep
+from ..types import DOF_NAMES, PlantStep, require_generator
 from .gmr import GaussianMixtureRegression
 from .plant import ASSET_DIR, PlantSimulation
 
@@ -741,6 +741,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         """
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        require_generator("generator", generator)
         ref = self._ref()
         d = self.num_dofs
 
@@ -772,6 +773,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         Returns:
             :class:`~i2ris_torch.types.PlantStep` with ``z[k+1]`` ``(B, D)`` [deg].
         """
+        require_generator("generator", generator)
         u = self._checked_increment(u)
         gen = self._generator if generator is None else generator
         self.theta = (self.theta + u).clamp(self.limits.motor_min, self.limits.motor_max)

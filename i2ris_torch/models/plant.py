@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
-from ..types import DOF_NAMES, PlantStep
+from ..types import DOF_NAMES, PlantStep, require_generator
 from .gmr import GaussianMixtureRegression
 
 __all__ = ["I2RISPlant", "PlantSimulation", "ASSET_DIR", "PLANT_FILE", "METADATA_FILE", "DOF_NAMES"]
@@ -475,6 +475,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
         """
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        require_generator("generator", generator)
         ref = self._ref()
         d = self.num_dofs
         if theta0 is None:
@@ -505,6 +506,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
         Returns:
             :class:`~i2ris_torch.types.PlantStep` with ``z[k+1]`` ``(B, D)`` [deg].
         """
+        require_generator("generator", generator)
         u = self._checked_increment(u)
         gen = self._generator if generator is None else generator
         self.theta = (self.theta + u).clamp(self.limits.motor_min, self.limits.motor_max)

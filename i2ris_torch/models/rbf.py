@@ -39,7 +39,7 @@ from torch import Tensor, nn
 from ..config import KalmanConfig, NoiseConfig, RBFConfig
 from ..estimation.kalman import kalman_update
 from ..noise import increment_variance
-from ..types import KalmanStep, require_tensor, whole_number
+from ..types import KalmanStep, require_generator, require_tensor, whole_number
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
@@ -828,8 +828,7 @@ class RBFIdentifier(nn.Module):
         batch_size = whole_number("batch_size", batch_size)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        require_generator("generator", generator)
         D, N = self.num_dofs, self.num_basis
         ref = self.model.prior_weights.to(self.weights.dtype)
         if self.init == "random":

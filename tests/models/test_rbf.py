@@ -270,7 +270,7 @@ def test_reset_prior_copies_and_random_init_is_seeded(toy_model):
     for bad in (2.5, True, "3"):
         with pytest.raises(TypeError, match="batch_size must be an integer"):
             m.reset(bad)
-    with pytest.raises(TypeError, match="generator must be a torch.Generator, got int"):
+    with pytest.raises(TypeError, match="generator must be a torch.Generator or None, got int"):
         m.reset(2, generator=3)
     m.reset(np.int64(3))  # numpy integers count
     assert m.weights.shape[0] == 3
