@@ -16,6 +16,8 @@ Imports no model: any module satisfying the dynamics protocol works.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 from torch import Tensor, nn
 
@@ -31,7 +33,8 @@ class TipAngleEstimator(nn.Module):
 
     Buffers: ``x`` (B, D) estimate [deg], ``P`` (B, D) its variance [deg^2],
     ``innovation_ms`` (B, D) running mean of squared innovations [deg^2],
-    ``process_noise`` (B, D) the last process-noise variance used [deg^2].
+    ``process_noise`` (B, D) the last process-noise variance used [deg^2]; all (0, D) until
+    :meth:`reset`.
 
     Args:
         dynamics: ``dynamics(x, u) -> x_next`` for ``(B, D)`` inputs.
@@ -43,6 +46,7 @@ class TipAngleEstimator(nn.Module):
     P: Tensor
     innovation_ms: Tensor
     process_noise: Tensor
+    _EPISODE_BUFFERS: ClassVar[tuple[str, ...]] = ("x", "P", "innovation_ms", "process_noise")
 
     def __init__(self, dynamics: Dynamics, cfg: EstimatorConfig | None = None,
                  noise: NoiseConfig | None = None) -> None:
@@ -50,8 +54,18 @@ class TipAngleEstimator(nn.Module):
         self.dynamics = dynamics
         self.cfg = cfg or EstimatorConfig()
         self.noise = noise or NoiseConfig()
-        for name in ("x", "P", "innovation_ms", "process_noise"):
-            self.register_buffer(name, torch.zeros(1, 2))
+        # No episode until reset: (0, D) buffers, which step() reports instead of running on.
+        for name in self._EPISODE_BUFFERS:
+            self.register_buffer(name, torch.zeros(0, 2))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
+        # The saved episodes may have another batch size than this module: resize first.
+        for name in self._EPISODE_BUFFERS:
+            saved = state_dict.get(prefix + name)
+            current = getattr(self, name)
+            if isinstance(saved, Tensor) and saved.shape != current.shape:
+                setattr(self, name, current.new_empty(saved.shape))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def measurement_variance(self, x: Tensor) -> Tensor:
         """Noise law at ``|x|`` plus the camera noise, ``(B, D)`` [deg^2]."""
@@ -82,6 +96,8 @@ class TipAngleEstimator(nn.Module):
         """
         require_tensor("u", u)
         require_tensor("z", z)
+        if self.x.shape[0] == 0:
+            raise ValueError("call reset(z0) before step(u, z)")
         if u.shape != self.x.shape or z.shape != self.x.shape:
             raise ValueError(
                 f"u and z must have shape {tuple(self.x.shape)}, got {tuple(u.shape)} and "

@@ -243,3 +243,18 @@ def test_bad_shapes_and_non_finite_start():
     # the failed calls changed nothing
     torch.testing.assert_close(est.x, torch.zeros(2, 2), rtol=0, atol=0)
     torch.testing.assert_close(est.P, torch.full((2, 2), 0.01), rtol=0, atol=0)
+
+
+def test_step_before_reset_is_an_error_and_state_dict_round_trips():
+    from tests.helpers import LinearModel
+
+    fresh = TipAngleEstimator(LinearModel())
+    with pytest.raises(ValueError, match=r"^call reset\(z0\) before step\(u, z\)$"):
+        fresh.step(torch.zeros(3, 2), torch.zeros(3, 2))
+    est = TipAngleEstimator(LinearModel())
+    est.reset(torch.tensor([[1.0, -2.0], [0.5, 3.0], [0.0, 0.0]]))
+    est.step(torch.full((3, 2), 0.01), torch.tensor([[1.2, -1.9], [0.6, 3.1], [0.1, 0.0]]))
+    fresh.load_state_dict(est.state_dict())  # a batch of 3 into the (0, D) buffers
+    u, z = torch.full((3, 2), -0.02), torch.tensor([[1.0, -2.1], [0.4, 2.9], [float("nan"), 0.2]])
+    assert torch.equal(fresh.step(u, z), est.step(u, z))
+    assert torch.equal(fresh.P, est.P)
