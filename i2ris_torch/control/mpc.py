@@ -85,21 +85,7 @@ from .optim import (
     torch_lbfgs,
 )
 
-__all__ = ["GradientMPC", "vectorised_tails"]
-
-
-def vectorised_tails() -> bool:
-    """Whether the MPC's CPU graphs vectorise their loop tails (inductor's
-    ``cpp.enable_loop_tail_vec``), chosen by the CPU's SIMD level (``docs/method.md`` §6).
-
-    Their short inner loops (``D = 2``, the ``N``-basis sums) end in tails shorter than one
-    vector. On AVX2 (8 lanes) the masked loads and stores of a vector tail are slow
-    (``vmaskmovps``; microcoded stores on AMD) and scalar tails made the B = 25 solve 0.84x
-    and the B = 1 solve 0.95x as long (2-core AMD EPYC, one thread, the same solutions to
-    rounding). With AVX-512 the vector tails are kept: scalar tails made both 1.7-2x slower
-    there. Other CPUs keep inductor's default.
-    """
-    return torch.backends.cpu.get_cpu_capability() != "AVX2"
+__all__ = ["GradientMPC"]
 
 
 def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
@@ -176,8 +162,7 @@ class GradientMPC(ControllerBase):
         # pool made the B = 1 solve 1.14x slower).
         self._objective_fn = CompiledFunction(self._objective, "GradientMPC", enabled=cfg.compile,
                                               mode=cfg.compile_mode, fast_tanh=cfg.fast_tanh,
-                                              stack_buffers=True,
-                                              tail_vectorisation=vectorised_tails())
+                                              stack_buffers=True)
         one = self._objective_fn
         self._direction_fn = CompiledFunction(lbfgs_direction, "GradientMPC", share_with=one)
         # The parallel-line-search path (docs/method.md §6): start, blocks of iterations and

@@ -561,17 +561,3 @@ def test_rolled_increments_equal_diff_bit_for_bit(shape, dim, dtype):
     (g_rolled,) = torch.autograd.grad((torch.sin(rolled) * W).sum(), P)
     (g_plain,) = torch.autograd.grad((torch.sin(plain) * W).sum(), P)
     assert torch.equal(g_rolled, g_plain)
-
-
-@pytest.mark.parametrize("capability, vectorised", [("AVX2", False), ("AVX512", True),
-                                                    ("DEFAULT", True)])
-def test_loop_tails_follow_the_cpu(monkeypatch, capability, vectorised):
-    """Scalar loop tails on AVX2, inductor's vector tails elsewhere (docs/method.md §6), the
-    same setting for every graph of the MPC."""
-    from i2ris_torch.control.mpc import vectorised_tails
-
-    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
-    assert vectorised_tails() is vectorised
-    mpc = GradientMPC(LinearModel(), MPCConfig(horizon=5))
-    fns = [mpc._objective_fn, mpc._direction_fn, mpc._start_fn, mpc._block_fn, mpc._finish_fn]
-    assert {f.tail_vectorisation for f in fns} == {vectorised}
