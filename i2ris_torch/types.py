@@ -22,6 +22,7 @@ protocols below, so a user's own robot, model or controller plugs in without sub
 from __future__ import annotations
 
 import operator
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -38,6 +39,7 @@ __all__ = [
     "ControlResult",
     "KalmanStep",
     "require_generator",
+    "resize_to_saved",
     "require_tensor",
     "whole_number",
 ]
@@ -220,6 +222,18 @@ def whole_number(name: str, value: object) -> int:
         return operator.index(value)  # type: ignore[arg-type]
     except TypeError:
         raise TypeError(f"{name} must be an integer, got {value!r}") from None
+
+
+def resize_to_saved(module: torch.nn.Module, state_dict: Mapping[str, Any], prefix: str,
+                    names: Sequence[str]) -> None:
+    """Give each buffer ``names`` of ``module`` the shape of its entry in ``state_dict``
+    before ``load_state_dict`` copies into it: per-episode state (weights, covariances,
+    estimates) may have been saved for another batch size than the module now holds."""
+    for name in names:
+        saved = state_dict.get(prefix + name)
+        current = getattr(module, name)
+        if isinstance(saved, Tensor) and saved.shape != current.shape:
+            setattr(module, name, current.new_empty(saved.shape))
 
 
 def require_generator(name: str, value: object) -> None:

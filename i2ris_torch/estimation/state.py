@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from ..config import EstimatorConfig, NoiseConfig
 from ..noise import measurement_variance
-from ..types import Dynamics, require_tensor
+from ..types import Dynamics, require_tensor, resize_to_saved
 
 __all__ = ["TipAngleEstimator"]
 
@@ -59,12 +59,7 @@ class TipAngleEstimator(nn.Module):
             self.register_buffer(name, torch.zeros(0, 2))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
-        # The saved episodes may have another batch size than this module: resize first.
-        for name in self._EPISODE_BUFFERS:
-            saved = state_dict.get(prefix + name)
-            current = getattr(self, name)
-            if isinstance(saved, Tensor) and saved.shape != current.shape:
-                setattr(self, name, current.new_empty(saved.shape))
+        resize_to_saved(self, state_dict, prefix, self._EPISODE_BUFFERS)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def measurement_variance(self, x: Tensor) -> Tensor:

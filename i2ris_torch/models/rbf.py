@@ -39,7 +39,13 @@ from torch import Tensor, nn
 from ..config import KalmanConfig, NoiseConfig, RBFConfig
 from ..estimation.kalman import kalman_update
 from ..noise import increment_variance
-from ..types import KalmanStep, require_generator, require_tensor, whole_number
+from ..types import (
+    KalmanStep,
+    require_generator,
+    require_tensor,
+    resize_to_saved,
+    whole_number,
+)
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
@@ -798,12 +804,7 @@ class RBFIdentifier(nn.Module):
         return out
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
-        # Per-episode state may have another batch size than this module: resize first.
-        for name in ("weights", "covariance"):
-            saved = state_dict.get(prefix + name)
-            current = getattr(self, name)
-            if saved is not None and saved.shape != current.shape:
-                setattr(self, name, current.new_empty(saved.shape))
+        resize_to_saved(self, state_dict, prefix, ("weights", "covariance"))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     # ------------------------------------------------------------------------------------
