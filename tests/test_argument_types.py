@@ -66,6 +66,19 @@ def test_kalman_rejects_bad_float_variances(name, noise):
     kalman_update(w, P, H, z, R=0.0, Q=0)  # zero variances stay valid
 
 
+@pytest.mark.parametrize("Q", [torch.tensor(-1e-3), torch.tensor(math.nan),
+                               -1e-3 * torch.eye(3), torch.full((2, 3, 3), math.inf)],
+                         ids=["negative scalar", "nan scalar", "negative diagonal", "inf matrix"])
+def test_kalman_rejects_a_bad_tensor_q(Q):
+    w, P, H, z = torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3), torch.ones(2, 3), torch.zeros(2)
+    with pytest.raises(ValueError, match=r"^Q must be finite with a diagonal >= 0"):
+        kalman_update(w, P, H, z, 1.0, Q)
+    # Zero and positive covariances, a scalar and a matrix, stay valid.
+    for good in (torch.tensor(0.0), 0.1 * torch.eye(3), torch.full((3, 3), 0.05)):
+        w_new, P_new, _ = kalman_update(w, P, H, z, 1.0, good)
+        assert torch.isfinite(P_new).all()
+
+
 @pytest.mark.parametrize("num_points", [2.5, "10", True])
 def test_reference_num_points_must_be_an_integer(num_points):
     with pytest.raises(TypeError, match="^num_points must be an integer"):

@@ -53,15 +53,23 @@ def _predict(P: Tensor, Q: Tensor | float | None) -> Tensor:
     if Q is None:
         return P
     n = P.shape[-1]
+    if isinstance(Q, Tensor):
+        if Q.dim() != 0 and (Q.dim() < 2 or Q.shape[-2:] != (n, n)):
+            raise ValueError(
+                f"Q must be a scalar (meaning q*I) or have trailing shape ({n}, {n}), "
+                f"got shape {tuple(Q.shape)}"
+            )
+        # One host read, for a tensor Q only (RBFIdentifier.update passes a float): a NaN or
+        # a negative variance would enter every later covariance. A matrix with a
+        # non-negative diagonal that is still not PSD is not detected (an eigendecomposition
+        # per step).
+        diag = Q if Q.dim() == 0 else Q.diagonal(dim1=-2, dim2=-1)
+        if not bool(torch.isfinite(Q).all() & (diag >= 0).all()):
+            raise ValueError("Q must be finite with a diagonal >= 0 (a covariance)")
     if not isinstance(Q, Tensor) or Q.dim() == 0:
         out = P.clone()
         out.diagonal(dim1=-2, dim2=-1).add_(Q if not isinstance(Q, Tensor) else Q.to(P))
         return out
-    if Q.dim() < 2 or Q.shape[-2:] != (n, n):
-        raise ValueError(
-            f"Q must be a scalar (meaning q*I) or have trailing shape ({n}, {n}), "
-            f"got shape {tuple(Q.shape)}"
-        )
     return P + Q.to(P)
 
 
@@ -94,8 +102,9 @@ def kalman_update(
         :class:`KalmanDiagnostics`.
 
     Raises:
-        ValueError: inconsistent shapes (the message names the argument and its shape), or
-            a float ``Q`` or ``R`` that is negative or not finite.
+        ValueError: inconsistent shapes (the message names the argument and its shape), a
+            float ``Q`` or ``R`` that is negative or not finite, or a tensor ``Q`` with a
+            non-finite entry or a negative diagonal entry.
         TypeError: ``w``, ``P``, ``H``, ``z`` or ``mask`` is not a tensor.
     """
     for name, value in (("w", w), ("P", P), ("H", H), ("z", z)):
@@ -103,8 +112,8 @@ def kalman_update(
     if mask is not None:
         require_tensor("mask", mask)
     for name, noise in (("Q", Q), ("R", R)):
-        # A float is checked here (no host read); a tensor Q is the caller's, and a tensor R
-        # gates the update per entry below.
+        # A float is checked here (no host read), a tensor Q in _predict; a tensor R gates
+        # the update per entry below.
         if isinstance(noise, float | int) and not (0.0 <= noise < math.inf):
             raise ValueError(f"{name} must be a finite variance >= 0, got {noise!r}")
     if w.dim() < 1:
