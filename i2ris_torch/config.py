@@ -64,6 +64,10 @@ class ConfigError(ValueError):
         super().__init__(where + message)
 
 
+#: Seeds are torch generator seeds: 64-bit, and ``manual_seed`` overflows at 2**63 and above.
+SEED_LIMIT = 2**63
+
+
 def _num(default: float | int | None, **bounds: float) -> Any:
     """A numeric field with bounds (``gt``, ``ge``, ``lt``, ``le``) kept in its metadata."""
     return field(default=default, metadata=bounds)
@@ -236,7 +240,7 @@ class BenchDataConfig(_Validated):
     wherever one would not start where the previous ended (docs/method.md §11: no jumps).
     """
 
-    seed: int = _num(0, ge=0)
+    seed: int = _num(0, ge=0, lt=SEED_LIMIT)
     rate_hz: float = _num(10.0, gt=0.0)
     amplitudes_rad: tuple[float, ...] = (3.3, 1.2)
     waveforms: tuple[str, ...] = ("sine", "sawtooth")
@@ -289,7 +293,7 @@ class GMRConfig(_Validated):
     reg_covar: float = _num(1e-6, gt=0.0)
     max_iter: int = _num(500, ge=1)
     n_init: int = _num(3, ge=1)
-    seed: int = _num(0, ge=0)
+    seed: int = _num(0, ge=0, lt=SEED_LIMIT)
 
 
 @dataclass(frozen=True)
@@ -333,7 +337,7 @@ class RBFConfig(_Validated):
     num_basis: int = _num(10, ge=1)
     init: Literal["random", "pretrained"] = "pretrained"
     ridge: float = _num(1e-3, ge=0.0)
-    kmeans_seed: int = _num(0, ge=0)
+    kmeans_seed: int = _num(0, ge=0, lt=SEED_LIMIT)
     kmeans_n_init: int = _num(10, ge=1)
     # ``coupled``: each DoF's basis is over both DoFs' standardised (x, u) (4-D) instead of its
     # own pair (CoupledRBFModel, docs/method.md §10); the Kalman form H = u_d phi_d is kept.
@@ -591,7 +595,7 @@ class ExperimentConfig(_Validated):
         "vertical_infinity",
         "star",
     )
-    num_points: int = _num(200, ge=2)
+    num_points: int = _num(200, ge=2, le=1_000_000)
     repeats: int = _num(5, ge=1)
     # Evaluation seeds: every seed runs references x repeats with its own random streams.
     seeds: tuple[int, ...] = (0,)
@@ -625,8 +629,8 @@ class ExperimentConfig(_Validated):
         super().__post_init__()
         for name in ("seeds", "tuning_seeds"):
             values = getattr(self, name)
-            if any(v < 0 for v in values):
-                _fail(name, f"must be a list of integers >= 0, got {list(values)!r}")
+            if any(v < 0 or v >= SEED_LIMIT for v in values):
+                _fail(name, f"must be a list of integers in [0, 2**63), got {list(values)!r}")
             if len(set(values)) != len(values):
                 _fail(name, f"must not repeat a seed, got {list(values)!r}")
         if not self.seeds:

@@ -860,13 +860,25 @@ def validate_config(cfg: RunConfig, path: str | Path | None = None) -> None:
     exp = cfg.experiment
     where = None if path is None else str(path)
     run_device(cfg, where)
+    cores = os.cpu_count() or 1
+    for key, threads in (("experiment.threads", exp.threads),
+                         ("experiment.timing_threads", exp.timing_threads)):
+        # Far more threads than cores time nothing useful, and at ~1e5 OpenMP's thread
+        # creation hits the process limit and crashes the run without a message.
+        if threads > cores:
+            raise ConfigError(f"{threads} threads is more than the {cores} CPU cores of this "
+                              "machine", key=key, path=where)
+    if cfg.noise.process_coeff == 0.0:
+        raise ConfigError("must be > 0 for an evaluation run: every ratio divides by the noise "
+                          "floor sqrt(mean Q_k), which is 0 without process noise",
+                          key="noise.process_coeff", path=where)
     for key, names in (("experiment.references", exp.references),
                        ("experiment.tuning_references", exp.tuning_references)):
         if not names:
             continue
         try:
             refs = resolve_references(names, exp.num_points, exp.custom_references)
-        except (ValueError, OSError) as err:
+        except (ValueError, TypeError, OSError) as err:
             raise ConfigError(str(err), key=key, path=where) from None
         lengths = {len(p) for p in refs.values()}
         if len(lengths) > 1:

@@ -592,8 +592,19 @@ def resolve_references(
         raise TypeError(f"names must be a sequence of reference names, got the string "
                         f"{names!r}; pass [{names!r}]")
     custom = dict(custom or {})
+    for key in custom:
+        if key in _BUILDERS or key in _SUITES:
+            raise ValueError(f"experiment.custom_references.{key}: the name of a built-in "
+                             "reference; give the custom one another name")
     out: dict[str, np.ndarray] = {}
     for name in names:
+        if not isinstance(name, str):
+            raise TypeError(f"reference names must be strings, got {name!r} "
+                            f"({type(name).__name__})")
+        key = Path(name).stem if name.endswith(".csv") else name
+        if key in out:
+            raise ValueError(f"reference {key!r} is named twice (as {name!r}); a run reports "
+                             "each reference once")
         if name in _BUILDERS or name in _SUITES:
             out[name] = reference_trajectory(name, num_points)
         elif name in custom:

@@ -141,3 +141,13 @@ def test_simulate_names_a_bad_generator(name):
     ctrl = MPPI(LinearModel(), MPPIConfig(compile=False))
     with pytest.raises(TypeError, match=rf"^{name} must be a torch\.Generator"):
         simulate(plant, ctrl, torch.zeros(2, 5, 2), **{name: 7})
+
+
+def test_resolve_references_names_must_be_strings_and_unique(tmp_path):
+    with pytest.raises(TypeError, match=r"^reference names must be strings, got 5 \(int\)$"):
+        resolve_references([5], 10)
+    csv = tmp_path / "star.csv"
+    np.savetxt(csv, reference_trajectory("vertical_oval", 10), delimiter=",",
+               header="pitch,yaw", comments="")
+    with pytest.raises(ValueError, match=r"^reference 'star' is named twice"):
+        resolve_references(["star", str(csv)], 10)  # the file's stem is a built-in's name

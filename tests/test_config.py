@@ -78,6 +78,10 @@ def test_unknown_top_level_section(tmp_path):
         ("experiment.seeds=[1, 1]", "experiment.seeds"),
         ("experiment.tuning_seeds=[0]", "experiment.tuning_seeds"),
         ("experiment.seeds=[1.5]", "experiment.seeds[0]"),
+        # torch's manual_seed overflows at 2**63: caught by the loader, before any run folder.
+        ("experiment.seeds=[9223372036854775808]", "experiment.seeds"),
+        ("bench.seed=9223372036854775808", "bench.seed"),
+        ("experiment.num_points=1000000000000", "experiment.num_points"),
         ("experiment.repeats=0", "experiment.repeats"),
         ("experiment.references=[]", "experiment.references"),
         ("experiment.controllers=[]", "experiment.controllers"),
@@ -207,3 +211,22 @@ def test_every_shipped_config_loads(path):
     # A shipped config must round-trip through YAML and name at least one controller.
     assert from_dict(yaml.safe_load(dump_config(cfg))) == cfg
     assert cfg.experiment.controllers and cfg.experiment.seeds
+
+
+@pytest.mark.parametrize("override, key, message", [
+    ("experiment.threads=100000", "experiment.threads", "more than the"),
+    ("experiment.timing_threads=100000", "experiment.timing_threads", "more than the"),
+    ("noise.process_coeff=0", "noise.process_coeff", "must be > 0 for an evaluation run"),
+    ("experiment.references=[star, star]", "experiment.references", "named twice"),
+    ("experiment.custom_references={star: [[0, 0], [1, 1]]}", "experiment.references",
+     "the name of a built-in reference"),
+])
+def test_run_checks_name_the_key(override, key, message):
+    """What validate_config checks before a run folder is made (the loader cannot: the
+    machine's cores, the noise floor that every ratio divides by, reference names)."""
+    from i2ris_torch.experiment import validate_config
+
+    cfg = load_config(CONFIGS[0].parent / "smoke.yaml", [override])
+    with pytest.raises(ConfigError) as info:
+        validate_config(cfg, "smoke.yaml")
+    assert info.value.key == key and message in str(info.value), str(info.value)

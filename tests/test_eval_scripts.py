@@ -264,3 +264,14 @@ def test_error_line_is_the_type_and_first_line():
     assert error_line(MemoryError("out of memory\nat line 3")) == "MemoryError: out of memory"
     assert error_line(RuntimeError("")) == "RuntimeError: "
     assert error_line(ValueError("x" * 500)) == "ValueError: " + "x" * 300
+
+
+def test_plot_plant_draws_the_shipped_plant(tmp_path):
+    """train/plot_plant.py end to end on the shipped data and plant (it read the motor range
+    from a config field that had moved, and failed on every run)."""
+    spec = importlib.util.spec_from_file_location("train_plot_plant",
+                                                  ROOT / "train" / "plot_plant.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = module.draw(None, tmp_path / "plant.png")
+    assert out.is_file() and out.stat().st_size > 10_000

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def draw(data_path: str | None, out: Path) -> Path:
     data = load_bench_data(data_path)
     plant = I2RISPlant.pretrained(dtype=torch.float64)
-    lo, hi = plant.cfg.motor_min, plant.cfg.motor_max
+    lo, hi = plant.limits.motor_min, plant.limits.motor_max
     grid = torch.linspace(lo, hi, 701, dtype=torch.float64)[:, None].expand(-1, 2)
     mean, var = plant.predict(grid)
     std = var.sqrt()
