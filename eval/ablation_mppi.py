@@ -322,6 +322,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1:
         print(f"error: --threads {args.threads}: must be >= 1", file=sys.stderr)
         return 2
+    from i2ris_torch.results import check_thread_count
+
+    try:
+        check_thread_count(args.threads)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if args.repeats is not None and args.repeats < 1:
         # Checked against None: `args.repeats or 2` would turn 0 into the default.
         print(f"error: --repeats {args.repeats}: must be >= 1", file=sys.stderr)

@@ -72,6 +72,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1 or args.threads < 1:
         print("bench_kalman: --repeats and --threads must be >= 1", file=sys.stderr)
         return 2
+    from i2ris_torch.results import check_output_file, check_thread_count
+
+    try:  # before the measurement, so that it never ends in a failed write
+        check_thread_count(args.threads)
+        check_output_file(args.out)
+    except ValueError as err:
+        print(f"bench_kalman: {err}", file=sys.stderr)
+        return 2
     torch.set_num_threads(args.threads)
     rows = []
     for dtype in (torch.float32, torch.float64):

@@ -491,6 +491,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --threads must be a comma list of positive integers or 'default', "
               f"got {args.threads!r}", file=sys.stderr)
         return 2
+    from i2ris_torch.results import check_thread_count
+
+    try:
+        for n in threads:
+            check_thread_count(n)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if args.cases:
         try:
             cases = [tuple(int(v) for v in c.split("x")) for c in args.cases.split(",")]

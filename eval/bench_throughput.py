@@ -40,6 +40,13 @@ def main(argv: list[str] | None = None) -> int:
         if min(values) < 1:
             print(f"error: {flag} must be >= 1, got {min(values)}", file=sys.stderr)
             return 2
+    from i2ris_torch.results import check_thread_count
+
+    try:
+        check_thread_count(args.threads)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     torch.set_num_threads(args.threads)
 
     from i2ris_torch.config import ConfigError, load_config

@@ -50,6 +50,7 @@ from .models.plant import I2RISPlant
 from .models.rbf import RBFModel
 from .results import (
     check_resume,
+    check_thread_count,
     complete_rows,
     episode_rows,
     make_run_dir,
@@ -860,14 +861,12 @@ def validate_config(cfg: RunConfig, path: str | Path | None = None) -> None:
     exp = cfg.experiment
     where = None if path is None else str(path)
     run_device(cfg, where)
-    cores = os.cpu_count() or 1
     for key, threads in (("experiment.threads", exp.threads),
                          ("experiment.timing_threads", exp.timing_threads)):
-        # Far more threads than cores time nothing useful, and at ~1e5 OpenMP's thread
-        # creation hits the process limit and crashes the run without a message.
-        if threads > cores:
-            raise ConfigError(f"{threads} threads is more than the {cores} CPU cores of this "
-                              "machine", key=key, path=where)
+        try:
+            check_thread_count(threads, "")
+        except ValueError as err:
+            raise ConfigError(str(err).strip(), key=key, path=where) from None
     if cfg.noise.process_coeff == 0.0:
         raise ConfigError("must be > 0 for an evaluation run: every ratio divides by the noise "
                           "floor sqrt(mean Q_k), which is 0 without process noise",

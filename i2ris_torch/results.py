@@ -161,6 +161,21 @@ def error_line(err: BaseException, limit: int = 300) -> str:
     return f"{type(err).__name__}: {first}"
 
 
+def check_thread_count(threads: int, arg: str = "--threads") -> int:
+    """``threads`` if this machine has at least that many CPU cores.
+
+    More threads than cores time nothing useful, and at ~1e5 OpenMP's thread creation hits
+    the process limit and the process dies of a segmentation fault without a message.
+
+    Raises:
+        ValueError: one line naming ``arg``.
+    """
+    cores = os.cpu_count() or 1
+    if threads > cores:
+        raise ValueError(f"{arg} {threads}: more than the {cores} CPU cores of this machine")
+    return threads
+
+
 def check_output_file(path: str | Path, arg: str = "--out") -> Path:
     """``path`` as a file that a script can write when it has finished, checked before the
     work starts, so that a long benchmark never ends in a failed write.

@@ -214,8 +214,8 @@ def test_every_shipped_config_loads(path):
 
 
 @pytest.mark.parametrize("override, key, message", [
-    ("experiment.threads=100000", "experiment.threads", "more than the"),
-    ("experiment.timing_threads=100000", "experiment.timing_threads", "more than the"),
+    ("experiment.threads=100000", "experiment.threads", "100000: more than the"),
+    ("experiment.timing_threads=100000", "experiment.timing_threads", "100000: more than the"),
     ("noise.process_coeff=0", "noise.process_coeff", "must be > 0 for an evaluation run"),
     ("experiment.references=[star, star]", "experiment.references", "named twice"),
     ("experiment.custom_references={star: [[0, 0], [1, 1]]}", "experiment.references",
