@@ -29,6 +29,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -37,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from i2ris_torch.config import ConfigError, load_config  # noqa: E402
 from i2ris_torch.control.oracle import PlantOracle  # noqa: E402
-from i2ris_torch.experiment import episode_generators  # noqa: E402
+from i2ris_torch.experiment import episode_generators, validate_config  # noqa: E402
 from i2ris_torch.factory import build_loop, build_model, build_plant, run_dtype  # noqa: E402
 from i2ris_torch.results import check_output_file, episode_rows  # noqa: E402
 from i2ris_torch.sim import simulate  # noqa: E402
@@ -67,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         cfg = load_config(args.config)
+        # The run's own checks: zero process noise would leave every ratio NaN after all
+        # the episodes ran.
+        validate_config(cfg, args.config)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -94,21 +98,19 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     plant = build_plant(cfg)
-    oracle = PlantOracle(plant, cfg.limits)
+    try:
+        oracle = PlantOracle(plant, cfg.limits)
+    except ValueError as err:  # a plant it cannot invert, e.g. plant.disturbance: increment
+        print(f"error: {args.config}: {err}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
-    rows = []
-    for name, pts in refs.items():
-        ref = torch.as_tensor(pts, dtype=torch.float64)
-        theta0 = (plant.motor_angle_for(ref[:1]) if exp.start == "reference"
-                  else torch.zeros(1, plant.num_dofs, dtype=torch.float64))
-        for seed in exp.seeds:
-            # The experiment's plant stream for this seed.
-            sim = simulate(plant, oracle, ref.unsqueeze(0).expand(repeats, -1, -1),
-                           target="preview", feedback="measurement",
-                           theta0=theta0.expand(repeats, -1),
-                           plant_generator=episode_generators(seed)["plant_generator"])
-            rows += episode_rows("oracle", sim, [(name, r) for r in range(repeats)], seed,
-                                 float("nan"))
+    try:
+        rows = _episodes(plant, oracle, refs, exp, repeats)
+    except (RuntimeError, MemoryError) as err:  # e.g. --repeats too large for the memory
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"error: --repeats {repeats}: {first}", file=sys.stderr)
+        return 1
+    per_ref = {}
     per_ref = {}
     print(f"oracle on {args.config}: seeds {list(exp.seeds)}, {repeats} repeats")
     print("| reference | ratio pitch | ratio yaw |\n|---|---|---|")
@@ -130,6 +132,26 @@ def main(argv: list[str] | None = None) -> int:
     }, indent=2) + "\n")
     print(f"wrote {out}")
     return 0
+
+
+def _episodes(plant: Any, oracle: PlantOracle, refs: dict[str, Any], exp: Any,
+              repeats: int) -> list[dict[str, Any]]:
+    """The oracle's episodes: every reference and seed of the config, ``repeats`` each, on
+    the experiment's plant streams; one row per episode."""
+    rows: list[dict[str, Any]] = []
+    for name, pts in refs.items():
+        ref = torch.as_tensor(pts, dtype=torch.float64)
+        theta0 = (plant.motor_angle_for(ref[:1]) if exp.start == "reference"
+                  else torch.zeros(1, plant.num_dofs, dtype=torch.float64))
+        for seed in exp.seeds:
+            # The experiment's plant stream for this seed.
+            sim = simulate(plant, oracle, ref.unsqueeze(0).expand(repeats, -1, -1),
+                           target="preview", feedback="measurement",
+                           theta0=theta0.expand(repeats, -1),
+                           plant_generator=episode_generators(seed)["plant_generator"])
+            rows += episode_rows("oracle", sim, [(name, r) for r in range(repeats)], seed,
+                                 float("nan"))
+    return rows
 
 
 def reversal_window(control: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
