@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import sys
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import torch
 from i2ris_torch.config import ConfigError, config_to_dict, load_config
 from i2ris_torch.data import DEFAULT_BENCH_CSV, load_bench_data
 from i2ris_torch.models.rbf import RBFModel
+from i2ris_torch.results import check_output_file
 from i2ris_torch.types import DOF_NAMES
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "i2ris_torch" / "assets" / "identifier"
@@ -39,6 +41,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="asset path without suffix")
     args = parser.parse_args(argv)
     try:
+        # Before the fit, so that it never ends in a failed write.
+        if args.out.endswith(("/", os.sep)) or Path(args.out).is_dir():
+            raise ValueError(f"--out {args.out}: is a folder; give an asset path without "
+                             f"suffix (e.g. {Path(args.out) / 'identifier'})")
+        check_output_file(Path(args.out).with_suffix(".pt"))
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # an OSError now, not later
         cfg = load_config(args.config, args.set)
         x, u, x_next = load_bench_data(args.data).transitions()
         # Fit and store the asset at full precision.

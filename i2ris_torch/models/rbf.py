@@ -326,6 +326,10 @@ class RBFModel(nn.Module):
             km = KMeans(n_clusters=N, random_state=seed, n_init=n_init).fit(s)
             c = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
             d_max = torch.cdist(c, c).max() if N > 1 else torch.tensor(1.0, dtype=torch.float64)
+            if not float(d_max) > 0.0:
+                # All centres on one point: zero widths, and every basis value 0/0 = NaN.
+                raise ValueError(f"DoF {d}: the {pair.shape[0]} (x, u) pairs have no spread "
+                                 "(the centres coincide); fit on data that moves the motor")
             centers[d] = c
             # Width rule of docs/method.md §3 (paper ref. [yang2018fast]): sigma = d_max/sqrt(2N).
             widths[d] = float(d_max) / math.sqrt(2.0 * N)

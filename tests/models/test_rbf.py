@@ -663,3 +663,12 @@ def test_plant_paper_preset_chases_noise(plant_runs, seed):
     reported)."""
     upd, frz, _ = plant_runs[seed]["paper"]
     assert (upd > frz).all(), (upd, frz)
+
+
+def test_fit_centers_on_data_without_spread_is_an_error():
+    """Constant bench data put every centre on one point: zero widths and NaN basis values,
+    which train/fit_identifier.py then saved as an asset."""
+    x = torch.full((40, 2), 3.0, dtype=torch.float64)
+    u = torch.zeros(40, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"^DoF 0: the 40 \(x, u\) pairs have no spread"):
+        RBFModel(2, 4).fit_centers(x, u, n_init=1)
