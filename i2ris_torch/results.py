@@ -176,6 +176,25 @@ def check_thread_count(threads: int, arg: str = "--threads") -> int:
     return threads
 
 
+#: Figure formats of matplotlib's default backends, by file suffix.
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff",
+                   ".webp")
+
+
+def check_figure_file(path: str | Path, arg: str = "--out") -> Path:
+    """:func:`check_output_file` for a figure: also a suffix matplotlib writes. Without one,
+    matplotlib writes ``<path>.png`` beside the name given, and a script reported the name.
+
+    Raises:
+        ValueError: one line naming ``arg``.
+    """
+    p = check_output_file(path, arg)
+    if p.suffix.lower() not in FIGURE_SUFFIXES:
+        raise ValueError(f"{arg} {p}: give a figure file ending in one of "
+                         f"{', '.join(FIGURE_SUFFIXES)}")
+    return p
+
+
 def check_output_file(path: str | Path, arg: str = "--out") -> Path:
     """``path`` as a file that a script can write when it has finished, checked before the
     work starts, so that a long benchmark never ends in a failed write.

@@ -275,3 +275,19 @@ def test_plot_plant_draws_the_shipped_plant(tmp_path):
     spec.loader.exec_module(module)
     out = module.draw(None, tmp_path / "plant.png")
     assert out.is_file() and out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args", [["--num-points", "1"], ["--out", "{tmp}"],
+                                  ["--out", "{tmp}/figure.xyz"], ["--out", "{tmp}/figure"]],
+                         ids=["one point", "a folder", "unknown format", "no suffix"])
+def test_plot_references_checks_its_arguments_first(tmp_path, capsys, args):
+    """One line and exit 2 before anything is drawn; matplotlib wrote `<name>.png` for a name
+    without a suffix, and the script reported the name."""
+    spec = importlib.util.spec_from_file_location("train_plot_references",
+                                                  ROOT / "train" / "plot_references.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main([a.format(tmp=tmp_path) for a in args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("plot_references: --") and "\n" not in err
+    assert list(tmp_path.iterdir()) == []

@@ -33,6 +33,7 @@ from i2ris_torch.models.hysteresis import (  # noqa: E402
     triangle_sweep,
 )
 from i2ris_torch.models.plant import I2RISPlant  # noqa: E402
+from i2ris_torch.results import check_figure_file  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(ROOT / "docs" / "hysteresis_loops.png"))
     args = parser.parse_args(argv)
     try:
-        path = draw(args.bench, Path(args.out))
+        path = draw(args.bench, check_figure_file(args.out))
     except (ValueError, OSError, KeyError) as err:
         print(f"plot_hysteresis: {err}", file=sys.stderr)
         return 2

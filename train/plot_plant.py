@@ -18,6 +18,7 @@ import torch  # noqa: E402
 
 from i2ris_torch.data import DOF_NAMES, load_bench_data  # noqa: E402
 from i2ris_torch.models.plant import I2RISPlant  # noqa: E402
+from i2ris_torch.results import check_figure_file  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(ROOT / "docs" / "plant_fit.png"))
     args = parser.parse_args(argv)
     try:
-        path = draw(args.data, Path(args.out))
+        path = draw(args.data, check_figure_file(args.out))
     except (ValueError, OSError) as err:
         print(f"plot_plant: {err}", file=sys.stderr)
         return 2

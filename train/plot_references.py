@@ -19,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from i2ris_torch.results import check_figure_file  # noqa: E402
 from i2ris_torch.trajectories import (  # noqa: E402
     SUITE_NAMES,
     reference_stats,
@@ -85,8 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-points", type=int, default=200)
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "generalization_suite.png")
     args = ap.parse_args(argv)
-    print(table(args.num_points))
-    print(f"wrote {draw(args.num_points, args.out)}")
+    try:
+        if args.num_points < 2:
+            raise ValueError(f"--num-points {args.num_points}: must be >= 2")
+        check_figure_file(args.out)
+        print(table(args.num_points))
+        print(f"wrote {draw(args.num_points, args.out)}")
+    except (ValueError, OSError) as err:
+        print(f"plot_references: {err}", file=sys.stderr)
+        return 2
     return 0
 
 
