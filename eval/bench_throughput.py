@@ -26,6 +26,17 @@ WARMUP = 5  # steps of every run left out of the controller's median (compilatio
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status (1, with one line, where the
+    measurement itself fails, e.g. a --batches too large for the memory)."""
+    try:
+        return _main(argv)
+    except (RuntimeError, MemoryError) as err:
+        text = str(err).strip()
+        print(f"error: {text.splitlines()[0] if text else type(err).__name__}", file=sys.stderr)
+        return 1
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/tuned.yaml")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 25, 256, 1024])

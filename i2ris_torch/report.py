@@ -133,8 +133,10 @@ def results_markdown(
               "skipped identifier updates |", "|---|---|---|---|---|---|"]
     for ctrl in dict.fromkeys(r["controller"] for r in rows):
         sel = [s for s in summ if s["controller"] == ctrl]
-        wp = max(s["ratio_pitch"].mean for s in sel)
-        wy = max(s["ratio_yaw"].mean for s in sel)
+        # np.max, not max(): a NaN ratio is reported as the worst, whatever the row order
+        # (Python's max returns NaN or skips it depending on where it stands).
+        wp = float(np.max([s["ratio_pitch"].mean for s in sel]))
+        wy = float(np.max([s["ratio_yaw"].mean for s in sel]))
         ess_values = np.array([s["ess_mean"].mean for s in sel], dtype=float)
         # MPC has no ESS: all NaN (np.nanmean would warn "Mean of empty slice").
         ess = np.nanmean(ess_values) if np.isfinite(ess_values).any() else float("nan")

@@ -27,6 +27,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError, OSError) as err:
         print(f"make_bench_data: {err}", file=sys.stderr)
         return 2
+    except MemoryError:  # e.g. bench.rate_hz=1e12: trillions of samples
+        print("make_bench_data: the bench data does not fit in memory (bench.rate_hz and the "
+              "sweep's duration set the number of samples)", file=sys.stderr)
+        return 2
     print(f"wrote {path}")
     return 0
 
