@@ -68,9 +68,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         cfg = load_config(args.config)
-        # The run's own checks: zero process noise would leave every ratio NaN after all
-        # the episodes ran.
-        validate_config(cfg, args.config)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -82,6 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     if not on_cpu:
         print(f"error: {args.config}: experiment.device {exp.device!r}: the oracle bound runs "
               "on the CPU only (its noise streams would not be that device's)", file=sys.stderr)
+        return 2
+    try:
+        # The run's own checks: zero process noise would leave every ratio NaN after all
+        # the episodes ran.
+        validate_config(cfg, args.config)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
     repeats = exp.repeats if args.repeats is None else args.repeats
     if repeats < 1:
