@@ -780,6 +780,11 @@ def _check_controller_names(exp: ExperimentConfig, prefix: str) -> None:
     # results.csv, the report and --resume key every episode by controller name.
     first: dict[str, int] = {}
     for i, spec in enumerate(exp.controllers):
+        # An empty name left results.csv's controller column blank, and a '/' splits the
+        # TensorBoard tags track/<controller>/... into more levels.
+        if not spec.name.strip() or any(c in spec.name for c in "/\\\0"):
+            raise ConfigError(f"must be a plain, non-empty name (no '/' or '\\'), got "
+                              f"{spec.name!r}", key=f"{prefix}.controllers[{i}].name")
         if spec.name in first:
             raise ConfigError(
                 f"duplicate controller name {spec.name!r} (also in "

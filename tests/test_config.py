@@ -82,6 +82,9 @@ def test_unknown_top_level_section(tmp_path):
         ("experiment.seeds=[9223372036854775808]", "experiment.seeds"),
         ("bench.seed=9223372036854775808", "bench.seed"),
         ("experiment.num_points=1000000000000", "experiment.num_points"),
+        # An empty name left results.csv's controller column blank; '/' splits TensorBoard tags.
+        ("experiment.controllers=[{name: '', type: mppi}]", "experiment.controllers[0].name"),
+        ("experiment.controllers=[{name: a/b, type: mppi}]", "experiment.controllers[0].name"),
         ("experiment.repeats=0", "experiment.repeats"),
         ("experiment.references=[]", "experiment.references"),
         ("experiment.controllers=[]", "experiment.controllers"),

@@ -24,13 +24,15 @@ refined twice around the best one, for ``rounds`` sweeps; ties go to the smaller
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from ..config import ControlLimits
 from ..models.hysteresis import HysteresisPlant
 from ..models.plant import I2RISPlant
-from ..types import ControlResult
+from ..types import ControlResult, require_tensor, whole_number
 
 __all__ = ["PlantOracle"]
 
@@ -61,12 +63,16 @@ class PlantOracle:
         if getattr(getattr(plant, "cfg", None), "disturbance", None) != "output":
             raise ValueError("PlantOracle needs a plant in the output form "
                              "(plant.disturbance: output)")
+        grid, rounds = whole_number("grid", grid), whole_number("rounds", rounds)
         if grid < 3 or grid % 2 == 0:
             raise ValueError(f"grid must be an odd integer >= 3, got {grid}")
         if rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {rounds}")
-        if reach < 1.0:
-            raise ValueError(f"reach must be >= 1 (increments), got {reach}")
+        if (isinstance(reach, bool) or not isinstance(reach, int | float)
+                or not 1.0 <= reach < math.inf):  # a NaN reach gave NaN increments
+            raise ValueError(f"reach must be a finite number >= 1 (increments), got {reach!r}")
+        if limits is not None and not isinstance(limits, ControlLimits):
+            raise TypeError(f"limits must be a ControlLimits, got {type(limits).__name__}")
         self.plant: I2RISPlant | HysteresisPlant = plant
         self.limits = ControlLimits() if limits is None else limits
         self.grid, self.rounds, self.reach = grid, rounds, reach
@@ -87,8 +93,17 @@ class PlantOracle:
         """The increment whose noise-free output is closest to ``target``'s next point."""
         lim = self.limits
         th0 = self.plant.theta.double()
-        ref = (target[:, 0] if target.ndim == 3 else target).to(th0)  # (B, D)
         B, D = th0.shape
+        if B == 0:
+            raise ValueError("call plant.reset(batch_size, ...) before the oracle")
+        require_tensor("x", x)
+        require_tensor("target", target)
+        if target.shape not in ((B, D), (B, target.shape[1] if target.ndim == 3 else -1, D)):
+            raise ValueError(f"target must have shape ({B}, {D}) or ({B}, H, {D}) for the "
+                             f"plant's {B} episodes, got {tuple(target.shape)}")
+        ref = (target[:, 0] if target.ndim == 3 else target).to(th0)  # (B, D)
+        if not bool(torch.isfinite(ref).all()):
+            raise ValueError("target contains NaN or inf")
         a = lim.max_increment
         u = th0.new_zeros(B, D)
         steps = torch.linspace(-1.0, 1.0, self.grid, dtype=th0.dtype, device=th0.device)

@@ -109,3 +109,33 @@ def test_script_rejects_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("error:") for line in err)
     assert "nope" in err[2]
+
+
+@pytest.mark.parametrize("kw, error, match", [
+    ({"reach": math.nan}, ValueError, "reach must be a finite number >= 1"),
+    ({"reach": math.inf}, ValueError, "reach must be a finite number >= 1"),
+    ({"grid": 401.0}, TypeError, "grid must be an integer"),
+    ({"rounds": 1.5}, TypeError, "rounds must be an integer"),
+    ({"limits": {"max_increment": 0.2}}, TypeError, "limits must be a ControlLimits"),
+])
+def test_bad_settings_are_refused_at_construction(kw, error, match):
+    """A NaN reach gave NaN increments that would have gone to the plant."""
+    plant = I2RISPlant.pretrained()
+    with pytest.raises(error, match=f"^{match}"):
+        PlantOracle(plant, **kw)
+
+
+def test_bad_targets_and_an_unreset_plant_are_errors():
+    plant = I2RISPlant.pretrained()
+    oracle = PlantOracle(plant)
+    with pytest.raises(ValueError, match=r"^call plant\.reset"):
+        oracle(torch.zeros(2, 2), torch.ones(2, 2))
+    plant.reset(2)
+    for target, match in ((torch.zeros(3, 2), "target must have shape"),
+                          (torch.zeros(2, 3), "target must have shape"),
+                          (torch.full((2, 2), math.nan), "target contains NaN or inf")):
+        with pytest.raises(ValueError, match=f"^{match}"):
+            oracle(torch.zeros(2, 2), target)
+    with pytest.raises(TypeError, match=r"^target must be a torch\.Tensor"):
+        oracle(torch.zeros(2, 2), [[0.0, 0.0], [0.0, 0.0]])
+    assert oracle(torch.zeros(2, 2), torch.ones(2, 5, 2)).u.shape == (2, 2)
