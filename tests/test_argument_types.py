@@ -151,3 +151,24 @@ def test_resolve_references_names_must_be_strings_and_unique(tmp_path):
                header="pitch,yaw", comments="")
     with pytest.raises(ValueError, match=r"^reference 'star' is named twice"):
         resolve_references(["star", str(csv)], 10)  # the file's stem is a built-in's name
+
+
+def test_quadratic_cost_names_bad_weights_states_and_targets():
+    from i2ris_torch.control.cost import QuadraticCost
+
+    z = torch.zeros(4, 5, 2)
+    cases = [
+        (lambda: QuadraticCost(torch.ones(3))(z, z, z), ValueError,
+         r"^state_weight has 3 entries but the states have D=2$"),
+        (lambda: QuadraticCost()(z, z, torch.zeros(4, 3, 2)), ValueError,
+         r"^targets must broadcast to the states' shape \(4, 5, 2\), got \(4, 3, 2\)$"),
+        (lambda: QuadraticCost()(torch.zeros(2), torch.zeros(2), torch.zeros(2)), ValueError,
+         r"^states must have shape \(\.\.\., H, D\)"),
+        (lambda: QuadraticCost()([[0.0]], z, z), TypeError, r"^states must be a torch\.Tensor"),
+        (lambda: QuadraticCost("a"), TypeError, r"^state_weight must be a number or a \(D,\)"),
+    ]
+    for call, error, match in cases:
+        with pytest.raises(error, match=match):
+            call()
+    # Broadcast targets (held over the horizon, one per episode) and per-DoF weights stay valid.
+    assert QuadraticCost(torch.ones(2))(z, z, torch.zeros(4, 1, 2)).shape == (4, 2)

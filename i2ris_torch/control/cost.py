@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from ..config import CostConfig
+from ..types import require_tensor
 
 __all__ = ["QuadraticCost"]
 
@@ -51,7 +52,11 @@ class QuadraticCost(nn.Module):
         ):
             # float64 so that a float64 cost gets the exact weights (cast to the states' dtype
             # on use); .float()/.double() on the module convert them like any buffer.
-            t = torch.as_tensor(value, dtype=torch.float64)
+            try:
+                t = torch.as_tensor(value, dtype=torch.float64)
+            except (TypeError, ValueError, RuntimeError):
+                raise TypeError(f"{name} must be a number or a (D,) tensor, got "
+                                f"{value!r}") from None
             if t.ndim > 1 or not torch.isfinite(t).all() or (t < 0).any():
                 raise ValueError(
                     f"{name} must be a finite non-negative scalar or (D,) tensor, got {value!r}"
@@ -85,12 +90,31 @@ class QuadraticCost(nn.Module):
         """
         # Static under compile (no graph op): a wrong horizon would sum silently, and integer
         # states would cast the weights to integers (0.2 -> 0).
+        if not (isinstance(states, Tensor) and isinstance(controls, Tensor)
+                and isinstance(targets, Tensor)):
+            for name, value in (("states", states), ("controls", controls),
+                                ("targets", targets)):
+                require_tensor(name, value)
+        if states.ndim < 2:
+            raise ValueError(f"states must have shape (..., H, D), got {tuple(states.shape)}")
         if states.shape[-2:] != controls.shape[-2:]:
             raise ValueError(f"states and controls must have the same (H, D), got "
                              f"{tuple(states.shape)} and {tuple(controls.shape)}")
         if not (states.is_floating_point() and controls.is_floating_point()):
             raise TypeError(f"states and controls must be floating-point, got {states.dtype} "
                             f"and {controls.dtype}")
+        D = states.shape[-1]
+        for name in ("state_weight", "control_weight", "terminal_weight"):
+            n = getattr(self, name).numel()
+            if n not in (1, D):
+                raise ValueError(f"{name} has {n} entries but the states have D={D}")
+        try:
+            joint = torch.broadcast_shapes(states.shape, targets.shape)
+        except RuntimeError:
+            joint = None
+        if joint != states.shape:
+            raise ValueError(f"targets must broadcast to the states' shape {tuple(states.shape)},"
+                             f" got {tuple(targets.shape)}")
         err = states - targets  # (..., H, D)
         q = self.state_weight.to(states.dtype)
         r = self.control_weight.to(states.dtype)
