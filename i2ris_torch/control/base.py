@@ -28,6 +28,7 @@ __all__ = [
     "GeneratorLike",
     "check_generator_like",
     "Solution",
+    "check_cost_value",
     "finite_flags",
     "per_dof_cost",
     "project_controls",
@@ -123,6 +124,7 @@ def per_dof_cost(cost: Tensor, shape: Sequence[int]) -> Tensor:
     Returns:
         ``(..., D)`` cost (a view when broadcast).
     """
+    check_cost_value(cost)
     shape = tuple(shape)
     if cost.shape == shape[:-1]:
         return cost.unsqueeze(-1).expand(shape)
@@ -132,6 +134,21 @@ def per_dof_cost(cost: Tensor, shape: Sequence[int]) -> Tensor:
             f"got {tuple(cost.shape)}"
         )
     return cost
+
+
+def check_cost_value(cost: object) -> None:
+    """Raise a ``TypeError`` unless the cost module returned a floating-point tensor.
+
+    Static under compile (type and dtype are known while tracing): no graph op. Without it a
+    float return fails inside the controllers on a missing ``.shape``, and an integer tensor
+    in the softmin's exponent or in autograd, with messages that do not name the cost.
+    """
+    if not isinstance(cost, Tensor):
+        raise TypeError("cost(states, controls, targets) must return a tensor, got "
+                        f"{type(cost).__name__}")
+    if not cost.is_floating_point():
+        raise TypeError("cost(states, controls, targets) must return a floating-point "
+                        f"tensor, got {cost.dtype}")
 
 
 def shift_warm_start(U: Tensor) -> Tensor:
@@ -271,6 +288,9 @@ class ControllerBase(nn.Module, ABC):
         super().__init__()
         if not callable(dynamics):
             raise ValueError("dynamics must be callable as dynamics(x, u) -> x_next")
+        if not callable(cost):
+            raise ValueError("cost must be callable as cost(states, controls, targets) -> "
+                             f"(..., D) or (...,), got {type(cost).__name__}")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         if not isinstance(limits, ControlLimits):

@@ -65,6 +65,7 @@ from .base import (
     ControllerBase,
     GeneratorLike,
     Solution,
+    check_cost_value,
     project_controls,
     running_sum,
     shift_warm_start,
@@ -134,6 +135,10 @@ class GradientMPC(ControllerBase):
     with ``torch.autograd.grad`` with respect to the decision variable only, so no ``.grad``
     is written to the model's parameters and no graph outlives a call. Works under an outer
     ``torch.no_grad()`` or ``torch.inference_mode()``; returned tensors are detached.
+    Where the model or the cost is NaN or inf at every point a solver tries, that problem
+    keeps its start sequence (the shifted warm start, or hold) and its ``cost`` is NaN:
+    nothing raises mid-run and no NaN control is returned, like MPPI's ``all_invalid``
+    fallback; check ``torch.isfinite(result.cost)`` where a model may diverge.
     With ``cfg.compile`` the start, iteration-block and finish graphs of the parallel line
     search (or, with ``parallel_line_search=False``, the objective-and-gradient evaluation
     and the L-BFGS direction) run through :class:`~.compiled.CompiledFunction` (plain
@@ -527,5 +532,6 @@ class GradientMPC(ControllerBase):
         if self._cost_is_joint is None:
             with torch.no_grad():
                 c = self.cost(self.rollout(x, U), U, targets)
+            check_cost_value(c)
             self._cost_is_joint = c.ndim == 1
         return self._cost_is_joint

@@ -594,8 +594,12 @@ def torch_lbfgs(
     opt.step(closure)
     state = opt.state[P]
     B = x0.shape[0]
-    value, grad = fun(P)
+    # A non-finite objective makes the shared step, and so every row, NaN: rows that left the
+    # finite numbers keep their start, as the batched solvers never accept a non-finite point.
+    X = P.detach()
+    X = torch.where(torch.isfinite(X).all(-1, keepdim=True), X, x0.detach())
+    value, grad = fun(X)
     iters = torch.full((B,), int(state.get("n_iter", 0)), dtype=torch.long, device=x0.device)
     evals = torch.full((B,), int(state.get("func_evals", 0)), dtype=torch.long,
                        device=x0.device)
-    return BatchedOptimResult(P.detach(), value, grad, iters, evals)
+    return BatchedOptimResult(X, value, grad, iters, evals)

@@ -235,6 +235,42 @@ def test_per_dof_cost_broadcasts_a_joint_cost():
         per_dof_cost(torch.zeros(3, 4), (3, 2))
 
 
+class _FloatCost(nn.Module):
+    def forward(self, states, controls, targets):
+        return 1.0
+
+
+class _IntegerCost(nn.Module):
+    def forward(self, states, controls, targets):
+        return (states - targets).pow(2).sum(-2).long()
+
+
+@pytest.mark.parametrize("make", [
+    lambda cost: MPPI(LinearModel(), MPPIConfig(num_samples=8, horizon=H, compile=False),
+                      cost=cost),
+    lambda cost: GradientMPC(LinearModel(), eager_cfg(horizon=H, max_iterations=3), cost=cost),
+], ids=["mppi", "mpc"])
+@pytest.mark.parametrize(("cost", "message"), [
+    (_FloatCost(), "must return a tensor, got float"),
+    (_IntegerCost(), "must return a floating-point tensor, got torch.int64"),
+], ids=["float", "int64"])
+def test_a_cost_of_the_wrong_type_is_named(make, cost, message):
+    """Before: AttributeError (no ``.shape``/``.ndim``) for a float, and an overflow in the
+    softmin or 'does not require grad' for an integer tensor."""
+    ctrl = make(cost)
+    ctrl.reset(2)
+    x = torch.zeros(2, D, dtype=F64)
+    with pytest.raises(TypeError, match=r"cost\(states, controls, targets\) " + message):
+        ctrl(x, torch.ones(2, D, dtype=F64), generator=torch.Generator().manual_seed(0))
+
+
+def test_a_cost_that_is_not_callable_is_refused_at_construction():
+    with pytest.raises(ValueError, match="cost must be callable .* got int"):
+        MPPI(LinearModel(), MPPIConfig(compile=False), cost=5)
+    with pytest.raises(ValueError, match="cost must be callable .* got int"):
+        GradientMPC(LinearModel(), eager_cfg(), cost=5)
+
+
 def test_evaluate_objective_of_joint_and_per_dof_costs():
     class Joint(nn.Module):
         def forward(self, states, controls, targets):

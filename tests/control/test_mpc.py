@@ -561,3 +561,26 @@ def test_rolled_increments_equal_diff_bit_for_bit(shape, dim, dtype):
     (g_rolled,) = torch.autograd.grad((torch.sin(rolled) * W).sum(), P)
     (g_plain,) = torch.autograd.grad((torch.sin(plain) * W).sum(), P)
     assert torch.equal(g_rolled, g_plain)
+
+
+class _NaNModel(nn.Module):
+    """A model that is NaN for every input (a diverged identifier, a user's bug)."""
+
+    def forward(self, x, u):
+        return x + u * float("nan")
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "torch_lbfgs", "adam"])
+@pytest.mark.parametrize("parallel", [True, False])
+def test_a_model_that_is_nan_everywhere_keeps_the_start_and_reports_a_nan_cost(optimizer,
+                                                                               parallel):
+    """No NaN reaches the plant: every solver keeps the start sequence where no trial point
+    is finite (before, ``torch_lbfgs`` stepped into NaN controls)."""
+    mpc = GradientMPC(_NaNModel(), eager_cfg(horizon=5, max_iterations=5, optimizer=optimizer,
+                                             parallel_line_search=parallel, hold_start=False))
+    mpc.reset(2)
+    mpc.U.fill_(0.001)
+    res = mpc(torch.zeros(2, 2), torch.ones(2, 2))
+    assert torch.equal(res.u, torch.full((2, 2), 0.001))
+    assert torch.isnan(res.cost).all()
+    assert torch.isfinite(mpc.U).all()
