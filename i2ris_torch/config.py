@@ -68,6 +68,12 @@ class ConfigError(ValueError):
 SEED_LIMIT = 2**63
 
 
+#: Longest horizon (steps) a controller config accepts. The rollouts are Python loops over the
+#: horizon, unrolled into the compiled graphs, and the paper's horizon is 20; at 1e9 the MPC
+#: ran out of memory with no message. Also the longest L-BFGS history.
+HORIZON_LIMIT = 1000
+
+
 def _num(default: float | int | None, **bounds: float) -> Any:
     """A numeric field with bounds (``gt``, ``ge``, ``lt``, ``le``) kept in its metadata."""
     return field(default=default, metadata=bounds)
@@ -191,10 +197,14 @@ class NoiseConfig(_Validated):
 
     Process noise ``W_k ~ N(0, process_coeff·|x_model|)`` [deg^2] (the paper's ``Q_k``), camera
     noise ``V_k ~ N(0, camera_var)`` [deg^2].
+
+    The upper bounds (5000x and 1e6x the paper's values) keep the noise a tracking problem:
+    at either bound its std already exceeds the ±40° workspace, and far beyond it
+    (``process_coeff`` 1e30) the identifier's measurement variance overflows float32 mid-run.
     """
 
-    process_coeff: float = _num(0.02, ge=0.0)
-    camera_var: float = _num(0.01, ge=0.0)
+    process_coeff: float = _num(0.02, ge=0.0, le=100.0)
+    camera_var: float = _num(0.01, ge=0.0, le=1e4)
 
 
 @dataclass(frozen=True)
@@ -454,13 +464,15 @@ class MPPIConfig(_Validated):
     """
 
     num_samples: int = _num(20, ge=1)
-    horizon: int = _num(20, ge=1)
+    horizon: int = _num(20, ge=1, le=HORIZON_LIMIT)
     temperature: float = _num(0.01, gt=0.0)
     noise_std: float = _num(0.005, gt=0.0)
     sampling: Literal["random_walk", "gaussian"] = "random_walk"
     adaptive_temperature: bool = False
     target_ess_fraction: float = _num(0.1, gt=0.0, le=1.0)
-    temperature_iterations: int = _num(12, ge=1)
+    # Bisection halvings: past the 53 bits of a float64 mantissa they change nothing, and a
+    # count of 1e9 never finished.
+    temperature_iterations: int = _num(12, ge=1, le=64)
     include_nominal: bool = False
     compile: bool = True
     compile_mode: CompileMode = "auto"
@@ -529,13 +541,13 @@ class MPCConfig(_Validated):
     bit-reproducible in compiled CPU code (docs/method.md §11, trap 15).
     """
 
-    horizon: int = _num(20, ge=1)
+    horizon: int = _num(20, ge=1, le=HORIZON_LIMIT)
     optimizer: Literal["lbfgs", "torch_lbfgs", "adam"] = "lbfgs"
     max_iterations: int = _num(100, ge=1)
     tolerance_grad: float = _num(1e-7, ge=0.0)
     tolerance_change: float = _num(1e-9, ge=0.0)
     learning_rate: float = _num(0.01, gt=0.0)
-    history_size: int = _num(10, ge=1)
+    history_size: int = _num(10, ge=1, le=HORIZON_LIMIT)
     max_step: float = _num(0.5, ge=0.0)
     per_dof: bool = True
     compile: bool = True

@@ -40,6 +40,15 @@ __all__ = ["build_plant", "build_model", "build_controller", "build_loop", "Loop
 _RBF_FIT_KEYS = ("num_basis", "ridge", "kmeans_seed", "kmeans_n_init")
 
 
+def _require(name: str, value: object, kind: type) -> None:
+    """A ``TypeError`` naming the argument: a plain dict (a config not loaded through
+    :func:`~.config.load_config` or :func:`~.config.from_dict`) failed before with an
+    AttributeError from deep inside."""
+    if not isinstance(value, kind):
+        raise TypeError(f"{name} must be a {kind.__name__} (config.load_config or "
+                        f"config.from_dict builds one), got {type(value).__name__}")
+
+
 def _bench_data(cfg: RunConfig) -> Any:
     """The bench data of ``cfg.plant.bench_data``: a shipped CSV or generated from
     ``cfg.bench``."""
@@ -73,6 +82,7 @@ def _build_hysteresis_plant(cfg: RunConfig, kwargs: dict[str, Any]) -> Hysteresi
 def run_dtype(cfg: RunConfig) -> torch.dtype:
     """The dtype of the models and controllers of a run (``experiment.dtype``); the plant
     always runs in float64."""
+    _require("cfg", cfg, RunConfig)
     return torch.float64 if cfg.experiment.dtype == "float64" else torch.float32
 
 
@@ -82,6 +92,7 @@ def build_plant(cfg: RunConfig) -> I2RISPlant | HysteresisPlant:
     the configured bench data with ``cfg.gmr``. ``gmr_hysteresis``: a
     :class:`~i2ris_torch.models.hysteresis.HysteresisPlant` (same ``Plant`` protocol, same
     ``motor_angle_for``), shipped or fitted likewise."""
+    _require("cfg", cfg, RunConfig)
     kwargs: dict[str, Any] = {"noise": cfg.noise, "limits": cfg.limits}
     if cfg.plant.model == "gmr_hysteresis":
         return _build_hysteresis_plant(cfg, kwargs)
@@ -109,6 +120,7 @@ def build_model(cfg: RunConfig) -> RBFModel:
     start-up (~1.5 s per process, most of it the import). A coupled model (``rbf.coupled``,
     docs/method.md §10) or another ``plant.bench_data`` is always fitted on the configured
     bench data."""
+    _require("cfg", cfg, RunConfig)
     from .data import DEFAULT_BENCH_CSV, load_bench_data
 
     if cfg.rbf.coupled or cfg.plant.bench_data != "default":
@@ -143,6 +155,8 @@ def _with_overrides(base: Any, overrides: dict[str, Any]) -> Any:
 def build_controller(spec: ControllerSpec, cfg: RunConfig, dynamics: nn.Module) -> ControllerBase:
     """MPPI or GradientMPC on ``dynamics`` with the run's cost, limits and the spec's
     overrides."""
+    _require("spec", spec, ControllerSpec)
+    _require("cfg", cfg, RunConfig)
     cost = QuadraticCost.from_config(cfg.cost)
     if spec.type == "mppi":
         from .control.mppi import MPPI
@@ -181,6 +195,8 @@ def build_loop(spec: ControllerSpec, cfg: RunConfig, model: RBFModel,
     ``spec.model == "adaptive"``: a fresh :class:`RBFIdentifier` on ``model`` (its own
     per-episode filter state); ``"frozen"``: ``model`` itself, at its fitted prior weights.
     """
+    _require("spec", spec, ControllerSpec)
+    _require("cfg", cfg, RunConfig)
     model = model.to(device=device, dtype=dtype)
     identifier: RBFIdentifier | None = None
     dynamics: nn.Module

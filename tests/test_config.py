@@ -82,6 +82,14 @@ def test_unknown_top_level_section(tmp_path):
         ("experiment.seeds=[9223372036854775808]", "experiment.seeds"),
         ("bench.seed=9223372036854775808", "bench.seed"),
         ("experiment.num_points=1000000000000", "experiment.num_points"),
+        # Before: the MPC was OOM-killed with no message, the bisection never finished, and
+        # the identifier's variance overflowed float32 mid-run with a message naming no key.
+        ("mpc.horizon=1000000000", "mpc.horizon"),
+        ("mppi.horizon=1001", "mppi.horizon"),
+        ("mpc.history_size=100000", "mpc.history_size"),
+        ("mppi.temperature_iterations=1000000000", "mppi.temperature_iterations"),
+        ("noise.process_coeff=1e30", "noise.process_coeff"),
+        ("noise.camera_var=1e30", "noise.camera_var"),
         # An empty name left results.csv's controller column blank; '/' splits TensorBoard tags.
         ("experiment.controllers=[{name: '', type: mppi}]", "experiment.controllers[0].name"),
         ("experiment.controllers=[{name: a/b, type: mppi}]", "experiment.controllers[0].name"),

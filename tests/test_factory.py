@@ -3,6 +3,7 @@ frozen" decided in one place (``build_loop``)."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from i2ris_torch.config import ControllerSpec, load_config
@@ -105,3 +106,19 @@ def test_adaptive_or_frozen_is_one_decision():
         ident.update(x, u, x + 3.0)
     assert not torch.allclose(ident(x, u), before)
     assert torch.equal(model(x, u), before)
+
+
+def test_factory_functions_name_a_config_passed_as_a_dict():
+    """Before: AttributeError ('dict' object has no attribute ...) from inside."""
+    from i2ris_torch import factory
+    from i2ris_torch.config import RunConfig
+
+    cfg = RunConfig()
+    spec = cfg.experiment.controllers[0]
+    for call, name in ((lambda: factory.run_dtype({}), "cfg"),
+                       (lambda: factory.build_plant(None), "cfg"),
+                       (lambda: factory.build_model({"rbf": {}}), "cfg"),
+                       (lambda: factory.build_controller({"type": "mppi"}, cfg, None), "spec"),
+                       (lambda: factory.build_controller(spec, {}, None), "cfg")):
+        with pytest.raises(TypeError, match=f"^{name} must be a "):
+            call()

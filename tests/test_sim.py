@@ -109,3 +109,24 @@ def test_bad_arguments_name_themselves():
         args = {"reference": ref, **kwargs}
         with pytest.raises(ValueError, match=words):
             simulate(plant, _controller("mppi"), args.pop("reference"), **args)
+
+
+@pytest.mark.parametrize(("kwargs", "error", "message"), [
+    ({"plant": None}, TypeError, "plant must satisfy the i2ris_torch.types.Plant protocol, "
+                                 "got NoneType"),
+    ({"controller": None}, TypeError, "controller must satisfy the i2ris_torch.types.Controller "
+                                      "protocol, got NoneType"),
+    ({"identifier": 5}, TypeError, "identifier must satisfy the i2ris_torch.types.Identifier "
+                                   "protocol, got int"),
+    ({"estimator": "kalman"}, TypeError, "estimator must be a TipAngleEstimator or None, got str"),
+    ({"on_step": 5}, TypeError, r"on_step must be callable as on_step\(k\) or None, got int"),
+    ({"dropout_rate": "0.1"}, TypeError, r"dropout_rate must be a number in \[0, 1\), got '0.1'"),
+])
+def test_simulate_names_an_argument_of_the_wrong_kind(kwargs, error, message):
+    """Before: AttributeError from inside (``on_step=5`` only after the first step)."""
+    args = {"plant": LinearPlant(GAIN), "controller": _controller("mpc")}
+    args.update(kwargs)
+    ref = torch.zeros(1, 3, 2, dtype=torch.float64)
+    rest = {k: v for k, v in args.items() if k not in ("plant", "controller")}
+    with pytest.raises(error, match=message):
+        simulate(args["plant"], args["controller"], ref, **rest)
