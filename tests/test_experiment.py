@@ -26,6 +26,9 @@ SHORT = [
     "experiment.seeds=[99]",
     "mppi.compile=false",
     "mpc.compile=false",
+    # The paper's 100 eager L-BFGS iterations took most of a shortened paper.yaml (1.4 s per
+    # solve); 10, as in smoke.yaml, still run every part of the solver.
+    "mpc.max_iterations=10",
     "experiment.tensorboard=false",
     "experiment.figures=false",
 ]

@@ -288,7 +288,8 @@ def test_realistic_config_runs_shortened(tmp_path):
 
     cfg = load_config(ROOT / "configs" / "realistic.yaml", [
         "experiment.num_points=8", "experiment.repeats=1", "experiment.references=[star]",
-        "mppi.compile=false", "mpc.compile=false", "experiment.timing_episodes=0",
+        "mppi.compile=false", "mpc.compile=false", "mpc.max_iterations=10",
+        "experiment.timing_episodes=0",
         "experiment.tensorboard=false", "experiment.figures=false",
     ])
     assert cfg.plant.model == "gmr_hysteresis" and cfg.rbf.coupled
