@@ -24,11 +24,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from numbers import Real
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+
+from ..types import whole_number
 
 __all__ = ["GaussianMixtureRegression"]
 
@@ -80,6 +83,10 @@ class GaussianMixtureRegression(nn.Module):
         data_std: Tensor | np.ndarray | None = None,
     ) -> None:
         super().__init__()
+        if isinstance(means, Tensor) and not means.dtype.is_floating_point:
+            # The buffers take the dtype of ``means``: integer buffers would truncate the
+            # derived precisions and regression matrices to whole numbers.
+            raise TypeError(f"means must be a floating-point tensor, got {means.dtype}")
         dtype = means.dtype if isinstance(means, Tensor) else torch.get_default_dtype()
         device = means.device if isinstance(means, Tensor) else None
         opts: dict[str, Any] = {"dtype": dtype, "device": device}
@@ -93,7 +100,8 @@ class GaussianMixtureRegression(nn.Module):
             raise ValueError(f"weights must have shape ({k},), got {tuple(w.shape)}")
         if cov.shape != (k, d, d):
             raise ValueError(f"covariances must have shape ({k}, {d}, {d}), got {tuple(cov.shape)}")
-        if not isinstance(input_dim, int) or not 1 <= input_dim < d:
+        input_dim = whole_number("input_dim", input_dim)
+        if not 1 <= input_dim < d:
             raise ValueError(f"input_dim must be an integer in [1, {d - 1}], got {input_dim!r}")
         m0 = torch.zeros(d, **opts) if data_mean is None else torch.as_tensor(data_mean, **opts)
         s0 = torch.ones(d, **opts) if data_std is None else torch.as_tensor(data_std, **opts)
@@ -146,7 +154,9 @@ class GaussianMixtureRegression(nn.Module):
         """
         for name in ("weights", "means", "covariances", "data_mean", "data_std"):
             t = state.get(name) if isinstance(state, Mapping) else None
-            if isinstance(t, Tensor) and t.is_floating_point() and not torch.isfinite(t).all():
+            if isinstance(t, Tensor) and not t.is_floating_point():
+                raise ValueError(f"GMR buffer {name!r} must be a floating tensor, got {t.dtype}")
+            if isinstance(t, Tensor) and not torch.isfinite(t).all():
                 raise ValueError(f"GMR buffer {name!r} must be finite, got non-finite values "
                                  f"(shape {tuple(t.shape)})")
         try:
@@ -180,8 +190,10 @@ class GaussianMixtureRegression(nn.Module):
             raise ValueError("GMR weights, means and covariances must be finite")
         if not (w > 0).all():
             raise ValueError("GMR weights must be positive")
-        if not (std > 0).all():
-            raise ValueError("GMR data_std must be positive")
+        if not (std > 0).all() or not torch.isfinite(std).all():
+            raise ValueError("GMR data_std must be positive and finite")
+        if not torch.isfinite(self.data_mean).all():
+            raise ValueError("GMR data_mean must be finite")
         di = self.input_dim
         cov = 0.5 * (cov + cov.transpose(-1, -2))
         s_ii, s_io = cov[:, :di, :di], cov[:, :di, di:]
@@ -196,6 +208,17 @@ class GaussianMixtureRegression(nn.Module):
         regression = s_oi @ precision  # (K, d_out, d_in)
         cond_cov = s_oo - regression @ s_io  # (K, d_out, d_out)
         cond_cov = 0.5 * (cond_cov + cond_cov.transpose(-1, -2))
+        # With S_ii positive definite the whole covariance is positive semi-definite exactly
+        # when its Schur complement C_k is; a negative eigenvalue would come out of predict as
+        # a negative variance. The tolerance admits rounding of a singular (PSD) component.
+        lowest = torch.linalg.eigvalsh(cond_cov).amin(-1)  # (K,)
+        scale = torch.diagonal(cov, dim1=-2, dim2=-1).abs().amax(-1)  # (K,)
+        bad = torch.nonzero(lowest < -1e-9 * scale).flatten().tolist()
+        if bad:
+            raise ValueError(
+                f"GMR covariances must be positive semi-definite, got component {bad[0]} with "
+                f"a conditional output variance of {float(lowest[bad[0]]):.3g}"
+            )
         self._precision_in = precision.to(dtype=dtype, device=device)
         self._log_norm = log_norm.to(dtype=dtype, device=device)
         self._regression = regression.to(dtype=dtype, device=device)
@@ -232,10 +255,20 @@ class GaussianMixtureRegression(nn.Module):
                 f"inputs and outputs must have the same number of rows, got "
                 f"{x_in.shape} and {x_out.shape}"
             )
-        if not isinstance(num_components, int) or not 1 <= num_components <= x_in.shape[0]:
+        num_components = whole_number("num_components", num_components)
+        if not 1 <= num_components <= x_in.shape[0]:
             raise ValueError(
                 f"num_components must be in [1, {x_in.shape[0]}], got {num_components!r}"
             )
+        # scikit-learn's own errors name its parameters (random_state), not these arguments.
+        seed = whole_number("seed", seed)
+        if not 0 <= seed < 2**32:
+            raise ValueError(f"seed must be in [0, 2**32), got {seed}")
+        reg_covar = gmm_kwargs.get("reg_covar", 0.0)
+        if isinstance(reg_covar, bool) or not isinstance(reg_covar, Real):
+            raise TypeError(f"reg_covar must be a number, got {reg_covar!r}")
+        if not 0.0 <= float(reg_covar) < math.inf:
+            raise ValueError(f"reg_covar must be a finite number >= 0, got {reg_covar!r}")
         data = np.concatenate([x_in, x_out], axis=1)
         mean = data.mean(axis=0)
         std = data.std(axis=0)

@@ -223,3 +223,69 @@ def test_validation_errors_name_the_argument() -> None:
         GaussianMixtureRegression(torch.tensor(w), torch.tensor(mu), torch.tensor(bad), 1)
     with pytest.raises(ValueError, match="same number of rows"):
         GaussianMixtureRegression.fit(np.zeros(10), np.zeros(11))
+
+
+def test_integer_means_are_refused_not_truncated() -> None:
+    # Before: the buffers took int64 and the input precision truncated to [0, 0].
+    with pytest.raises(TypeError,
+                       match=r"^means must be a floating-point tensor, got torch\.int64$"):
+        GaussianMixtureRegression(torch.tensor([1, 3]), torch.tensor([[0, 0], [1, 1]]),
+                                  torch.tensor([[[2, 1], [1, 2]]] * 2), 1)
+
+
+@pytest.mark.parametrize("change,error,match", [
+    ({"data_mean": [float("nan"), 0.0]}, ValueError, r"^GMR data_mean must be finite$"),
+    ({"data_mean": [0.0, float("inf")]}, ValueError, r"^GMR data_mean must be finite$"),
+    ({"data_std": [float("inf"), 1.0]}, ValueError, r"^GMR data_std must be positive and finite$"),
+    ({"covariances": [[[1.0, 0.0], [0.0, -1.0]]] * 2}, ValueError,
+     r"^GMR covariances must be positive semi-definite, got component 0 with a conditional "
+     r"output variance of -1$"),
+    ({"covariances": [[[1.0, 2.0], [2.0, 1.0]]] * 2}, ValueError,
+     r"^GMR covariances must be positive semi-definite, got component 0 .* of -3$"),
+    ({"input_dim": True}, TypeError, r"^input_dim must be an integer, got True$"),
+    ({"input_dim": 1.0}, TypeError, r"^input_dim must be an integer, got 1\.0$"),
+])
+def test_construction_refuses_bad_statistics(change, error, match) -> None:
+    args = {"weights": torch.tensor([1.0, 3.0]), "means": torch.tensor([[0.0, 0.0], [1.0, 1.0]]),
+            "covariances": [[[2.0, 1.0], [1.0, 2.0]]] * 2, "input_dim": 1}
+    args.update(change)
+    with pytest.raises(error, match=match):
+        GaussianMixtureRegression(**args)
+
+
+def test_numpy_integer_input_dim_and_singular_covariance_are_accepted() -> None:
+    # Before: np.int64(1) gave "input_dim must be an integer in [1, 1], got np.int64(1)".
+    w, mu = torch.tensor([1.0, 3.0]), torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    module = GaussianMixtureRegression(w, mu, torch.tensor([[[1.0, 1.0], [1.0, 1.0]]] * 2),
+                                       np.int64(1))
+    assert module.input_dim == 1 and type(module.input_dim) is int
+    _, var = module.predict(torch.tensor([[0.5]]))
+    assert torch.isfinite(var).all() and (var >= 0).all()
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"seed": -1}, ValueError, r"^seed must be in \[0, 2\*\*32\), got -1$"),
+    ({"seed": 2**32}, ValueError, r"^seed must be in \[0, 2\*\*32\)"),
+    ({"seed": 1.5}, TypeError, r"^seed must be an integer, got 1\.5$"),
+    ({"reg_covar": -1}, ValueError, r"^reg_covar must be a finite number >= 0, got -1$"),
+    ({"reg_covar": float("nan")}, ValueError, r"^reg_covar must be a finite number >= 0"),
+    ({"reg_covar": "1e-6"}, TypeError, r"^reg_covar must be a number, got '1e-6'$"),
+    ({"num_components": True}, TypeError, r"^num_components must be an integer, got True$"),
+    ({"num_components": 2.0}, TypeError, r"^num_components must be an integer, got 2\.0$"),
+])
+def test_fit_arguments_are_named(kwargs, error, match) -> None:
+    # Before: sklearn's InvalidParameterError naming random_state/reg_covar, or "an integer
+    # is required" from sklearn for num_components=True.
+    x = np.linspace(-1.0, 1.0, 40)
+    with pytest.raises(error, match=match):
+        GaussianMixtureRegression.fit(x, x**2, **{"num_components": 3, **kwargs})
+
+
+def test_state_dict_with_integer_buffer_is_refused() -> None:
+    w, mu, cov = random_mixture(2, 2, seed=4)
+    state = GaussianMixtureRegression(torch.tensor(w), torch.tensor(mu), torch.tensor(cov),
+                                      1).state_dict()
+    state["means"] = state["means"].round().long()
+    with pytest.raises(ValueError, match=r"^GMR buffer 'means' must be a floating tensor, got "
+                                         r"torch\.int64$"):
+        GaussianMixtureRegression.from_state_dict(state)
