@@ -46,6 +46,7 @@ from ..types import (
     resize_to_saved,
     whole_number,
 )
+from ._checks import check_dtype_device, grid_points, real_number
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
@@ -69,6 +70,24 @@ def _as_tensor(a: Any, name: str) -> Tensor:
     if t.dim() != 2:
         raise ValueError(f"{name} must have shape (T, D), got {tuple(t.shape)}")
     return t
+
+
+def _structure(num_dofs: object, num_basis: object) -> tuple[int, int]:
+    """``(D, N)`` of a model; a float would otherwise be truncated (2.7 -> 2) silently."""
+    return grid_points("num_dofs", num_dofs, 1), grid_points("num_basis", num_basis, 1)
+
+
+def _kmeans_args(seed: object, n_init: object) -> tuple[int, int]:
+    """``seed`` and ``n_init`` checked here: scikit-learn's errors name ``random_state``."""
+    seed = whole_number("seed", seed)
+    if not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be in [0, 2**32), got {seed}")
+    return seed, grid_points("n_init", n_init, 1)
+
+
+def _require_rbf_config(cfg: object) -> None:
+    if not isinstance(cfg, RBFConfig):
+        raise TypeError(f"cfg must be an RBFConfig, got {type(cfg).__name__}")
 
 
 def _refresh_after_load(module: RBFModel, _incompatible_keys: Any) -> None:
@@ -127,11 +146,7 @@ class RBFModel(nn.Module):
 
     def __init__(self, num_dofs: int = 2, num_basis: int = 10) -> None:
         super().__init__()
-        if num_dofs < 1:
-            raise ValueError(f"num_dofs must be >= 1, got {num_dofs}")
-        if num_basis < 1:
-            raise ValueError(f"num_basis must be >= 1, got {num_basis}")
-        D, N = int(num_dofs), int(num_basis)
+        D, N = _structure(num_dofs, num_basis)
         self.register_buffer("input_mean", torch.zeros(D, 2))
         self.register_buffer("input_std", torch.ones(D, 2))
         # Placeholder layout (a row of centres along x); from_data/pretrained replace it.
@@ -284,6 +299,7 @@ class RBFModel(nn.Module):
                 :class:`CoupledRBFModel` (docs/method.md §10).
         """
         cfg = cfg if cfg is not None else RBFConfig()
+        _require_rbf_config(cfg)
         if cfg.coupled and cls is RBFModel:
             return CoupledRBFModel.from_data(x, u, x_next, cfg)
         xt = _as_tensor(x, "x")
@@ -304,6 +320,7 @@ class RBFModel(nn.Module):
         """
         from sklearn.cluster import KMeans
 
+        seed, n_init = _kmeans_args(seed, n_init)
         xt, ut = _as_tensor(x, "x"), _as_tensor(u, "u")
         D, N = self.num_dofs, self.num_basis
         if xt.shape != ut.shape or xt.shape[1] != D:
@@ -381,6 +398,10 @@ class RBFModel(nn.Module):
         phi_all = ref.features(xt.nan_to_num(), ut.nan_to_num())  # (T, D, N)
         for d in range(D):
             ok = torch.isfinite(xt[:, d]) & torch.isfinite(ut[:, d]) & torch.isfinite(xn[:, d])
+            if not ok.any():
+                # No equation at all: the ridge term is then 0 too and the solve is singular.
+                where = "x_next" if not torch.isfinite(xn[:, d]).any() else "(x, u, x_next)"
+                raise ValueError(f"{where} has no finite rows (DoF {d})")
             A = (ut[:, d : d + 1] * phi_all[:, d])[ok]  # (T, N)
             z = (xn[:, d] - xt[:, d])[ok]  # (T,)
             AtA = A.T @ A
@@ -470,6 +491,7 @@ class RBFModel(nn.Module):
         ``dtype`` defaults to ``torch.get_default_dtype()`` (the asset itself is float64);
         ``num_basis``, when given, must match the asset.
         """
+        check_dtype_device(dtype, device)
         pt = Path(path).with_suffix(".pt")
         if not pt.is_file():
             raise FileNotFoundError(f"{pt}: identifier asset not found")
@@ -548,11 +570,7 @@ class CoupledRBFModel(RBFModel):
 
     def __init__(self, num_dofs: int = 2, num_basis: int = 10) -> None:
         nn.Module.__init__(self)
-        if num_dofs < 1:
-            raise ValueError(f"num_dofs must be >= 1, got {num_dofs}")
-        if num_basis < 1:
-            raise ValueError(f"num_basis must be >= 1, got {num_basis}")
-        D, N = int(num_dofs), int(num_basis)
+        D, N = _structure(num_dofs, num_basis)
         k = 2 * D
         self.register_buffer("input_mean", torch.zeros(D, k))
         self.register_buffer("input_std", torch.ones(D, k))
@@ -603,6 +621,7 @@ class CoupledRBFModel(RBFModel):
             cfg: structure (N, ridge, k-means seed, cross weight); ``coupled`` is implied.
         """
         cfg = cfg if cfg is not None else RBFConfig(coupled=True)
+        _require_rbf_config(cfg)
         xt = _as_tensor(x, "x")
         model = cls(xt.shape[1], cfg.num_basis).to(torch.float64)
         model.fit_centers(x, u, seed=cfg.kmeans_seed, n_init=cfg.kmeans_n_init,
@@ -627,6 +646,7 @@ class CoupledRBFModel(RBFModel):
         """
         from sklearn.cluster import KMeans
 
+        seed, n_init = _kmeans_args(seed, n_init)
         xt, ut = _as_tensor(x, "x"), _as_tensor(u, "u")
         D, N = self.num_dofs, self.num_basis
         if xt.shape != ut.shape or xt.shape[1] != D:
@@ -634,7 +654,7 @@ class CoupledRBFModel(RBFModel):
                 f"x and u must both have shape (T, {D}), got {tuple(xt.shape)} and "
                 f"{tuple(ut.shape)}"
             )
-        if not 0.0 < cross_weight <= 1.0:
+        if not 0.0 < real_number("cross_weight", cross_weight) <= 1.0:
             raise ValueError(f"cross_weight must be in (0, 1], got {cross_weight!r}")
         z = torch.cat([xt, ut], dim=1)  # (T, 2D)
         z = z[torch.isfinite(z).all(-1)]
@@ -723,6 +743,12 @@ class RBFIdentifier(nn.Module):
         self.model = model
         self.kalman = kalman if kalman is not None else KalmanConfig()
         self.noise = noise if noise is not None else NoiseConfig()
+        # A dict would fail with an AttributeError naming no argument: kalman at once (_p0
+        # below), noise only in the first update.
+        if not isinstance(self.kalman, KalmanConfig):
+            raise TypeError(f"kalman must be a KalmanConfig, got {type(self.kalman).__name__}")
+        if not isinstance(self.noise, NoiseConfig):
+            raise TypeError(f"noise must be a NoiseConfig, got {type(self.noise).__name__}")
         self.init = init
         D, N = model.num_dofs, model.num_basis
         ref = model.prior_weights
@@ -759,6 +785,8 @@ class RBFIdentifier(nn.Module):
     ) -> RBFIdentifier:
         """An identifier on the shipped model; ``rbf`` gives the init mode (its ``num_basis``
         must match the asset)."""
+        if rbf is not None and not isinstance(rbf, RBFConfig):
+            raise TypeError(f"rbf must be an RBFConfig, got {type(rbf).__name__}")
         model = RBFModel.pretrained(None if rbf is None else rbf.num_basis, dtype, device)
         return cls(model, kalman, "pretrained" if rbf is None else rbf.init, noise)
 

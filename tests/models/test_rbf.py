@@ -16,7 +16,7 @@ import torch
 from sklearn.cluster import KMeans
 
 from i2ris_torch.config import KalmanConfig, NoiseConfig, RBFConfig
-from i2ris_torch.models.rbf import RBFIdentifier, RBFModel
+from i2ris_torch.models.rbf import CoupledRBFModel, RBFIdentifier, RBFModel
 from i2ris_torch.noise import increment_variance
 
 ASSET_BUFFERS = ("input_mean", "input_std", "centers", "widths", "prior_weights",
@@ -672,3 +672,74 @@ def test_fit_centers_on_data_without_spread_is_an_error():
     u = torch.zeros(40, 2, dtype=torch.float64)
     with pytest.raises(ValueError, match=r"^DoF 0: the 40 \(x, u\) pairs have no spread"):
         RBFModel(2, 4).fit_centers(x, u, n_init=1)
+
+
+@pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
+@pytest.mark.parametrize("args,error,match", [
+    ((2, 2.7), TypeError, r"^num_basis must be an integer, got 2\.7$"),
+    ((2.5, 3), TypeError, r"^num_dofs must be an integer, got 2\.5$"),
+    (("2", 3), TypeError, r"^num_dofs must be an integer, got '2'$"),
+    ((2, True), TypeError, r"^num_basis must be an integer, got True$"),
+    ((2, 0), ValueError, r"^num_basis must be >= 1, got 0$"),
+])
+def test_structure_must_be_whole_numbers(cls, args, error, match):
+    # Before: 2.7 and 2.5 were truncated to 2 silently, '2' failed comparing str with int.
+    with pytest.raises(error, match=match):
+        cls(*args)
+    assert cls(np.int64(2), np.int32(3)).centers.shape[:2] == (2, 3)
+
+
+@pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
+def test_from_data_names_a_dict_config_and_an_all_nan_x_next(cls):
+    x, u, xn = _toy_bench(T=200)
+    # Before: AttributeError 'dict' object has no attribute 'coupled' / 'num_basis'.
+    with pytest.raises(TypeError, match=r"^cfg must be an RBFConfig, got dict$"):
+        cls.from_data(x, u, xn, cfg={"num_basis": 4})
+    # Before: torch.linalg.solve's "singular" LinAlgError (a RuntimeError).
+    with pytest.raises(ValueError, match=r"^x_next has no finite rows \(DoF 0\)$"):
+        cls.from_data(x, u, np.full_like(xn, np.nan),
+                      RBFConfig(num_basis=4, kmeans_n_init=1, coupled=cls is CoupledRBFModel))
+
+
+@pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"seed": -1}, ValueError, r"^seed must be in \[0, 2\*\*32\), got -1$"),
+    ({"seed": 0.5}, TypeError, r"^seed must be an integer, got 0\.5$"),
+    ({"n_init": 0}, ValueError, r"^n_init must be >= 1, got 0$"),
+    ({"n_init": 1.5}, TypeError, r"^n_init must be an integer, got 1\.5$"),
+])
+def test_fit_centers_names_seed_and_n_init(cls, kwargs, error, match):
+    # Before: sklearn's InvalidParameterError naming random_state / n_init.
+    x, u, _ = _toy_bench(T=200)
+    with pytest.raises(error, match=match):
+        cls(2, 4).fit_centers(x, u, **kwargs)
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"dtype": "float32"}, TypeError,
+     r"^dtype must be a floating-point torch\.dtype or None, got 'float32'$"),
+    ({"dtype": torch.int64}, TypeError, r"^dtype must be a floating-point torch\.dtype"),
+    ({"device": "foo"}, ValueError, r"^device must name an available torch device .* got 'foo'$"),
+    ({"device": [0]}, TypeError, r"^device must be a torch\.device, a device string or None"),
+])
+def test_pretrained_names_dtype_and_device(kwargs, error, match):
+    # Before: "to() received an invalid combination of arguments" and a RuntimeError.
+    with pytest.raises(error, match=match):
+        RBFModel.pretrained(**kwargs)
+    with pytest.raises(error, match=match):
+        RBFIdentifier.pretrained(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"kalman": {"p0": 1.0}}, r"^kalman must be a KalmanConfig, got dict$"),
+    ({"noise": {"camera_var": 1.0}}, r"^noise must be a NoiseConfig, got dict$"),
+])
+def test_identifier_settings_must_be_config_objects(kwargs, match):
+    # Before: AttributeError for kalman; noise was accepted and failed in the first update.
+    with pytest.raises(TypeError, match=match):
+        RBFIdentifier(RBFModel(2, 3), **kwargs)
+
+
+def test_pretrained_identifier_names_a_dict_rbf_config():
+    with pytest.raises(TypeError, match=r"^rbf must be an RBFConfig, got dict$"):
+        RBFIdentifier.pretrained(rbf={"num_basis": 10})

@@ -203,3 +203,16 @@ def test_factory_never_loads_a_coupled_asset_for_a_decoupled_config(tmp_path, mo
     model = build_model(cfg)
     assert type(model) is RBFModel
     assert torch.equal(model.centers, RBFModel.pretrained().centers)
+
+
+@pytest.mark.parametrize("weight,error,match", [
+    ("0.5", TypeError, r"^cross_weight must be a number, got '0\.5'$"),
+    (None, TypeError, r"^cross_weight must be a number, got None$"),
+    (0.0, ValueError, r"^cross_weight must be in \(0, 1\], got 0\.0$"),
+    (math.nan, ValueError, r"^cross_weight must be in \(0, 1\], got nan$"),
+])
+def test_fit_centers_names_a_bad_cross_weight(uncoupled_data, weight, error, match):
+    # Before: '0.5' gave "TypeError: '<' not supported between 'float' and 'str'".
+    x, u, _ = uncoupled_data.transitions()
+    with pytest.raises(error, match=match):
+        CoupledRBFModel(2, 3).fit_centers(x, u, n_init=1, cross_weight=weight)

@@ -1,0 +1,46 @@
+"""Argument checks shared by the models' public constructors, loaders and fitting functions
+(one line naming the argument instead of an error from inside torch, numpy or sklearn)."""
+
+from __future__ import annotations
+
+from numbers import Real
+
+import torch
+
+from ..types import whole_number
+
+
+def check_dtype_device(dtype: object, device: object) -> None:
+    """Raise naming ``dtype`` or ``device`` unless they are what ``Module.to`` takes.
+
+    Checked before an asset is read: a string dtype would otherwise fail in ``.to()`` with
+    "invalid combination of arguments", and a bad device string with a ``RuntimeError``
+    naming no argument.
+    """
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"dtype must be a floating-point torch.dtype or None, got {dtype!r}")
+    if device is None:
+        return
+    try:
+        torch.device(device)  # type: ignore[call-overload]
+    except TypeError:
+        raise TypeError(f"device must be a torch.device, a device string or None, got "
+                        f"{device!r}") from None
+    except RuntimeError:
+        raise ValueError(f"device must name an available torch device (such as 'cpu' or "
+                         f"'cuda:0'), got {device!r}") from None
+
+
+def grid_points(name: str, value: object, least: int) -> int:
+    """``value`` as a whole number ``>= least`` (grid sizes, iteration counts)."""
+    n = whole_number(name, value)
+    if n < least:
+        raise ValueError(f"{name} must be >= {least}, got {n}")
+    return n
+
+
+def real_number(name: str, value: object) -> float:
+    """``value`` as a ``float``; ``TypeError`` naming ``name`` for a string, a bool or None."""
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    return float(value)
