@@ -16,6 +16,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from .config import NoiseConfig
+from .types import require_tensor
 
 __all__ = [
     "NoiseConfig",
@@ -54,5 +55,16 @@ def increment_variance(x: Tensor, x_next: Tensor, noise: NoiseConfig,
 
 
 def noise_floor(noise_variance: Tensor, dim: int = -2) -> Tensor:
-    """``sqrt(mean_k Q_k)`` over the step dimension: ``(B, S, D) -> (B, D)`` [deg]."""
+    """``sqrt(mean_k Q_k)`` over the step dimension: ``(B, S, D) -> (B, D)`` [deg].
+
+    Called once per finished run, not per step, so the sign check may read the device.
+
+    Raises:
+        TypeError: ``noise_variance`` is not a tensor.
+        ValueError: a variance is negative (its square root would be a silent NaN).
+    """
+    require_tensor("noise_variance", noise_variance)
+    if bool((noise_variance < 0).any()):
+        raise ValueError(f"noise_variance must be >= 0 (variances), got a minimum of "
+                         f"{float(noise_variance.min()):.3g}")
     return noise_variance.mean(dim=dim).sqrt()

@@ -56,7 +56,8 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
-from ..types import DOF_NAMES, PlantStep, require_generator
+from ..types import DOF_NAMES, PlantStep, require_generator, whole_number
+from ._checks import check_dtype_device, grid_points, real_number
 from .gmr import GaussianMixtureRegression
 from .plant import ASSET_DIR, PlantSimulation
 
@@ -80,6 +81,8 @@ _FORMAT = "i2ris_torch.hysteresis_plant"
 _VERSION = 1
 _GMR_KEYS = ("weights", "means", "covariances", "data_mean", "data_std", "_extra_state")
 _COLLINEAR = 0.9  # |corr| of two motor angles above which a coupling is not identifiable
+# Most samples of a triangle_sweep: 80 MB of float64, far above any plot or loop-width use.
+_MAX_SWEEP_POINTS = 10_000_000
 
 
 def _sha256(path: Path) -> str:
@@ -118,12 +121,17 @@ def play_operator(
     th = np.asarray(theta, dtype=np.float64)
     if th.ndim != 2:
         raise ValueError(f"theta must have shape (T, D), got {th.shape}")
+    if not np.isfinite(th).all():
+        # min/max against NaN keep the other operand: the path would come back NaN silently.
+        raise ValueError("theta must be finite")
     r = np.asarray(width, dtype=np.float64).reshape(-1)
     if r.shape != (th.shape[1],) or not np.isfinite(r).all() or (r < 0).any():
         raise ValueError(f"width must be {th.shape[1]} finite values >= 0, got {r.tolist()}")
     p0 = th[0] if initial is None else np.asarray(initial, dtype=np.float64).reshape(-1)
     if p0.shape != (th.shape[1],):
         raise ValueError(f"initial must have shape ({th.shape[1]},), got {p0.shape}")
+    if not np.isfinite(p0).all():
+        raise ValueError(f"initial must be finite, got {p0.tolist()}")
     out = np.empty_like(th)
     for j in range(th.shape[1]):
         out[:, j] = _play_1d(th[:, j], float(r[j]), float(p0[j]))
@@ -147,9 +155,16 @@ def triangle_sweep(amplitude: float = 1.5, cycles: int = 2, step: float = 0.05) 
     :func:`~i2ris_torch.data.hysteresis_width` (bins of ``step``). Every reversal is a full
     one, so after the first ramp the path traces the major loop between about ``±A``.
     """
+    real_number("amplitude", amplitude)
+    real_number("step", step)
+    cycles = whole_number("cycles", cycles)
     if not (amplitude > 0 and step > 0 and cycles >= 1):
         raise ValueError(f"need amplitude > 0, step > 0, cycles >= 1, got {amplitude}, "
                          f"{step}, {cycles}")
+    points = (4 * cycles + 1) * max(1.0, amplitude / step) + 1  # float: inf stays comparable
+    if not points <= _MAX_SWEEP_POINTS:
+        raise ValueError(f"amplitude {amplitude} / step {step} with cycles {cycles} gives "
+                         f"{points:.3g} points; at most {_MAX_SWEEP_POINTS:.0e} (a larger step)")
     n = max(1, round(amplitude / step))
     up = np.arange(0, n)
     period = np.concatenate([np.arange(n, -n - 1, -1), np.arange(-n + 1, n)])  # n .. -n .. n-1
@@ -301,6 +316,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
             raise ValueError(f"cfg must be a PlantConfig, got {type(self.cfg).__name__}")
         self.noise = NoiseConfig() if noise is None else noise
         self.limits = ControlLimits() if limits is None else limits
+        self._check_settings(self.noise, self.limits)
         self.inputs: tuple[tuple[int, ...], ...] = tuple(tuple(s) for s in index)
         self.gmrs = nn.ModuleList(gmrs)
         self.gmrs.to(dtype=ref.dtype, device=ref.device)
@@ -469,6 +485,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
             ValueError: missing, unreadable, corrupted or mismatched ``plant.pt`` or
                 ``plant.json``; the message names the file.
         """
+        check_dtype_device(dtype, device)
         directory = Path(directory)
         pt, js = directory / PLANT_FILE, directory / METADATA_FILE
         if not pt.is_file():
@@ -645,6 +662,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         """
         self._check_dofs("x_target", x_target)
         self._check_inversion(x_target, iterations)
+        sweeps = grid_points("sweeps", sweeps, 1)  # 0 sweeps returned zeros as the answer
         target = x_target.to(device=self._ref().device, dtype=torch.float64)
         r = self.play_width.to(torch.float64)
         lo0, hi0 = self.limits.motor_min, self.limits.motor_max
@@ -689,6 +707,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
             bounds: ``(D, 2)`` ``[low, high]`` per play state [rad]; default the motor range
                 (``motor_min - r`` to ``motor_max``), which may extrapolate beyond the data.
         """
+        num = grid_points("num", num, 2)  # a slope needs two points
         ref = self._ref()
         d = self.num_dofs
         if bounds is None:

@@ -44,7 +44,8 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
-from ..types import DOF_NAMES, PlantStep, require_generator
+from ..types import DOF_NAMES, PlantStep, require_generator, whole_number
+from ._checks import check_dtype_device, grid_points
 from .gmr import GaussianMixtureRegression
 
 __all__ = ["I2RISPlant", "PlantSimulation", "ASSET_DIR", "PLANT_FILE", "METADATA_FILE", "DOF_NAMES"]
@@ -77,10 +78,19 @@ class PlantSimulation:
     _generator: torch.Generator | None
 
     @staticmethod
+    def _check_settings(noise: object, limits: object) -> None:
+        """The constructors' ``noise`` and ``limits``, read at once or at ``reset``: a dict
+        would fail there with an ``AttributeError`` naming no argument."""
+        if not isinstance(noise, NoiseConfig):
+            raise TypeError(f"noise must be a NoiseConfig, got {type(noise).__name__}")
+        if not isinstance(limits, ControlLimits):
+            raise TypeError(f"limits must be a ControlLimits, got {type(limits).__name__}")
+
+    @staticmethod
     def _check_inversion(x_target: Tensor, iterations: int) -> None:
         """Arguments of ``motor_angle_for``: a NaN target would come back from the bisection
         as a motor limit, a plausible-looking angle."""
-        if iterations < 1:
+        if whole_number("iterations", iterations) < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         if not bool(torch.isfinite(x_target).all()):
             raise ValueError("x_target contains NaN or inf")
@@ -184,6 +194,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
             raise ValueError(f"cfg must be a PlantConfig, got {type(self.cfg).__name__}")
         self.noise = NoiseConfig() if noise is None else noise
         self.limits = ControlLimits() if limits is None else limits
+        self._check_settings(self.noise, self.limits)
         self.gmrs = nn.ModuleList(gmrs)
         ref = gmrs[0].means
         self.gmrs.to(dtype=ref.dtype, device=ref.device)
@@ -292,6 +303,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
             ValueError: missing, truncated, corrupted or mismatched asset; the message names
                 the file.
         """
+        check_dtype_device(dtype, device)
         directory = Path(directory)
         pt, js = directory / PLANT_FILE, directory / METADATA_FILE
         if not pt.is_file():
@@ -446,6 +458,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
     def monotonicity(self, num: int = 2001) -> Tensor:
         """Smallest finite-difference slope of ``m`` over the motor range, ``(D,)`` [deg/rad]
         (positive: the mean is increasing, so :meth:`motor_angle_for` is well posed)."""
+        num = grid_points("num", num, 2)  # a slope needs two points
         ref = self._ref()
         grid = torch.linspace(self.limits.motor_min, self.limits.motor_max, num,
                               dtype=torch.float64,

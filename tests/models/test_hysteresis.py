@@ -297,3 +297,65 @@ def test_realistic_config_runs_shortened(tmp_path):
     assert {r["controller"] for r in res.rows} == {"MPPI", "MPC"}
     for r in res.rows:
         assert np.isfinite(float(r["rmse_pitch"])) and np.isfinite(float(r["rmse_yaw"]))
+
+
+@pytest.mark.parametrize("theta", [np.full((3, 2), np.nan), np.array([[0.0, 0.0], [np.inf, 0.0]])])
+def test_play_operator_refuses_non_finite_theta(theta):
+    # Before: NaN came back silently (min/max against NaN keep the other operand).
+    with pytest.raises(ValueError, match=r"^theta must be finite$"):
+        play_operator(theta, [0.1, 0.1])
+    with pytest.raises(ValueError, match=r"^initial must be finite, got \[nan, 0\.0\]$"):
+        play_operator(np.zeros((3, 2)), [0.1, 0.1], initial=[np.nan, 0.0])
+
+
+@pytest.mark.parametrize("args,error,match", [
+    ((1.0, 1.5, 0.1), TypeError, r"^cycles must be an integer, got 1\.5$"),
+    (("1.0", 1, 0.1), TypeError, r"^amplitude must be a number, got '1\.0'$"),
+    ((1.0, 1, 1e-12), ValueError,
+     r"^amplitude 1\.0 / step 1e-12 with cycles 1 gives 5e\+12 points; at most 1e\+07"),
+    ((np.inf, 1, 0.1), ValueError, r"^amplitude inf / step 0\.1 with cycles 1 gives inf points"),
+])
+def test_triangle_sweep_names_bad_arguments(args, error, match):
+    # Before: "can't multiply sequence by non-int of type 'float'" for cycles=1.5, and a
+    # 7 TiB MemoryError for step=1e-12.
+    with pytest.raises(error, match=match):
+        triangle_sweep(*args)
+    np.testing.assert_array_equal(triangle_sweep(1.5, np.int64(2)), triangle_sweep(1.5, 2))
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"limits": {"motor_min": -1.0}}, r"^limits must be a ControlLimits, got dict$"),
+    ({"noise": {"camera_var": 1.0}}, r"^noise must be a NoiseConfig, got dict$"),
+])
+def test_settings_must_be_config_objects(realistic, kwargs, match):
+    # Before: AttributeError at reset (limits) or in the constructor (noise).
+    with pytest.raises(TypeError, match=match):
+        HysteresisPlant(list(realistic.gmrs), realistic.play_width, realistic.inputs, **kwargs)
+
+
+@pytest.mark.parametrize("num,error,match", [
+    (0, ValueError, r"^num must be >= 2, got 0$"),
+    (1, ValueError, r"^num must be >= 2, got 1$"),
+    (2.5, TypeError, r"^num must be an integer, got 2\.5$"),
+])
+def test_monotonicity_names_num(realistic, num, error, match):
+    # Before: a RuntimeError from the empty diff (0, 1) and a linspace TypeError (2.5).
+    with pytest.raises(error, match=match):
+        realistic.monotonicity(num=num)
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"iterations": 1.5}, TypeError, r"^iterations must be an integer, got 1\.5$"),
+    ({"sweeps": 0}, ValueError, r"^sweeps must be >= 1, got 0$"),
+    ({"sweeps": 2.5}, TypeError, r"^sweeps must be an integer, got 2\.5$"),
+])
+def test_motor_angle_for_names_iterations_and_sweeps(realistic, kwargs, error, match):
+    # Before: "'float' object cannot be interpreted as an integer"; sweeps=0 returned zeros.
+    with pytest.raises(error, match=match):
+        realistic.motor_angle_for(torch.zeros(1, 2, dtype=F64), **kwargs)
+
+
+def test_pretrained_names_a_string_dtype():
+    with pytest.raises(TypeError, match=r"^dtype must be a floating-point torch\.dtype or None, "
+                                        r"got 'float64'$"):
+        HysteresisPlant.pretrained(dtype="float64")

@@ -422,3 +422,53 @@ def test_fit_on_given_pairs_and_bad_data() -> None:
                                atol=0)
     with pytest.raises(ValueError, match=r"theta and x must both have shape \(T, D\)"):
         I2RISPlant.fit(data=(theta, x[:, :1]))
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"limits": {"motor_min": -1.0}}, r"^limits must be a ControlLimits, got dict$"),
+    ({"noise": {"camera_var": 1.0}}, r"^noise must be a NoiseConfig, got dict$"),
+])
+def test_settings_must_be_config_objects(kwargs, match) -> None:
+    # Before: AttributeError 'dict' object has no attribute 'motor_min' at reset (limits) or
+    # 'camera_var' at once (noise).
+    with pytest.raises(TypeError, match=match):
+        I2RISPlant.pretrained(**kwargs)
+
+
+@pytest.mark.parametrize("num,error,match", [
+    (0, ValueError, r"^num must be >= 2, got 0$"),
+    (1, ValueError, r"^num must be >= 2, got 1$"),
+    (2.5, TypeError, r"^num must be an integer, got 2\.5$"),
+])
+def test_monotonicity_names_num(plant64, num, error, match) -> None:
+    # Before: IndexError "min(): Expected reduction dim 0 to have non-zero size".
+    with pytest.raises(error, match=match):
+        plant64.monotonicity(num=num)
+
+
+def test_motor_angle_for_names_a_float_iterations(plant64) -> None:
+    # Before: TypeError "'float' object cannot be interpreted as an integer".
+    with pytest.raises(TypeError, match=r"^iterations must be an integer, got 1\.5$"):
+        plant64.motor_angle_for(torch.zeros(1, 2, dtype=torch.float64), iterations=1.5)
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"dtype": "float64"}, TypeError,
+     r"^dtype must be a floating-point torch\.dtype or None, got 'float64'$"),
+    ({"device": "foo"}, ValueError, r"^device must name an available torch device"),
+])
+def test_pretrained_names_dtype_and_device(kwargs, error, match) -> None:
+    # Before: "to() received an invalid combination of arguments" / a RuntimeError.
+    with pytest.raises(error, match=match):
+        I2RISPlant.pretrained(**kwargs)
+
+
+def test_noise_floor_refuses_negative_variances_and_non_tensors() -> None:
+    from i2ris_torch.noise import noise_floor
+
+    # Before: a silent NaN, and AttributeError 'list' object has no attribute 'mean'.
+    with pytest.raises(ValueError, match=r"^noise_variance must be >= 0 \(variances\), got a "
+                                         r"minimum of -1$"):
+        noise_floor(torch.tensor([[-1.0, 2.0]]))
+    with pytest.raises(TypeError, match=r"^noise_variance must be a torch\.Tensor, got list$"):
+        noise_floor([1.0, 2.0])
