@@ -171,3 +171,9 @@ def test_config_validation() -> None:
         load_config(None, ["bench.pitch.asymmetry=1.5"])
     cfg = load_config(None, ["bench.frequencies_hz=[0.05]", "bench.seed=3"])
     assert cfg.bench.frequencies_hz == (0.05,) and cfg.bench.seed == 3
+
+
+def test_generate_bench_data_names_a_dict_config():
+    # Before: AttributeError 'dict' object has no attribute 'pitch'.
+    with pytest.raises(TypeError, match=r"^cfg must be a BenchDataConfig, got dict$"):
+        generate_bench_data({"seed": 1})
