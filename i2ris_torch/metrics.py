@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from .noise import noise_floor
-from .types import require_tensor
+from .types import require_tensor, whole_number
 
 __all__ = [
     "rmse",
@@ -36,9 +36,17 @@ def rmse(error: Tensor, dim: int = -2) -> Tensor:
         ``error`` reduced over ``dim`` (e.g. ``(B, D)``); NaN only where every entry is NaN.
 
     Raises:
-        TypeError: ``error`` is not a tensor.
+        TypeError: ``error`` is not a tensor or ``dim`` not an integer.
+        ValueError: ``error`` is 0-d or ``dim`` is not one of its dimensions.
     """
     require_tensor("error", error)
+    dim = whole_number("dim", dim)
+    # Checked here: torch's IndexError ("Dimension out of range") named neither argument.
+    if error.ndim == 0:
+        raise ValueError("error must have a time dimension, got a 0-d tensor")
+    if not -error.ndim <= dim < error.ndim:
+        raise ValueError(f"dim must be in [{-error.ndim}, {error.ndim - 1}] for error of "
+                         f"shape {tuple(error.shape)}, got {dim}")
     finite = torch.isfinite(error)
     sq = torch.where(finite, error, torch.zeros_like(error)).square()
     count = finite.sum(dim)
@@ -60,9 +68,26 @@ class MeanStd:
         return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
 
 
+def _floats(name: str, values: object) -> np.ndarray:
+    """``values`` as a float64 array, or an error naming ``name``: numpy's own ("could not
+    convert string to float", "inhomogeneous shape") named no argument, and None became a
+    NaN that was then dropped as missing (``n = 0`` without a word)."""
+    if values is None or isinstance(values, (str, bytes)):
+        raise TypeError(f"{name} must be a sequence of numbers, got {type(values).__name__}")
+    try:
+        return np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        first = (str(err).splitlines() or [""])[0]
+        raise ValueError(f"{name} must be a sequence of numbers of one shape ({first})") from None
+
+
 def mean_std(values: Sequence[float] | np.ndarray) -> MeanStd:
-    """Mean ± std of finite values."""
-    arr = np.asarray(values, dtype=np.float64)
+    """Mean ± std of finite values.
+
+    Raises:
+        TypeError, ValueError: ``values`` is None, a string, ragged or not numbers.
+    """
+    arr = _floats("values", values)
     arr = arr[np.isfinite(arr)]
     if arr.size == 0:
         return MeanStd(float("nan"), float("nan"), 0)
@@ -85,11 +110,16 @@ class PairedTest:
 
 
 def paired_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> PairedTest:
-    """Paired tests of ``a`` vs ``b`` (same episodes, same order)."""
+    """Paired tests of ``a`` vs ``b`` (same episodes, same order).
+
+    Raises:
+        TypeError, ValueError: ``a`` or ``b`` is None, a string, ragged or not numbers, or
+            their shapes differ.
+    """
     from scipy import stats
 
-    x = np.asarray(a, dtype=np.float64)
-    y = np.asarray(b, dtype=np.float64)
+    x = _floats("a", a)
+    y = _floats("b", b)
     if x.shape != y.shape:
         raise ValueError(f"paired samples need equal shapes, got {x.shape} and {y.shape}")
     keep = np.isfinite(x) & np.isfinite(y)
@@ -111,8 +141,12 @@ def paired_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray
 
 
 def timing_summary(seconds: Sequence[float] | np.ndarray) -> dict[str, float]:
-    """Median, mean, std and 95th percentile of per-step times, in milliseconds."""
-    arr = np.asarray(seconds, dtype=np.float64) * 1e3
+    """Median, mean, std and 95th percentile of per-step times, in milliseconds.
+
+    Raises:
+        TypeError, ValueError: ``seconds`` is None, a string, ragged or not numbers.
+    """
+    arr = _floats("seconds", seconds) * 1e3
     arr = arr[np.isfinite(arr)]
     if arr.size == 0:
         nan = float("nan")

@@ -45,3 +45,44 @@ def test_mean_std_and_paired_test_match_scipy():
 def test_timing_summary():
     s = timing_summary([0.001, 0.002, 0.003])
     assert s["median_ms"] == pytest.approx(2.0) and s["mean_ms"] == pytest.approx(2.0)
+
+
+BAD_METRIC_CALLS = [
+    # (id, call, exception, message start)
+    ("rmse dim out of range", lambda: rmse(torch.zeros(3, 2), dim=5), ValueError,
+     r"dim must be in \[-2, 1\] for error of shape \(3, 2\), got 5"),
+    ("rmse dim str", lambda: rmse(torch.zeros(3, 2), dim="a"), TypeError,
+     "dim must be an integer"),
+    ("rmse 0-d", lambda: rmse(torch.tensor(1.0)), ValueError,
+     "error must have a time dimension"),
+    ("mean_std str entry", lambda: mean_std(["a"]), ValueError,
+     "values must be a sequence of numbers"),
+    ("mean_std ragged", lambda: mean_std([[1.0], [2.0, 3.0]]), ValueError,
+     "values must be a sequence of numbers of one shape"),
+    ("mean_std None", lambda: mean_std(None), TypeError, "values must be a sequence of numbers"),
+    ("timing str entry", lambda: timing_summary(["a"]), ValueError,
+     "seconds must be a sequence of numbers"),
+    ("timing None", lambda: timing_summary(None), TypeError,
+     "seconds must be a sequence of numbers"),
+    ("paired str entries", lambda: paired_test(["a", "b"], [1, 2]), ValueError,
+     "a must be a sequence of numbers"),
+    ("paired ragged", lambda: paired_test([1, 2], [[1], [2, 3]]), ValueError,
+     "b must be a sequence of numbers of one shape"),
+    ("paired None", lambda: paired_test([1, 2], None), TypeError,
+     "b must be a sequence of numbers"),
+]
+
+
+@pytest.mark.parametrize("call,exc,msg", [c[1:] for c in BAD_METRIC_CALLS],
+                         ids=[c[0] for c in BAD_METRIC_CALLS])
+def test_bad_metric_arguments_are_named(call, exc, msg):
+    with pytest.raises(exc, match=f"^{msg}"):
+        call()
+
+
+def test_metric_inputs_that_stay_valid():
+    # Negative dims, numpy integers, empty sequences and NaN entries keep their results.
+    e = torch.tensor([[3.0, 4.0]])
+    assert rmse(e, dim=np.int64(-1))[0] == pytest.approx(math.sqrt(12.5))
+    assert mean_std([]).n == 0 and mean_std([math.nan, 1.0]).n == 1
+    assert math.isnan(timing_summary(())["median_ms"])
