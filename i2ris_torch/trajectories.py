@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import csv
 import math
+import numbers
+import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -112,9 +114,20 @@ REFERENCE_NAMES: tuple[str, ...] = tuple(_BUILDERS)
 
 
 def _phase(num_points: int) -> np.ndarray:
-    if int(num_points) != num_points or num_points < 2:
+    # The same integer rule as reference_trajectory: a string or None failed inside int().
+    n = whole_number("num_points", num_points)
+    if n < 2:
         raise ValueError(f"num_points must be an integer >= 2, got {num_points}")
-    return np.linspace(0.0, 1.0, int(num_points))
+    return np.linspace(0.0, 1.0, n)
+
+
+def _real(name: str, value: Any) -> None:
+    """Raise unless ``value`` is a finite real number (numpy scalars too): a string or None
+    failed later in the curve's arithmetic (numpy's UFuncTypeError) without naming it."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
 
 
 def _finish(points: np.ndarray, where: str) -> np.ndarray:
@@ -161,6 +174,10 @@ def lissajous(
     Returns:
         ``(T, 2)`` float64 ``(pitch, yaw)`` [deg].
     """
+    for name, value in (("amp_pitch_deg", amp_pitch_deg), ("amp_yaw_deg", amp_yaw_deg),
+                        ("freq_pitch", freq_pitch), ("freq_yaw", freq_yaw),
+                        ("phase_deg", phase_deg), ("cycles", cycles)):
+        _real(name, value)
     s = _phase(num_points)
     w = 2.0 * math.pi * cycles * s
     pitch = amp_pitch_deg * np.sin(freq_pitch * w + math.radians(phase_deg))
@@ -190,6 +207,9 @@ def ellipse(
     Returns:
         ``(T, 2)`` float64 ``(pitch, yaw)`` [deg].
     """
+    for name, value in (("amp_pitch_deg", amp_pitch_deg), ("amp_yaw_deg", amp_yaw_deg),
+                        ("cycles", cycles), ("start_angle_deg", start_angle_deg)):
+        _real(name, value)
     s = _phase(num_points)
     ang = math.radians(start_angle_deg) + 2.0 * math.pi * cycles * s
     pts = np.stack([amp_pitch_deg * np.cos(ang), amp_yaw_deg * np.sin(ang)], axis=-1)
@@ -227,6 +247,9 @@ def rounded_polygon(
     Returns:
         ``(T, 2)`` float64 ``(pitch, yaw)`` [deg].
     """
+    for name, value in (("sides", sides), ("radius_deg", radius_deg), ("sharpness", sharpness),
+                        ("rotation_deg", rotation_deg), ("cycles", cycles)):
+        _real(name, value)
     if int(sides) != sides or sides < 3:
         raise ValueError(f"sides must be an integer >= 3, got {sides}")
     if not 0.0 <= sharpness <= 1.0:
@@ -288,6 +311,9 @@ def spiral(
     Returns:
         ``(T, 2)`` float64 ``(pitch, yaw)`` [deg].
     """
+    for name, value in (("r_start_deg", r_start_deg), ("r_end_deg", r_end_deg),
+                        ("turns", turns), ("start_angle_deg", start_angle_deg)):
+        _real(name, value)
     if r_start_deg < 0.0 or r_end_deg < 0.0:
         raise ValueError(f"radii must be >= 0, got {r_start_deg}, {r_end_deg}")
     s = _phase(num_points)
@@ -306,6 +332,8 @@ def offset_shape(points: Any, pitch_deg: float, yaw_deg: float) -> np.ndarray:
     Returns:
         ``(T, 2)`` float64 ``points + (pitch_deg, yaw_deg)``.
     """
+    _real("pitch_deg", pitch_deg)
+    _real("yaw_deg", yaw_deg)
     arr = _check_points(points, "offset_shape")
     return _finish(arr + np.array([pitch_deg, yaw_deg], dtype=np.float64), "offset_shape")
 
@@ -333,9 +361,15 @@ def hold_then_move(
         ``(T, 2)`` float64 ``(pitch, yaw)`` [deg].
     """
     _phase(num_points)
-    tgt = np.asarray(targets, dtype=np.float64)
+    try:
+        tgt = np.asarray(targets, dtype=np.float64)
+    except (TypeError, ValueError):
+        # Ragged or non-numeric: numpy's message spoke of an "inhomogeneous shape".
+        raise ValueError("targets must be (K >= 1, 2) points [pitch, yaw] of numbers, got "
+                         f"{targets!r:.80}") from None
     if tgt.ndim != 2 or tgt.shape[1] != 2 or len(tgt) < 1:
         raise ValueError(f"targets must be (K >= 1, 2) points, got shape {tgt.shape}")
+    _real("transition_steps", transition_steps)
     if int(transition_steps) != transition_steps or transition_steps < 1:
         raise ValueError(f"transition_steps must be an integer >= 1, got {transition_steps}")
     T, K, d = int(num_points), len(tgt), int(transition_steps)
@@ -388,6 +422,13 @@ def random_smooth(
     Returns:
         ``(T, 2)`` float64 ``(pitch, yaw)`` [deg].
     """
+    # numpy's own messages named no argument ("expected non-negative integer").
+    seed = whole_number("seed", seed)
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    for name, value in (("cutoff_cycles", cutoff_cycles), ("amplitude_deg", amplitude_deg),
+                        ("decay", decay)):
+        _real(name, value)
     if int(cutoff_cycles) != cutoff_cycles or cutoff_cycles < 1:
         raise ValueError(f"cutoff_cycles must be an integer >= 1, got {cutoff_cycles}")
     if amplitude_deg < 0.0:
@@ -428,6 +469,10 @@ def reference_stats(points: Any, min_speed_deg_per_step: float = 1e-3) -> dict[s
     Returns:
         dict of floats (scalars) and ``(pitch, yaw)`` tuples of floats.
     """
+    _real("min_speed_deg_per_step", min_speed_deg_per_step)
+    if min_speed_deg_per_step < 0.0:
+        # A NaN skipped every point (curvature 0); a negative one is the same as 0.
+        raise ValueError(f"min_speed_deg_per_step must be >= 0, got {min_speed_deg_per_step}")
     r = _check_points(points, "reference_stats")
     step = np.diff(r, axis=0)
     speed = np.linalg.norm(step, axis=1)
@@ -529,9 +574,13 @@ def reference_trajectory(name: str, num_points: int = 200) -> np.ndarray:
 
     Raises:
         ValueError: an unknown name or fewer than 2 points.
-        TypeError: ``num_points`` is not an integer.
+        TypeError: ``name`` is not a string or ``num_points`` is not an integer.
     """
     num_points = whole_number("num_points", num_points)
+    if not isinstance(name, str):
+        # A list failed as "unhashable type" in the name lookup.
+        raise TypeError(f"name must be a reference name (str), got {name!r} "
+                        f"({type(name).__name__})")
     if name not in _BUILDERS and name not in _SUITES:
         raise ValueError(
             f"unknown reference {name!r}; choose one of {list(REFERENCE_NAMES)}, "
@@ -562,20 +611,34 @@ def load_reference(path: str | Path) -> np.ndarray:
 
     Returns:
         ``(T, 2)`` float64 array.
+
+    Raises:
+        TypeError: ``path`` is not a path.
+        ValueError: naming the file, when it is missing, unreadable (e.g. not UTF-8 text),
+            has no ``pitch``/``yaw`` columns or non-numeric values, or its curve leaves
+            ±:data:`MAX_ANGLE_DEG` as the built-in references may not.
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: reference file not found")
-    with p.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        fields = reader.fieldnames or []
-        if "pitch" not in fields or "yaw" not in fields:
-            raise ValueError(f"{p}: CSV needs columns 'pitch' and 'yaw' (deg), got {fields}")
-        try:
-            rows = [[float(r["pitch"]), float(r["yaw"])] for r in reader]
-        except (TypeError, ValueError):
-            raise ValueError(f"{p}: non-numeric pitch/yaw value") from None
-    return _check_points(rows, str(p))
+    try:
+        with p.open(newline="") as fh:
+            reader = csv.DictReader(fh)
+            fields = reader.fieldnames or []
+            if "pitch" not in fields or "yaw" not in fields:
+                raise ValueError(f"{p}: CSV needs columns 'pitch' and 'yaw' (deg), got {fields}")
+            try:
+                rows = [[float(r["pitch"]), float(r["yaw"])] for r in reader]
+            except UnicodeDecodeError:
+                raise  # a bad byte past the first buffer: not a number's fault
+            except (TypeError, ValueError):
+                raise ValueError(f"{p}: non-numeric pitch/yaw value") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        # A binary file's UnicodeDecodeError named no file (results.read_results_csv's rule).
+        raise ValueError(f"{p}: cannot read the reference CSV ({err})") from None
+    return _finish(_check_points(rows, str(p)), str(p))
 
 
 def resolve_references(
@@ -591,6 +654,13 @@ def resolve_references(
         # A bare string would be read as its characters ('s', 't', ...).
         raise TypeError(f"names must be a sequence of reference names, got the string "
                         f"{names!r}; pass [{names!r}]")
+    if not isinstance(names, Sequence):
+        raise TypeError(f"names must be a sequence of reference names, got "
+                        f"{type(names).__name__}")
+    if custom is not None and not isinstance(custom, Mapping):
+        # dict() of a list failed with "cannot convert dictionary update sequence".
+        raise TypeError(f"custom must be a mapping of reference name to [pitch, yaw] points, "
+                        f"got {type(custom).__name__}")
     custom = dict(custom or {})
     for key in custom:
         if key in _BUILDERS or key in _SUITES:
@@ -608,7 +678,7 @@ def resolve_references(
         if name in _BUILDERS or name in _SUITES:
             out[name] = reference_trajectory(name, num_points)
         elif name in custom:
-            out[name] = _check_points(custom[name], f"experiment.custom_references.{name}")
+            out[name] = _custom_points(custom[name], name)
         elif name.endswith(".csv"):
             out[Path(name).stem] = load_reference(name)
         else:
@@ -619,5 +689,12 @@ def resolve_references(
             )
     for key, pts in custom.items():
         if key not in out and key not in names:
-            _check_points(pts, f"experiment.custom_references.{key}")
+            _custom_points(pts, key)
     return out
+
+
+def _custom_points(points: Any, key: str) -> np.ndarray:
+    """A custom reference's points, held to the built-ins' ±MAX_ANGLE_DEG (``_finish``): a
+    curve out to 1e6 deg ran and reported an RMSE of 1e6."""
+    where = f"experiment.custom_references.{key}"
+    return _finish(_check_points(points, where), where)

@@ -412,3 +412,91 @@ def test_unknown_name():
         reference_trajectory("circle", 10)
     with pytest.raises(ValueError, match="NaN"):
         resolve_references(["m"], 10, {"m": [[0, float("nan")], [1, 1]]})
+
+
+# --- Bad arguments: one error naming the argument ------------------------------------------
+
+BAD_BUILDER_CALLS = [
+    # (id, call, exception, message start)
+    ("num_points str", lambda: lissajous("abc"), TypeError, "num_points must be an integer"),
+    ("num_points None", lambda: ellipse(None), TypeError, "num_points must be an integer"),
+    ("num_points float", lambda: spiral(20.5), TypeError, "num_points must be an integer"),
+    ("num_points 1", lambda: rounded_polygon(1), ValueError, "num_points must be an integer >= 2"),
+    ("amplitude str", lambda: lissajous(50, amp_pitch_deg="10"), TypeError,
+     "amp_pitch_deg must be a number"),
+    ("cycles None", lambda: ellipse(50, cycles=None), TypeError, "cycles must be a number"),
+    ("turns str", lambda: spiral(50, turns="3"), TypeError, "turns must be a number"),
+    ("radius nan", lambda: rounded_polygon(50, radius_deg=math.nan), ValueError,
+     "radius_deg must be finite"),
+    ("offset str", lambda: offset_shape(ellipse(20), "1", 0.0), TypeError,
+     "pitch_deg must be a number"),
+    ("amplitude bool", lambda: random_smooth(50, amplitude_deg=True), TypeError,
+     "amplitude_deg must be a number"),
+    ("seed negative", lambda: random_smooth(seed=-1), ValueError, "seed must be >= 0"),
+    ("seed float", lambda: random_smooth(seed=1.5), TypeError, "seed must be an integer"),
+    ("seed str", lambda: random_smooth(seed="a"), TypeError, "seed must be an integer"),
+    ("ragged targets", lambda: hold_then_move(50, [[0, 0], [1]], 2), ValueError,
+     r"targets must be \(K >= 1, 2\) points"),
+    ("transition str", lambda: hold_then_move(50, [[0, 0], [1, 1]], "2"), TypeError,
+     "transition_steps must be a number"),
+    ("name list", lambda: reference_trajectory(["star"]), TypeError,
+     "name must be a reference name"),
+    ("names None", lambda: resolve_references(None, 20), TypeError,
+     "names must be a sequence of reference names"),
+    ("names int entry", lambda: resolve_references([5], 20), TypeError,
+     "reference names must be strings"),
+    ("custom list", lambda: resolve_references(["star"], 20, custom=[1, 2]), TypeError,
+     "custom must be a mapping"),
+    ("path None", lambda: load_reference(None), TypeError, "path must be a str or os.PathLike"),
+    ("min speed nan", lambda: reference_stats(ellipse(20), min_speed_deg_per_step=math.nan),
+     ValueError, "min_speed_deg_per_step must be finite"),
+    ("min speed negative", lambda: reference_stats(ellipse(20), min_speed_deg_per_step=-1.0),
+     ValueError, "min_speed_deg_per_step must be >= 0"),
+]
+
+
+@pytest.mark.parametrize("call,exc,msg", [c[1:] for c in BAD_BUILDER_CALLS],
+                         ids=[c[0] for c in BAD_BUILDER_CALLS])
+def test_bad_builder_arguments_are_named(call, exc, msg):
+    with pytest.raises(exc, match=f"^{msg}"):
+        call()
+
+
+def test_valid_builder_arguments_still_accepted():
+    # numpy scalars, integer amplitudes, integer-valued floats for counts, seed 0, speed 0.
+    np.testing.assert_array_equal(lissajous(np.int64(20), np.float64(10.0), 10),
+                                  lissajous(20, 10.0, 10.0))
+    assert rounded_polygon(20, 4.0).shape == (20, 2)
+    np.testing.assert_array_equal(random_smooth(20, np.int64(3)), random_smooth(20, 3))
+    assert reference_stats(ellipse(20), min_speed_deg_per_step=0.0)["peak_curvature_per_deg"] > 0
+
+
+def test_binary_csv_names_the_file(tmp_path):
+    p = tmp_path / "bin.csv"
+    p.write_bytes(b"pitch,yaw\n\xa3\xff,1\n")
+    with pytest.raises(ValueError, match=f"^{p}: cannot read the reference CSV"):
+        load_reference(p)
+    # A bad byte beyond the first read buffer is not reported as a non-numeric value.
+    p.write_bytes(b"pitch,yaw\n" + b"1,2\n" * 5000 + b"\xa3,1\n")
+    with pytest.raises(ValueError, match=f"^{p}: cannot read the reference CSV"):
+        load_reference(p)
+
+
+@pytest.mark.parametrize("source", ["custom", "csv", "unused custom"])
+def test_user_references_are_held_to_the_angle_bound(source, tmp_path):
+    """As the built-ins: a custom or CSV curve beyond ±MAX_ANGLE_DEG is refused, naming it
+    (one out to 1e6 deg ran and reported an RMSE of 1e6)."""
+    big = [[0.0, 0.0], [1e6, 1.0]]
+    if source == "csv":
+        p = tmp_path / "far.csv"
+        p.write_text("pitch,yaw\n0,0\n1e6,1\n")
+        names, custom, where = [str(p)], None, str(p)
+    else:
+        names = ["star"] if source == "unused custom" else ["mine"]
+        custom, where = {"mine": big}, "experiment.custom_references.mine"
+    with pytest.raises(ValueError, match=rf"^{where}: the curve reaches 1000000.00 deg, "
+                                         rf"beyond ±{MAX_ANGLE_DEG} deg"):
+        resolve_references(names, 20, custom)
+    # The bound itself is allowed.
+    edge = resolve_references(["e"], 20, {"e": [[0.0, 0.0], [MAX_ANGLE_DEG, -MAX_ANGLE_DEG]]})
+    assert np.abs(edge["e"]).max() == MAX_ANGLE_DEG
