@@ -209,7 +209,15 @@ def _nan_mean(values: Any) -> float | None:
 
 
 def run_hparams(cfg: RunConfig) -> dict[str, Any]:
-    """The run's scalar settings as flat dotted keys (TensorBoard's hparams table)."""
+    """The run's scalar settings as flat dotted keys (TensorBoard's hparams table).
+
+    Raises:
+        TypeError: ``cfg`` is not a RunConfig (an AttributeError from inside before).
+    """
+    from .config import RunConfig
+
+    if not isinstance(cfg, RunConfig):
+        raise TypeError(f"cfg must be a RunConfig, got {type(cfg).__name__}")
     flat: dict[str, Any] = {}
 
     def walk(prefix: str, obj: Any) -> None:
@@ -226,9 +234,16 @@ def run_hparams(cfg: RunConfig) -> dict[str, Any]:
 
 
 def final_metrics(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    """``hparam/<controller>/ratio_<dof>`` and ``.../ms_per_step`` means over all episodes."""
-    from .metrics import mean_std
+    """``hparam/<controller>/ratio_<dof>`` and ``.../ms_per_step`` means over all episodes.
 
+    Raises:
+        TypeError, ValueError: ``rows`` is not a sequence of rows holding ``controller``,
+            the ``ratio_<dof>`` columns and ``ms_per_step`` (a bare KeyError before).
+    """
+    from .metrics import mean_std
+    from .results import check_rows
+
+    check_rows(rows, ("controller", *(f"ratio_{dof}" for dof in DOF_NAMES), "ms_per_step"))
     out: dict[str, float] = {}
     for ctrl in sorted({r["controller"] for r in rows}):
         sel = [r for r in rows if r["controller"] == ctrl]

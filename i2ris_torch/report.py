@@ -9,6 +9,7 @@ import numpy as np
 
 from .config import RunConfig
 from .metrics import mean_std, paired_test
+from .results import CSV_COLUMNS, check_rows
 from .types import DOF_NAMES
 
 __all__ = ["results_markdown", "fig4", "summary_rows"]
@@ -34,7 +35,13 @@ def _p(v: float) -> str:
 
 
 def summary_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Per (reference, controller): mean and std over repeats of every metric."""
+    """Per (reference, controller): mean and std over repeats of every metric.
+
+    Raises:
+        TypeError, ValueError: ``rows`` is not a sequence of result rows holding every
+            column of :data:`~i2ris_torch.results.CSV_COLUMNS`.
+    """
+    check_rows(rows, CSV_COLUMNS)
     out = []
     refs = list(dict.fromkeys(r["reference"] for r in rows))
     ctrls = list(dict.fromkeys(r["controller"] for r in rows))
@@ -57,7 +64,16 @@ def summary_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 def results_markdown(
     cfg: RunConfig, rows: Sequence[Mapping[str, Any]], *, interrupted: bool = False
 ) -> str:
-    """The paper's Table I layout plus ratios to the noise floor and paired tests."""
+    """The paper's Table I layout plus ratios to the noise floor and paired tests.
+
+    Raises:
+        TypeError: ``cfg`` is not a RunConfig, or ``rows`` not a sequence of mappings.
+        ValueError: a row lacks a column of :data:`~i2ris_torch.results.CSV_COLUMNS`
+            (a bare KeyError from inside before).
+    """
+    if not isinstance(cfg, RunConfig):
+        raise TypeError(f"cfg must be a RunConfig, got {type(cfg).__name__}")
+    check_rows(rows, CSV_COLUMNS)
     lines = [f"# Results: {cfg.name}", ""]
     if interrupted:
         lines += [
@@ -152,9 +168,25 @@ def results_markdown(
 _COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan")
 
 
-def fig4(references: Mapping[str, np.ndarray], sims: Mapping[str, Any], layout) -> Any:
+def fig4(
+    references: Mapping[str, np.ndarray],
+    sims: Mapping[str, Any],
+    layout: Sequence[tuple[str, int]],
+) -> Any:
     """Paper Fig. 4: reference (red) and every controller's true tip path, one panel per
-    reference, all repeats overlaid, in the pitch–yaw plane."""
+    reference, all repeats overlaid, in the pitch–yaw plane.
+
+    Raises:
+        TypeError: ``references`` or ``sims`` is not a mapping.
+        ValueError: ``references`` is empty (no panel to draw).
+    """
+    for arg, value in (("references", references), ("sims", sims)):
+        if not isinstance(value, Mapping):
+            raise TypeError(f"{arg} must be a mapping of name to data, got "
+                            f"{type(value).__name__}")
+    if not references:
+        # Zero panels made the column count 0, and the layout a ZeroDivisionError.
+        raise ValueError("references is empty: fig4 draws one panel per reference")
     import matplotlib
 
     matplotlib.use("Agg")

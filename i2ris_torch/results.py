@@ -12,7 +12,7 @@ import csv
 import datetime as _dt
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,8 @@ __all__ = [
     "read_results_csv",
     "make_run_dir",
     "check_output_file",
+    "check_plain_name",
+    "check_rows",
     "check_resume",
     "error_line",
     "complete_rows",
@@ -106,8 +108,54 @@ def _fmt(v: Any) -> Any:
     return v
 
 
-def write_results_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
-    """Write ``rows`` atomically (a temporary file, then a rename)."""
+def _as_path(value: object, arg: str) -> Path:
+    """``value`` as a Path; pathlib's TypeError for None ("expected str, bytes or
+    os.PathLike object") named no argument."""
+    if not isinstance(value, (str, os.PathLike)):
+        raise TypeError(f"{arg} must be a path (str or os.PathLike), got {type(value).__name__}")
+    return Path(value)
+
+
+def check_rows(rows: object, keys: Iterable[str] = CSV_COLUMNS, arg: str = "rows") -> None:
+    """Raise unless ``rows`` is a sequence of mappings that all hold ``keys``.
+
+    For the functions that take episode rows from a caller (a missing key was a bare
+    ``KeyError: 'reference'`` from deep inside, naming neither the row nor the argument).
+
+    Raises:
+        TypeError: ``rows`` is not a sequence (a string, None) or a row not a mapping.
+        ValueError: naming ``arg``, the row and the first missing key.
+    """
+    if isinstance(rows, (str, bytes)) or not isinstance(rows, Sequence):
+        raise TypeError(f"{arg} must be a sequence of result rows (dicts), got "
+                        f"{type(rows).__name__}")
+    keys = tuple(keys)
+    needed = ("every column of results.CSV_COLUMNS" if keys == CSV_COLUMNS
+              else f"the keys {list(keys)}")
+    for i, row in enumerate(rows):
+        if not isinstance(row, Mapping):
+            raise TypeError(f"{arg}[{i}] must be a mapping of column to value, got "
+                            f"{type(row).__name__}")
+        for key in keys:
+            if key not in row:
+                raise ValueError(f"{arg}[{i}] has no {key!r}; a result row needs {needed}")
+
+
+def write_results_csv(path: str | Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``rows`` atomically (a temporary file, then a rename).
+
+    Raises:
+        TypeError: ``path`` is not a path, or ``rows`` not a sequence of mappings.
+        ValueError: a row lacks a column of :data:`CSV_COLUMNS`, or ``path`` is a folder
+            (checked before anything is written).
+    """
+    path = _as_path(path, "path")
+    check_rows(rows)
+    if path.is_dir():
+        # The rename of <path>.tmp onto a folder failed with IsADirectoryError, and left
+        # the temporary file behind.
+        raise ValueError(f"{path}: is a folder; give the file to write (e.g. "
+                         f"{path / 'results.csv'})")
     tmp = path.with_suffix(".csv.tmp")
     with tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
@@ -121,9 +169,10 @@ def read_results_csv(path: str | Path) -> list[dict[str, Any]]:
     """Rows of a ``results.csv`` with their types back (``nan`` for missing numbers).
 
     Raises:
+        TypeError: ``path`` is not a path.
         ValueError: the file is not a results table of this version (names the file).
     """
-    path = Path(path)
+    path = _as_path(path, "path")
     try:
         with path.open(newline="") as fh:
             reader = csv.DictReader(fh)
@@ -133,6 +182,11 @@ def read_results_csv(path: str | Path) -> list[dict[str, Any]]:
                 raise ValueError(f"{path}: columns {reader.fieldnames} are not {list(CSV_COLUMNS)}")
             rows = []
             for line, raw in enumerate(reader, start=2):
+                if None in raw:
+                    # DictReader keeps fields past the header under the key None: the row
+                    # was read as if they were not there.
+                    raise ValueError(f"{path}: line {line} has {len(raw[None])} field(s) more "
+                                     f"than the {len(CSV_COLUMNS)} columns")
                 row: dict[str, Any] = {}
                 for key in CSV_COLUMNS:
                     value = raw[key]
@@ -200,10 +254,11 @@ def check_output_file(path: str | Path, arg: str = "--out") -> Path:
     work starts, so that a long benchmark never ends in a failed write.
 
     Raises:
+        TypeError: ``path`` is not a path (names ``arg``).
         ValueError: one line naming ``arg``, when ``path`` is a folder, or its folder is a
             file or cannot be created or written.
     """
-    p = Path(path)
+    p = _as_path(path, arg)
     if p.is_dir():
         raise ValueError(f"{arg} {p}: is a folder; give a file name (e.g. {p / 'out.json'})")
     folder = p.parent
@@ -219,18 +274,52 @@ def check_output_file(path: str | Path, arg: str = "--out") -> Path:
     return p
 
 
+def check_plain_name(name: object, arg: str = "name") -> str:
+    """``name`` if it can name a folder inside another: the rule of ``RunConfig.name``
+    (config.py), applied by building a RunConfig with it, so that the two never differ.
+
+    Raises:
+        TypeError: ``name`` is not a string.
+        ValueError: naming ``arg``, for an empty name, one with ``/``, ``\\`` or NUL, or
+            dots only (a path that would leave the folder it is made in).
+    """
+    if not isinstance(name, str):
+        raise TypeError(f"{arg} must be a string, got {type(name).__name__}")
+    try:
+        RunConfig(name=name)
+    except ConfigError:
+        raise ValueError(f"{arg} {name!r}: must be a plain folder name (not empty, no '/', "
+                         f"'\\' or NUL, not dots only)") from None
+    return name
+
+
 def make_run_dir(root: str | Path, name: str, out: str | Path | None = None) -> Path:
-    """A new run folder: ``out`` (must not exist or be empty) or ``root/name-<time>[-n]``."""
+    """A new run folder: ``out`` (must not exist or be empty) or ``root/name-<time>[-n]``.
+
+    Raises:
+        TypeError: ``root`` or ``out`` is not a path, or ``name`` not a string.
+        ValueError: ``out`` is a file or a folder that is not empty; ``name`` is not a plain
+            folder name (:func:`check_plain_name`); ``root`` is, or lies below, a file.
+    """
     if out is not None:
-        p = Path(out)
+        p = _as_path(out, "--out")
         if p.exists() and not p.is_dir():
             raise ValueError(f"--out {p}: is a file, not a folder; choose a new folder")
         if p.exists() and any(p.iterdir()):
             raise ValueError(f"--out {p}: folder exists and is not empty; choose a new one")
         p.mkdir(parents=True, exist_ok=True)
         return p
+    # RunConfig checks its name, but a caller's could hold '../..' and leave root.
+    check_plain_name(name, "name")
+    root = _as_path(root, "--root")
+    existing = root
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        # mkdir's NotADirectoryError named the run folder, not the --root given.
+        raise ValueError(f"--root {root}: {existing} is a file, not a folder")
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(root) / f"{name}-{stamp}"
+    base = root / f"{name}-{stamp}"
     p, n = base, 1
     while p.exists():
         p = base.with_name(f"{base.name}-{n}")
