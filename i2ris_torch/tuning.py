@@ -524,6 +524,7 @@ def prepare_study(
         TuningError: bad arguments, a storage that cannot be opened, or a study that differs.
     """
     from .experiment import validate_config
+    from .results import check_plain_name
 
     for name, value, lowest in (("--trials", n_trials, 1), ("--workers", workers, 1),
                                 ("--heartbeat", heartbeat, 1), ("--seed", seed, 0),
@@ -532,6 +533,13 @@ def prepare_study(
             raise TuningError(f"{name} must be >= {lowest}, got {value}")
     if timeout is not None and not timeout > 0:
         raise TuningError(f"--timeout must be > 0 seconds, got {timeout}")
+    if study_name is not None:
+        # It names the folder root/study-<name>: 'a/b' made nested folders (RunConfig.name's
+        # rule, results.check_plain_name).
+        try:
+            check_plain_name(study_name, "--study")
+        except ValueError as err:
+            raise TuningError(str(err)) from None
     cpath = str(config)
     overrides = tuple(overrides)
     cfg = load_config(cpath, overrides)

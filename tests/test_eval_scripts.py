@@ -291,3 +291,76 @@ def test_plot_references_checks_its_arguments_first(tmp_path, capsys, args):
     err = capsys.readouterr().err.strip()
     assert err.startswith("plot_references: --") and "\n" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture
+def run_script(monkeypatch) -> ModuleType:
+    """eval/run.py with the run and the graph compilation replaced by :func:`_measured`."""
+    import i2ris_torch.experiment
+
+    for attr in ("run_experiment", "precompile"):
+        monkeypatch.setattr(i2ris_torch.experiment, attr, _measured)
+    return _script("run")
+
+
+RUN_FAST = ["--compile-workers", "0", "--batch-processes", "1", "--no-progress"]
+
+
+@pytest.mark.parametrize("below", [False, True], ids=["a file", "below a file"])
+def test_run_root_that_is_a_file_is_named(below, run_script, tmp_path, capsys):
+    """``--root`` naming a file was `error: [Errno 20] Not a directory: '<file>/smoke-…'`."""
+    afile = tmp_path / "two.csv"
+    afile.write_text("x")
+    root = afile / "runs" if below else afile
+    assert run_script.main([str(SMOKE), "--root", str(root), *RUN_FAST]) == 2
+    _one_line_error(capsys, f"--root {root}: {afile} is a file, not a folder")
+
+
+def test_run_non_utf8_csv_reference_names_the_file(run_script, tmp_path, capsys):
+    """The message named the config key but not the CSV: `'utf-8' codec can't decode …`."""
+    bad = tmp_path / "bin.csv"
+    bad.write_bytes(b"pitch,yaw\n\xa3\xff,1\n")
+    cfg = _config(tmp_path, "references: [horizontal_oval, star]", f"references: ['{bad}']")
+    assert run_script.main([cfg, "--root", str(tmp_path / "runs"), *RUN_FAST]) == 2
+    _one_line_error(capsys, f"{cfg}: experiment.references: {bad}: cannot read the reference CSV",
+                    "utf-8")
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("study", ["a/b", "../up", "a\\b", ".."])
+def test_tune_study_must_be_a_plain_name(study, tmp_path, monkeypatch, capsys):
+    """``--study a/b`` made the nested folder <root>/study-a/b (RunConfig.name's rule)."""
+    pytest.importorskip("optuna")
+    import i2ris_torch.tuning
+
+    monkeypatch.setattr(i2ris_torch.tuning, "run_study", _measured)
+    main = _script("tune").main
+    space = tmp_path / "space.yaml"
+    space.write_text("mppi.temperature: {low: 0.1, high: 1.0, log: true}\n")
+    root = tmp_path / "studies"
+    assert main([str(SMOKE), "--space", str(space), "--study", study, "--root", str(root),
+                 "--trials", "1", "--no-progress"]) == 2
+    _one_line_error(capsys, f"--study {study!r}: must be a plain folder name")
+    assert not root.exists()
+
+
+def test_fit_hysteresis_plant_constant_data_names_the_file(tmp_path, capsys):
+    """Constant motor angles: numpy's RuntimeWarning, then `inputs must have shape (n, d) with
+    n >= 2, got (0, 1)` naming no file."""
+    import warnings
+
+    spec = importlib.util.spec_from_file_location("train_fit_hysteresis_plant",
+                                                  ROOT / "train" / "fit_hysteresis_plant.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    data = tmp_path / "const.csv"
+    data.write_text("time_s,theta_pitch_rad,theta_yaw_rad,pitch_deg,yaw_deg\n"
+                    + "".join(f"{0.1 * k:.1f},0.0,0.0,0.0,0.0\n" for k in range(40)))
+    out = tmp_path / "asset"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert module.main(["--data", str(data), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"fit_hysteresis_plant: {data}: theta_pitch_rad is constant over all 40 "
+                   "rows: the data has no sweep segments to fit the hysteresis on\n")
+    assert not out.exists()

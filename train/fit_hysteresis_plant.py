@@ -15,9 +15,25 @@ import json
 import sys
 import time
 
+import numpy as np
+
 from i2ris_torch.config import ConfigError, load_config
-from i2ris_torch.data import DEFAULT_BENCH_CSV, REALISTIC_BENCH_CSV
+from i2ris_torch.data import CSV_COLUMNS, DEFAULT_BENCH_CSV, REALISTIC_BENCH_CSV, load_bench_data
 from i2ris_torch.models.hysteresis import fit_hysteresis_assets
+
+
+def check_sweeps(csv: str) -> None:
+    """Raise a ValueError naming ``csv`` when a motor never moves in it.
+
+    The fit learns each DoF's loop from the motor's sweeps and drops the samples where it
+    stands still: with a constant motor nothing is left, and the fit failed with numpy's
+    RuntimeWarning and "inputs must have shape (n, d) with n >= 2, got (0, 1)".
+    """
+    data = load_bench_data(csv)
+    for j in range(data.theta.shape[1]):
+        if np.ptp(data.theta[:, j]) == 0.0:
+            raise ValueError(f"{csv}: {CSV_COLUMNS[1 + j]} is constant over all {len(data)} "
+                             "rows: the data has no sweep segments to fit the hysteresis on")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,7 +54,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, args.set)
         for csv, out in jobs:
-            meta = fit_hysteresis_assets(csv, cfg.gmr, out)
+            check_sweeps(csv)
+            try:
+                meta = fit_hysteresis_assets(csv, cfg.gmr, out)
+            except ValueError as err:
+                # The fit's own messages name the arrays, not the file they came from.
+                if str(err).startswith(csv):
+                    raise
+                raise ValueError(f"{csv}: {err}") from None
             print(f"{meta['bench_data_file']}:")
             print(json.dumps({"fit": meta["fit"], "characteristics": meta["characteristics"]},
                              indent=2))
