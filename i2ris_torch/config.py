@@ -27,6 +27,7 @@ import yaml
 
 __all__ = [
     "ConfigError",
+    "is_plain_name",
     "ControlLimits",
     "NoiseConfig",
     "DoFBenchConfig",
@@ -72,6 +73,12 @@ SEED_LIMIT = 2**63
 #: horizon, unrolled into the compiled graphs, and the paper's horizon is 20; at 1e9 the MPC
 #: ran out of memory with no message. Also the longest L-BFGS history.
 HORIZON_LIMIT = 1000
+
+
+def is_plain_name(name: str) -> bool:
+    """Whether ``name`` can name a folder or a tag level inside another: not blank, no ``/``,
+    ``\\`` or NUL, not dots only (a path that would leave the folder it is made in)."""
+    return bool(name.strip()) and not any(c in name for c in "/\\\0") and name.strip(".") != ""
 
 
 def _num(default: float | int | None, **bounds: float) -> Any:
@@ -681,8 +688,7 @@ class RunConfig(_Validated):
     def __post_init__(self) -> None:
         super().__post_init__()
         # The run folder is named after it (results.make_run_dir): a path would escape --root.
-        if not self.name.strip() or any(c in self.name for c in "/\\\0") \
-                or self.name.strip(".") == "":
+        if not is_plain_name(self.name):
             _fail("name", f"must be a plain name for the run folder (no '/' or '\\'), got "
                           f"{self.name!r}")
         if self.experiment.dtype == "float32":
@@ -794,7 +800,7 @@ def _check_controller_names(exp: ExperimentConfig, prefix: str) -> None:
     for i, spec in enumerate(exp.controllers):
         # An empty name left results.csv's controller column blank, and a '/' splits the
         # TensorBoard tags track/<controller>/... into more levels.
-        if not spec.name.strip() or any(c in spec.name for c in "/\\\0"):
+        if not is_plain_name(spec.name):
             raise ConfigError(f"must be a plain, non-empty name (no '/' or '\\'), got "
                               f"{spec.name!r}", key=f"{prefix}.controllers[{i}].name")
         if spec.name in first:

@@ -18,7 +18,14 @@ from typing import Any
 
 import torch
 
-from .config import ConfigError, ExperimentConfig, RunConfig, config_to_dict, load_config
+from .config import (
+    ConfigError,
+    ExperimentConfig,
+    RunConfig,
+    config_to_dict,
+    is_plain_name,
+    load_config,
+)
 from .sim import SimResult
 from .types import DOF_NAMES
 
@@ -276,7 +283,7 @@ def check_output_file(path: str | Path, arg: str = "--out") -> Path:
 
 def check_plain_name(name: object, arg: str = "name") -> str:
     """``name`` if it can name a folder inside another: the rule of ``RunConfig.name``
-    (config.py), applied by building a RunConfig with it, so that the two never differ.
+    (:func:`~.config.is_plain_name`).
 
     Raises:
         TypeError: ``name`` is not a string.
@@ -285,11 +292,9 @@ def check_plain_name(name: object, arg: str = "name") -> str:
     """
     if not isinstance(name, str):
         raise TypeError(f"{arg} must be a string, got {type(name).__name__}")
-    try:
-        RunConfig(name=name)
-    except ConfigError:
+    if not is_plain_name(name):
         raise ValueError(f"{arg} {name!r}: must be a plain folder name (not empty, no '/', "
-                         f"'\\' or NUL, not dots only)") from None
+                         f"'\\' or NUL, not dots only)")
     return name
 
 
