@@ -117,6 +117,17 @@ def test_plant_generator_must_be_a_generator(value):
         assert torch.equal(plant.theta, theta)  # nothing updated
 
 
+def test_plant_batch_size_is_a_whole_number_as_in_the_controllers():
+    """A numpy integer was a ValueError in the plants and accepted by the controllers."""
+    for plant in _plants():
+        assert plant.reset(np.int64(3)).measurement.shape == (3, 2)
+        for bad in (2.5, "2", True):
+            with pytest.raises(TypeError, match="^batch_size must be an integer"):
+                plant.reset(bad)
+        with pytest.raises(ValueError, match="^batch_size must be a positive integer, got 0"):
+            plant.reset(0)
+
+
 @pytest.mark.parametrize("value", [5, "seed", [5, 6]], ids=["int", "str", "list of ints"])
 def test_controller_generator_must_be_generator_like(identifier, value):
     from i2ris_torch.config import MPPIConfig
