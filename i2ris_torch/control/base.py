@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits
 from ..types import Controller as Controller  # the protocol; re-exported for older imports
-from ..types import ControlResult, whole_number
+from ..types import ControlResult, resize_to_saved, whole_number
 
 __all__ = [
     "ControllerBase",
@@ -281,6 +281,8 @@ class ControllerBase(nn.Module, ABC):
     U: Tensor
     #: True: ``_solve`` returns the finiteness flags computed in its graph.
     _finite_in_step: ClassVar[bool] = False
+    #: Per-episode buffers that take the saved batch size in ``load_state_dict``.
+    _EPISODE_BUFFERS: ClassVar[tuple[str, ...]] = ("U",)
 
     def __init__(
         self, dynamics: nn.Module, cost: nn.Module, horizon: int, limits: ControlLimits
@@ -304,6 +306,15 @@ class ControllerBase(nn.Module, ABC):
     # ------------------------------------------------------------------------------------
     # State
     # ------------------------------------------------------------------------------------
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
+        # A state saved for another batch size loads into a fresh controller (empty buffers
+        # until reset), as the identifier's and the estimator's do; a saved U of another
+        # horizon stays load_state_dict's size-mismatch error.
+        saved = state_dict.get(prefix + "U")
+        if not isinstance(saved, Tensor) or (saved.ndim == 3 and saved.shape[1] == self.horizon):
+            resize_to_saved(self, state_dict, prefix, self._EPISODE_BUFFERS)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def reset(self, batch_size: int, num_dofs: int = 2) -> None:
         """Forget the warm start: zeros ``(batch_size, H, num_dofs)``.

@@ -335,6 +335,7 @@ class MPPI(ControllerBase):
     u_prev: Tensor
     sigma: Tensor
     _finite_in_step = True
+    _EPISODE_BUFFERS = ("U", "u_prev", "sigma")
 
     def __init__(
         self,

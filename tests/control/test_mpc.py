@@ -584,3 +584,16 @@ def test_a_model_that_is_nan_everywhere_keeps_the_start_and_reports_a_nan_cost(o
     assert torch.equal(res.u, torch.full((2, 2), 0.001))
     assert torch.isnan(res.cost).all()
     assert torch.isfinite(mpc.U).all()
+
+
+def test_a_saved_mpc_loads_into_a_fresh_controller():
+    """The warm start takes the saved batch size (before: a size-mismatch error unless
+    reset(B) came first), and the loaded controller continues as the saved one."""
+    a = GradientMPC(LinearModel(), eager_cfg(horizon=5, max_iterations=20))
+    x, target = torch.zeros(3, 2, dtype=F64), torch.ones(3, 2, dtype=F64)
+    a(x, target)
+    # double(): load_state_dict copies into the module's dtype, as any nn.Module does.
+    b = GradientMPC(LinearModel(), eager_cfg(horizon=5, max_iterations=20)).double()
+    b.load_state_dict(a.state_dict())
+    assert torch.equal(a.U, b.U)
+    assert torch.equal(a(x, target).U, b(x, target).U)

@@ -619,9 +619,16 @@ def test_state_dict_round_trip_and_dtype_move():
     x = torch.zeros(2, D)
     a(x, x + 1, generator=torch.Generator().manual_seed(0))
     b = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), QuadraticCost())
-    b.reset(2)
+    # A fresh controller (empty buffers) and one reset to another batch size load it alike:
+    # before, both were size-mismatch errors unless reset(2) came first.
+    MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(), QuadraticCost()).load_state_dict(a.state_dict())
+    b.reset(5)
     b.load_state_dict(a.state_dict())
     assert torch.equal(a.U, b.U) and torch.equal(a.u_prev, b.u_prev)
+    assert torch.equal(a.sigma, b.sigma)
+    other = MPPI(LinearModel(gain=(1.0, 0.5)), _cfg(horizon=H + 1), QuadraticCost())
+    with pytest.raises(RuntimeError, match="size mismatch for U"):
+        other.load_state_dict(a.state_dict())  # another horizon is not a batch size
     # The loaded warm start is used: same state, same noise -> the same step.
     ra = a(x, x + 1, generator=torch.Generator().manual_seed(1))
     rb = b(x, x + 1, generator=torch.Generator().manual_seed(1))
