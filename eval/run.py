@@ -183,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
     for error in result.worker_errors:
         print(f"batch worker: {error[:300]} (the run did that work itself)", file=sys.stderr)
+    for note in result.notes:
+        print(f"note: {note}", file=sys.stderr)
     print(result.table)
     print(f"run folder: {Path(result.run_dir)}")
     return 0

@@ -33,7 +33,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+import zipfile
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,9 @@ __all__ = [
     "CompileReport",
     "RunInterrupted",
     "ExperimentResult",
+    "TIP_PATHS_FILE",
+    "load_tip_paths",
+    "save_tip_paths",
     "compile_jobs",
     "precompile",
     "precompiled",
@@ -103,6 +107,40 @@ class ExperimentResult:
     interrupted: bool = False
     compile_reports: list[CompileReport] = field(default_factory=list)
     worker_errors: list[str] = field(default_factory=list)
+    #: One line each for the caller to show: what the run could not write (e.g. a resumed
+    #: run's figure without the earlier controllers' tip paths).
+    notes: list[str] = field(default_factory=list)
+
+
+#: Fig. 4's data in a run folder: the first seed's true tip paths ``(B, S, D)`` [deg] per
+#: controller (``numpy.savez``, keyed by controller name), rewritten as each finishes.
+TIP_PATHS_FILE = "fig4_paths.npz"
+
+
+def save_tip_paths(run_dir: str | Path, paths: Mapping[str, np.ndarray]) -> None:
+    """Write :data:`TIP_PATHS_FILE` atomically (a temporary file, then a rename), so that an
+    interrupt never leaves half a file."""
+    target = Path(run_dir) / TIP_PATHS_FILE
+    tmp = target.with_name(target.name + ".tmp")
+    try:
+        with tmp.open("wb") as fh:
+            np.savez(fh, **paths)  # type: ignore[arg-type]  # numpy's stub: **kwds vs allow_pickle
+        tmp.replace(target)
+    finally:
+        tmp.unlink(missing_ok=True)  # an interrupt mid-write leaves no stray file
+
+
+def load_tip_paths(run_dir: str | Path) -> dict[str, np.ndarray]:
+    """The tip paths kept in ``run_dir`` (empty when there are none or the file is
+    unreadable: the figure is then left out, the results are unaffected)."""
+    path = Path(run_dir) / TIP_PATHS_FILE
+    if not path.is_file():
+        return {}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {name: np.asarray(data[name], dtype=np.float64) for name in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile):
+        return {}
 
 
 @dataclass
@@ -625,8 +663,10 @@ def run_experiment(
             thread only).
         resume: keep the rows of every (controller, seed) whose episodes are all in
             ``results.csv`` and run only the others (results equal a run from scratch: each
-            controller's random streams depend only on the seed). ``fig4.png`` is drawn only
-            when every controller ran in this call.
+            controller's random streams depend only on the seed). ``fig4.png`` is drawn
+            from the tip paths kept in the folder (:data:`TIP_PATHS_FILE`) for the kept
+            controllers; where a folder has none, the figure is left out and
+            ``ExperimentResult.notes`` says so.
         compile_workers: first trace the run's graphs in this many processes
             (:func:`precompile`); 0: none.
         batch_processes: processes that run the (controller, seed) batches at once, this
@@ -639,13 +679,17 @@ def run_experiment(
     Raises:
         ConfigError: ``resume`` and the folder's ``config.yaml`` differs from ``cfg``.
         RunInterrupted: on KeyboardInterrupt, after writing every finished result.
-        ValueError: ``batch_processes`` below 1.
+        ValueError: ``batch_processes`` below 1, or ``run_dir`` not a folder.
     """
     from .report import fig4, results_markdown
 
     if batch_processes < 1:
         raise ValueError(f"batch_processes must be at least 1, got {batch_processes}")
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        # Before: FileNotFoundError on config.yaml, naming neither the argument nor the fix.
+        raise ValueError(f"run_dir {str(run_dir)!r} is not a folder; make one with "
+                         f"i2ris_torch.results.make_run_dir(root, cfg.name)")
     exp = cfg.experiment
     previous = check_resume(cfg, run_dir) if resume else []
     if not resume:
@@ -654,7 +698,6 @@ def run_experiment(
         logger = TensorBoardLogger(run_dir) if exp.tensorboard else NullLogger()
     result = ExperimentResult(run_dir)
     csv_path = run_dir / "results.csv"
-    ran_all = True
     runner: BatchRunner | None = None
     threads = torch.get_num_threads()
     # Batches in the order of the config: controllers, then seeds (the rows' order).
@@ -662,6 +705,10 @@ def run_experiment(
     finished: dict[tuple[int, int], list[dict[str, Any]]] = {}
     pool: _BatchPool | None = None
     tmp: tempfile.TemporaryDirectory[str] | None = None
+
+    # Fig. 4's true tip paths of the first seed, per controller in the config's order: kept
+    # in the run folder as they finish, so that a resumed run draws the figure too.
+    paths = load_tip_paths(run_dir) if resume else {}
 
     def finish(job: tuple[int, int], sim: SimResult) -> None:
         assert runner is not None
@@ -675,6 +722,8 @@ def run_experiment(
         write_results_csv(csv_path, result.rows)
         if job[1] == 0:
             result.sims[spec.name] = sim
+            paths[spec.name] = sim.state.detach().to("cpu", torch.float64).numpy()
+            save_tip_paths(run_dir, paths)
             log_episodes(logger, spec.name, sim, runner.layout, runner.reference)
             logger.flush()
 
@@ -727,7 +776,6 @@ def run_experiment(
             if kept is not None:
                 # Resumed run: these episodes all finished before; keep them.
                 finished[job] = kept
-                ran_all = False
                 if progress is not None:
                     progress(runner.reference.shape[1] - 1)
         result.rows = [r for j in order if j in finished for r in finished[j]]
@@ -787,9 +835,19 @@ def run_experiment(
             write_results_csv(csv_path, result.rows)
     result.table = results_markdown(cfg, result.rows, interrupted=result.interrupted)
     (run_dir / "results.md").write_text(result.table)
-    all_ran = ran_all and len(result.sims) == len(exp.controllers)
-    if runner is not None and all_ran and exp.figures and not result.interrupted:
-        fig = fig4(runner.setup.references, result.sims, runner.layout)
+    shape = (None if runner is None
+             else (len(runner.layout), runner.reference.shape[1] - 1, runner.reference.shape[2]))
+    drawn = {spec.name: paths[spec.name] for spec in exp.controllers
+             if spec.name in paths and paths[spec.name].shape == shape}
+    if runner is not None and exp.figures and not result.interrupted:
+        if len(drawn) < len(exp.controllers):
+            missing = [spec.name for spec in exp.controllers if spec.name not in drawn]
+            result.notes.append(f"fig4.png not drawn: no tip paths of {', '.join(missing)} "
+                                f"in {TIP_PATHS_FILE} (a run folder from before it was "
+                                f"kept); run the config afresh for the figure")
+    if runner is not None and len(drawn) == len(exp.controllers) and exp.figures \
+            and not result.interrupted:
+        fig = fig4(runner.setup.references, drawn, runner.layout)
         fig.savefig(run_dir / "fig4.png", dpi=120, bbox_inches="tight")
         logger.figure("figures/fig4", fig)
         import matplotlib.pyplot as plt

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -138,8 +139,9 @@ def results_markdown(
                 pt = paired_test(ta, tb)
                 pp = paired_test([r["rmse_pitch"] for r in a], [r["rmse_pitch"] for r in b])
                 py = paired_test([r["rmse_yaw"] for r in a], [r["rmse_yaw"] for r in b])
+                ratio_txt = f"{ratio:.1f}×" if math.isfinite(ratio) else "n/a"  # untimed
                 lines.append(
-                    f"| {ref or '**all references**'} | {m} | {ratio:.1f}× | {_p(pt.t_pvalue)} | "
+                    f"| {ref or '**all references**'} | {m} | {ratio_txt} | {_p(pt.t_pvalue)} | "
                     f"{_p(pp.t_pvalue)} / {_p(pp.w_pvalue)} | {_p(py.t_pvalue)} / "
                     f"{_p(py.w_pvalue)} | {pp.mean_difference:+.3f} | {py.mean_difference:+.3f} |"
                 )
@@ -176,6 +178,9 @@ def fig4(
     """Paper Fig. 4: reference (red) and every controller's true tip path, one panel per
     reference, all repeats overlaid, in the pitch–yaw plane.
 
+    ``sims`` maps a controller name to its :class:`~i2ris_torch.sim.SimResult` or to the
+    ``(B, S, D)`` true states themselves (a run folder's kept tip paths).
+
     Raises:
         TypeError: ``references`` or ``sims`` is not a mapping.
         ValueError: ``references`` is empty (no panel to draw).
@@ -201,7 +206,8 @@ def fig4(
         ax = axes[i // cols][i % cols]
         ref = references[name]
         for j, (ctrl, sim) in enumerate(sims.items()):
-            state = sim.state.detach().cpu().numpy()
+            state = (sim.state.detach().cpu().numpy() if hasattr(sim, "state")
+                     else np.asarray(sim))
             idx = [b for b, (nm, _) in enumerate(layout) if nm == name]
             for k, b in enumerate(idx):
                 ax.plot(state[b, :, 0], state[b, :, 1], color=_COLORS[j % len(_COLORS)],

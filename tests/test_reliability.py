@@ -611,3 +611,38 @@ def test_restart_is_a_new_folder(dropout_run, tmp_path):
     (a / "config.yaml").write_text(dump_config(cfg))
     b = make_run_dir(tmp_path, cfg.name)
     assert a != b and b.is_dir() and not any(b.iterdir())
+
+
+def test_a_resumed_run_draws_fig4_from_the_kept_tip_paths(tmp_path):
+    """Before, a run finished by --resume had no fig4.png (and no figures/fig4 image): the
+    figure needed every controller's closed loop from the same call."""
+    import matplotlib.image as mpimg
+
+    from i2ris_torch.experiment import TIP_PATHS_FILE, load_tip_paths
+
+    figures = [o for o in FAST if not o.startswith("experiment.figures")] + [
+        "experiment.figures=true", "experiment.references=[star]", "experiment.repeats=1"]
+    cfg = load_config(SMOKE, figures)
+    full = run_experiment(cfg, make_run_dir(tmp_path, "full"))
+    assert set(load_tip_paths(full.run_dir)) == {"MPPI", "MPC"}
+    resumed = tmp_path / "resumed"
+    shutil.copytree(full.run_dir, resumed)
+    lines = (resumed / "results.csv").read_text().splitlines()
+    (resumed / "results.csv").write_text("\n".join(lines[:2]) + "\n")  # MPPI's row only
+    (resumed / "fig4.png").unlink()
+    res = run_experiment(cfg, resumed, resume=True)
+    assert list(res.sims) == ["MPC"] and res.notes == []
+    assert (mpimg.imread(resumed / "fig4.png") == mpimg.imread(full.run_dir / "fig4.png")).all()
+    # A folder without the kept paths (written before they were kept): no figure, a note.
+    (resumed / TIP_PATHS_FILE).unlink()
+    (resumed / "results.csv").write_text("\n".join(lines[:2]) + "\n")
+    (resumed / "fig4.png").unlink()
+    res = run_experiment(cfg, resumed, resume=True)
+    assert not (resumed / "fig4.png").exists()
+    assert len(res.notes) == 1 and "fig4.png not drawn" in res.notes[0] and "MPPI" in res.notes[0]
+
+
+def test_run_experiment_names_a_run_dir_that_is_not_a_folder(tmp_path):
+    cfg = load_config(SMOKE, FAST)
+    with pytest.raises(ValueError, match="is not a folder; make one with .*make_run_dir"):
+        run_experiment(cfg, tmp_path / "missing")

@@ -128,3 +128,15 @@ def test_make_run_dir_names_a_root_that_is_a_file(tmp_path):
     made = make_run_dir(tmp_path / "new" / "root", "run.v2")
     assert made.is_dir() and made.parent == tmp_path / "new" / "root"
     assert made.name.startswith("run.v2-")
+
+
+def test_an_untimed_run_reports_its_time_ratio_as_n_a():
+    """Before, timing_episodes: 0 printed 'nan×' where every other empty cell says 'n/a'."""
+    cfg = load_config(SMOKE)
+    nan = float("nan")
+    rows = [_row(controller=c, repeat=r, ms_per_step=nan) for c in ("MPPI", "MPC")
+            for r in (0, 1)]
+    md = results_markdown(cfg, rows)
+    assert "nan×" not in md and "| star | MPPI | n/a |" in md
+    timed = [dict(r, ms_per_step=2.0 if r["controller"] == "MPC" else 1.0) for r in rows]
+    assert "| star | MPPI | 2.0× |" in results_markdown(cfg, timed)
