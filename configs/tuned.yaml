@@ -1,4 +1,4 @@
-# The toolkit's recommended settings (docs/method.md §8–7). Every choice below was measured against
+# The toolkit's recommended settings (docs/method.md §8–§9). Every choice below was measured against
 # the paper preset on the five references (README "Tuning"); the quality targets of the
 # eval issue are stated on this config: best MPPI within 1.15x of the noise floor (mean over
 # repeats, every reference and DoF) and no worse than MPC on the same model.
@@ -18,7 +18,7 @@ noise:                        # one noise model: plant, identifier's Kalman R an
 
 rbf:
   # 15 basis functions instead of 10: the 10-basis identifier under-fits the plant's slope
-  # range (docs/method.md §7); 15 gave the lowest ratio (20 and 25 were within 1-2%, 40 worse).
+  # range (docs/method.md §11, trap 6); 15 gave the lowest ratio (20 and 25 were within 1-2%, 40 worse).
   num_basis: 15
   init: pretrained            # least squares on the bench data instead of w0 ~ N(0, I)
 
@@ -45,7 +45,7 @@ mppi:
   # they were (README "Adaptive search"). ~5% more time per step.
   feedforward: mixture
   feedforward_iterations: 2
-  compile: true               # ~1.6 ms per step, B = 1, one CPU thread
+  compile: true               # ~1.1 ms per step, B = 1, one CPU thread (docs/results_tuned.md)
 
 mpc:
   horizon: 10                 # same horizon, cost and model as the MPPI: a fair comparison
