@@ -13,7 +13,6 @@ error is the true tip angle after the step minus the point it aimed at,
 
 from __future__ import annotations
 
-import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ from .control.base import check_generator_like
 from .estimation.state import TipAngleEstimator
 from .metrics import rmse
 from .noise import noise_floor
-from .types import Controller, Identifier, Plant, require_generator
+from .types import Controller, Identifier, Plant, real_number, require_generator
 
 __all__ = ["SimResult", "simulate", "preview_targets"]
 
@@ -142,19 +141,18 @@ def simulate(
     """
     # Protocol checks (attributes only, once per episode batch): before, a None or a wrong
     # object failed deep inside with an AttributeError, an on_step after the first step.
-    for name, value, protocol in (("plant", plant, Plant), ("controller", controller, Controller),
-                                  ("identifier", identifier, Identifier)):
-        if not (isinstance(value, protocol) or (value is None and name == "identifier")):
+    for name, obj, protocol in (("plant", plant, Plant), ("controller", controller, Controller),
+                                ("identifier", identifier, Identifier)):
+        if not (isinstance(obj, protocol) or (obj is None and name == "identifier")):
             raise TypeError(f"{name} must satisfy the i2ris_torch.types.{protocol.__name__} "
-                            f"protocol, got {type(value).__name__}")
+                            f"protocol, got {type(obj).__name__}")
     if estimator is not None and not isinstance(estimator, TipAngleEstimator):
         raise TypeError(f"estimator must be a TipAngleEstimator or None, got "
                         f"{type(estimator).__name__}")
     if on_step is not None and not callable(on_step):
         raise TypeError(f"on_step must be callable as on_step(k) or None, got "
                         f"{type(on_step).__name__}")
-    if not isinstance(dropout_rate, numbers.Real) or isinstance(dropout_rate, bool):
-        raise TypeError(f"dropout_rate must be a number in [0, 1), got {dropout_rate!r}")
+    real_number("dropout_rate", dropout_rate)
     if not isinstance(reference, torch.Tensor) or reference.ndim != 3:
         shape = tuple(reference.shape) if isinstance(reference, torch.Tensor) else reference
         raise ValueError(f"reference must be a tensor of shape (B, T, D), got {shape!r}")

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import csv
 import math
-import numbers
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -43,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from .types import whole_number
+from .types import real_number, whole_number
 
 __all__ = [
     "REFERENCE_NAMES",
@@ -124,10 +123,7 @@ def _phase(num_points: int) -> np.ndarray:
 def _real(name: str, value: Any) -> None:
     """Raise unless ``value`` is a finite real number (numpy scalars too): a string or None
     failed later in the curve's arithmetic (numpy's UFuncTypeError) without naming it."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value}")
+    real_number(name, value, finite=True)
 
 
 def _finish(points: np.ndarray, where: str) -> np.ndarray:

@@ -21,6 +21,8 @@ protocols below, so a user's own robot, model or controller plugs in without sub
 
 from __future__ import annotations
 
+import math
+import numbers
 import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +40,7 @@ __all__ = [
     "PlantStep",
     "ControlResult",
     "KalmanStep",
+    "real_number",
     "require_generator",
     "resize_to_saved",
     "require_tensor",
@@ -222,6 +225,22 @@ def whole_number(name: str, value: object) -> int:
         return operator.index(value)  # type: ignore[arg-type]
     except TypeError:
         raise TypeError(f"{name} must be an integer, got {value!r}") from None
+
+
+def real_number(name: str, value: object, *, finite: bool = False) -> float:
+    """``value`` as a ``float`` (numpy scalars too), as the library's scalar arguments take it.
+
+    Raises:
+        TypeError: naming ``name``, for a string, a bool, None or any non-real value (which
+            would otherwise fail later in arithmetic, naming nothing).
+        ValueError: with ``finite``, for NaN or inf.
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    number = float(value)
+    if finite and not math.isfinite(number):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return number
 
 
 def resize_to_saved(module: torch.nn.Module, state_dict: Mapping[str, Any], prefix: str,

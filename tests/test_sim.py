@@ -120,7 +120,7 @@ def test_bad_arguments_name_themselves():
                                    "protocol, got int"),
     ({"estimator": "kalman"}, TypeError, "estimator must be a TipAngleEstimator or None, got str"),
     ({"on_step": 5}, TypeError, r"on_step must be callable as on_step\(k\) or None, got int"),
-    ({"dropout_rate": "0.1"}, TypeError, r"dropout_rate must be a number in \[0, 1\), got '0.1'"),
+    ({"dropout_rate": "0.1"}, TypeError, r"dropout_rate must be a number, got '0.1'"),
 ])
 def test_simulate_names_an_argument_of_the_wrong_kind(kwargs, error, message):
     """Before: AttributeError from inside (``on_step=5`` only after the first step)."""

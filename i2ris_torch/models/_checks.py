@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-from numbers import Real
-
 import torch
 
 from ..types import whole_number
@@ -37,10 +35,3 @@ def grid_points(name: str, value: object, least: int) -> int:
     if n < least:
         raise ValueError(f"{name} must be >= {least}, got {n}")
     return n
-
-
-def real_number(name: str, value: object) -> float:
-    """``value`` as a ``float``; ``TypeError`` naming ``name`` for a string, a bool or None."""
-    if isinstance(value, bool) or not isinstance(value, Real):
-        raise TypeError(f"{name} must be a number, got {value!r}")
-    return float(value)

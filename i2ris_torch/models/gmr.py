@@ -24,14 +24,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from numbers import Real
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..types import whole_number
+from ..types import real_number, whole_number
 
 __all__ = ["GaussianMixtureRegression"]
 
@@ -265,9 +264,7 @@ class GaussianMixtureRegression(nn.Module):
         if not 0 <= seed < 2**32:
             raise ValueError(f"seed must be in [0, 2**32), got {seed}")
         reg_covar = gmm_kwargs.get("reg_covar", 0.0)
-        if isinstance(reg_covar, bool) or not isinstance(reg_covar, Real):
-            raise TypeError(f"reg_covar must be a number, got {reg_covar!r}")
-        if not 0.0 <= float(reg_covar) < math.inf:
+        if not 0.0 <= real_number("reg_covar", reg_covar) < math.inf:
             raise ValueError(f"reg_covar must be a finite number >= 0, got {reg_covar!r}")
         data = np.concatenate([x_in, x_out], axis=1)
         mean = data.mean(axis=0)

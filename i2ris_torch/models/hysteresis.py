@@ -56,8 +56,8 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
-from ..types import DOF_NAMES, PlantStep, require_generator, whole_number
-from ._checks import check_dtype_device, grid_points, real_number
+from ..types import DOF_NAMES, PlantStep, real_number, require_generator, whole_number
+from ._checks import check_dtype_device, grid_points
 from .gmr import GaussianMixtureRegression
 from .plant import ASSET_DIR, PlantSimulation
 

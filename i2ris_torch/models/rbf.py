@@ -41,12 +41,13 @@ from ..estimation.kalman import kalman_update
 from ..noise import increment_variance
 from ..types import (
     KalmanStep,
+    real_number,
     require_generator,
     require_tensor,
     resize_to_saved,
     whole_number,
 )
-from ._checks import check_dtype_device, grid_points, real_number
+from ._checks import check_dtype_device, grid_points
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
