@@ -67,6 +67,8 @@ class ConfigError(ValueError):
 
 #: Seeds are torch generator seeds: 64-bit, and ``manual_seed`` overflows at 2**63 and above.
 SEED_LIMIT = 2**63
+#: Seeds handed to scikit-learn (GMM and k-means fits): its ``random_state`` stops at 2**32.
+SKLEARN_SEED_LIMIT = 2**32
 
 
 #: Longest horizon (steps) a controller config accepts. The rollouts are Python loops over the
@@ -310,7 +312,7 @@ class GMRConfig(_Validated):
     reg_covar: float = _num(1e-6, gt=0.0)
     max_iter: int = _num(500, ge=1)
     n_init: int = _num(3, ge=1)
-    seed: int = _num(0, ge=0, lt=SEED_LIMIT)
+    seed: int = _num(0, ge=0, lt=SKLEARN_SEED_LIMIT)
 
 
 @dataclass(frozen=True)
@@ -354,7 +356,7 @@ class RBFConfig(_Validated):
     num_basis: int = _num(10, ge=1)
     init: Literal["random", "pretrained"] = "pretrained"
     ridge: float = _num(1e-3, ge=0.0)
-    kmeans_seed: int = _num(0, ge=0, lt=SEED_LIMIT)
+    kmeans_seed: int = _num(0, ge=0, lt=SKLEARN_SEED_LIMIT)
     kmeans_n_init: int = _num(10, ge=1)
     # ``coupled``: each DoF's basis is over both DoFs' standardised (x, u) (4-D) instead of its
     # own pair (CoupledRBFModel, docs/method.md §10); the Kalman form H = u_d phi_d is kept.
@@ -689,8 +691,8 @@ class RunConfig(_Validated):
         super().__post_init__()
         # The run folder is named after it (results.make_run_dir): a path would escape --root.
         if not is_plain_name(self.name):
-            _fail("name", f"must be a plain name for the run folder (no '/' or '\\'), got "
-                          f"{self.name!r}")
+            _fail("name", f"must be a plain name for the run folder (no '/', '\\' or NUL, "
+                          f"not dots only), got {self.name!r}")
         if self.experiment.dtype == "float32":
             for key, value in _numbers(self):
                 _check_float32(key, value)
@@ -801,8 +803,9 @@ def _check_controller_names(exp: ExperimentConfig, prefix: str) -> None:
         # An empty name left results.csv's controller column blank, and a '/' splits the
         # TensorBoard tags track/<controller>/... into more levels.
         if not is_plain_name(spec.name):
-            raise ConfigError(f"must be a plain, non-empty name (no '/' or '\\'), got "
-                              f"{spec.name!r}", key=f"{prefix}.controllers[{i}].name")
+            raise ConfigError(f"must be a plain, non-empty name (no '/', '\\' or NUL, not "
+                              f"dots only), got {spec.name!r}",
+                              key=f"{prefix}.controllers[{i}].name")
         if spec.name in first:
             raise ConfigError(
                 f"duplicate controller name {spec.name!r} (also in "

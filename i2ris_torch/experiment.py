@@ -113,7 +113,9 @@ class ExperimentResult:
 
 
 #: Fig. 4's data in a run folder: the first seed's true tip paths ``(B, S, D)`` [deg] per
-#: controller (``numpy.savez``, keyed by controller name), rewritten as each finishes.
+#: controller, rewritten as each finishes (``numpy.savez``: ``arr_0`` the controller names,
+#: ``arr_1``... their paths in that order; names as keywords would clash with ``savez``'s
+#: own arguments, a controller called ``file`` or ``allow_pickle``).
 TIP_PATHS_FILE = "fig4_paths.npz"
 
 
@@ -124,7 +126,7 @@ def save_tip_paths(run_dir: str | Path, paths: Mapping[str, np.ndarray]) -> None
     tmp = target.with_name(target.name + ".tmp")
     try:
         with tmp.open("wb") as fh:
-            np.savez(fh, **paths)  # type: ignore[arg-type]  # numpy's stub: **kwds vs allow_pickle
+            np.savez(fh, np.array(list(paths), dtype=str), *paths.values())
         tmp.replace(target)
     finally:
         tmp.unlink(missing_ok=True)  # an interrupt mid-write leaves no stray file
@@ -138,8 +140,10 @@ def load_tip_paths(run_dir: str | Path) -> dict[str, np.ndarray]:
         return {}
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {name: np.asarray(data[name], dtype=np.float64) for name in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile):
+            names = [str(n) for n in data["arr_0"].reshape(-1)]
+            return {name: np.asarray(data[f"arr_{i + 1}"], dtype=np.float64)
+                    for i, name in enumerate(names)}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
         return {}
 
 
@@ -717,13 +721,15 @@ def run_experiment(
         batched_us = (float(sim.solve_time[min(_WARMUP_STEPS, steps - 1):].median())
                       * 1e6 / len(runner.layout))
         finished[job] = episode_rows(spec.name, sim, runner.layout, seed, batched_us)
+        if job[1] == 0 and exp.figures:
+            # Before the rows: a resumed run keeps these episodes only if their paths are in.
+            paths[spec.name] = sim.state.detach().to("cpu", torch.float64).numpy()
+            save_tip_paths(run_dir, paths)
         # results.csv grows as each batch finishes, its rows always in the config's order.
         result.rows = [r for j in order if j in finished for r in finished[j]]
         write_results_csv(csv_path, result.rows)
         if job[1] == 0:
             result.sims[spec.name] = sim
-            paths[spec.name] = sim.state.detach().to("cpu", torch.float64).numpy()
-            save_tip_paths(run_dir, paths)
             log_episodes(logger, spec.name, sim, runner.layout, runner.reference)
             logger.flush()
 
@@ -842,9 +848,10 @@ def run_experiment(
     if runner is not None and exp.figures and not result.interrupted:
         if len(drawn) < len(exp.controllers):
             missing = [spec.name for spec in exp.controllers if spec.name not in drawn]
-            result.notes.append(f"fig4.png not drawn: no tip paths of {', '.join(missing)} "
-                                f"in {TIP_PATHS_FILE} (a run folder from before it was "
-                                f"kept); run the config afresh for the figure")
+            result.notes.append(f"fig4.png not drawn: no usable tip paths of "
+                                f"{', '.join(missing)} in {TIP_PATHS_FILE} (missing, "
+                                f"unreadable or of another shape); run the config afresh "
+                                f"for the figure")
     if runner is not None and len(drawn) == len(exp.controllers) and exp.figures \
             and not result.interrupted:
         fig = fig4(runner.setup.references, drawn, runner.layout)

@@ -45,8 +45,10 @@ def _require(name: str, value: object, kind: type) -> None:
     :func:`~.config.load_config` or :func:`~.config.from_dict`) failed before with an
     AttributeError from deep inside."""
     if not isinstance(value, kind):
-        raise TypeError(f"{name} must be a {kind.__name__} (config.load_config or "
-                        f"config.from_dict builds one), got {type(value).__name__}")
+        source = ("an entry of cfg.experiment.controllers" if kind is ControllerSpec
+                  else "config.load_config or config.from_dict builds one")
+        raise TypeError(f"{name} must be a {kind.__name__} ({source}), got "
+                        f"{type(value).__name__}")
 
 
 def _bench_data(cfg: RunConfig) -> Any:

@@ -139,13 +139,22 @@ def simulate(
     Returns:
         :class:`SimResult`.
     """
-    # Protocol checks (attributes only, once per episode batch): before, a None or a wrong
-    # object failed deep inside with an AttributeError, an on_step after the first step.
-    for name, obj, protocol in (("plant", plant, Plant), ("controller", controller, Controller),
-                                ("identifier", identifier, Identifier)):
-        if not (isinstance(obj, protocol) or (obj is None and name == "identifier")):
-            raise TypeError(f"{name} must satisfy the i2ris_torch.types.{protocol.__name__} "
-                            f"protocol, got {type(obj).__name__}")
+    # Protocol checks, once per episode batch: before, a None or a wrong object failed deep
+    # inside with an AttributeError, an on_step after the first step. Plain getattr, not
+    # isinstance(obj, Protocol), which from Python 3.12 on misses attributes a wrapper
+    # forwards through __getattr__ (torch.compile's OptimizedModule does).
+    for name, obj, protocol, needs in (
+            ("plant", plant, "Plant", ("reset", "step")),
+            ("controller", controller, "Controller", ("reset", "__call__")),
+            ("identifier", identifier, "Identifier", ("reset", "update", "__call__"))):
+        if obj is None and name == "identifier":
+            continue
+        absent = [m for m in needs if not callable(getattr(obj, m, None))]
+        if name == "controller" and not isinstance(getattr(obj, "horizon", None), int):
+            absent.append("horizon")
+        if absent:
+            raise TypeError(f"{name} must satisfy the i2ris_torch.types.{protocol} protocol, "
+                            f"got {type(obj).__name__} (no {', '.join(absent)})")
     if estimator is not None and not isinstance(estimator, TipAngleEstimator):
         raise TypeError(f"estimator must be a TipAngleEstimator or None, got "
                         f"{type(estimator).__name__}")

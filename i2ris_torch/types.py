@@ -28,6 +28,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -228,14 +229,18 @@ def whole_number(name: str, value: object) -> int:
 
 
 def real_number(name: str, value: object, *, finite: bool = False) -> float:
-    """``value`` as a ``float`` (numpy scalars too), as the library's scalar arguments take it.
+    """``value`` as a ``float`` (numpy scalars and 0-d tensors or arrays too), as the library's
+    scalar arguments take it.
 
     Raises:
         TypeError: naming ``name``, for a string, a bool, None or any non-real value (which
             would otherwise fail later in arithmetic, naming nothing).
         ValueError: with ``finite``, for NaN or inf.
     """
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+    if isinstance(value, (Tensor, np.ndarray)) and value.ndim == 0:
+        # One number (one host read); a bool or complex one is still refused below.
+        value = value.item()
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a number, got {value!r}")
     number = float(value)
     if finite and not math.isfinite(number):

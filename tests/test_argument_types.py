@@ -183,3 +183,19 @@ def test_quadratic_cost_names_bad_weights_states_and_targets():
             call()
     # Broadcast targets (held over the horizon, one per episode) and per-DoF weights stay valid.
     assert QuadraticCost(torch.ones(2))(z, z, torch.zeros(4, 1, 2)).shape == (4, 2)
+
+
+def test_scalar_arguments_take_numpy_and_0_d_values_and_refuse_bools():
+    """types.real_number, behind the builders', the models' and simulate's scalars: a 0-d
+    array or tensor is one number (the builders took them before these checks)."""
+    from i2ris_torch.trajectories import lissajous
+    from i2ris_torch.types import real_number
+
+    for value in (2, 2.5, np.float32(2.5), np.array(2.5), torch.tensor(2.5)):
+        assert real_number("x", value) == float(value)
+    for value in (True, np.bool_(True), torch.tensor(True), np.array([2.5]), "2.5", None):
+        with pytest.raises(TypeError, match="^x must be a number, got "):
+            real_number("x", value)
+    with pytest.raises(ValueError, match="^x must be finite, got nan"):
+        real_number("x", float("nan"), finite=True)
+    assert np.array_equal(lissajous(20, amp_pitch_deg=np.array(10.0)), lissajous(20))

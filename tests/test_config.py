@@ -81,6 +81,9 @@ def test_unknown_top_level_section(tmp_path):
         # torch's manual_seed overflows at 2**63: caught by the loader, before any run folder.
         ("experiment.seeds=[9223372036854775808]", "experiment.seeds"),
         ("bench.seed=9223372036854775808", "bench.seed"),
+        # scikit-learn's random_state stops at 2**32: refused at load, not at the fit.
+        ("gmr.seed=4294967296", "gmr.seed"),
+        ("rbf.kmeans_seed=4294967296", "rbf.kmeans_seed"),
         ("experiment.num_points=1000000000000", "experiment.num_points"),
         # Before: the MPC was OOM-killed with no message, the bisection never finished, and
         # the identifier's variance overflowed float32 mid-run with a message naming no key.

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -646,3 +647,17 @@ def test_run_experiment_names_a_run_dir_that_is_not_a_folder(tmp_path):
     cfg = load_config(SMOKE, FAST)
     with pytest.raises(ValueError, match="is not a folder; make one with .*make_run_dir"):
         run_experiment(cfg, tmp_path / "missing")
+
+
+def test_tip_paths_keep_any_controller_name(tmp_path):
+    """Names were numpy.savez keywords: 'file' raised a TypeError mid-run and 'allow_pickle'
+    was dropped."""
+    from i2ris_torch.experiment import load_tip_paths, save_tip_paths
+
+    paths = {name: np.full((2, 3, 2), float(i)) for i, name in
+             enumerate(["MPPI", "file", "allow_pickle", "arr_0"])}
+    save_tip_paths(tmp_path, paths)
+    loaded = load_tip_paths(tmp_path)
+    assert list(loaded) == list(paths)
+    assert all(np.array_equal(loaded[k], v) for k, v in paths.items())
+    assert [p.name for p in tmp_path.iterdir()] == ["fig4_paths.npz"]

@@ -130,3 +130,22 @@ def test_simulate_names_an_argument_of_the_wrong_kind(kwargs, error, message):
     rest = {k: v for k, v in args.items() if k not in ("plant", "controller")}
     with pytest.raises(error, match=message):
         simulate(args["plant"], args["controller"], ref, **rest)
+
+
+def test_simulate_takes_a_controller_wrapper_that_forwards_attributes():
+    """The protocol check reads attributes with getattr: a wrapper forwarding them through
+    __getattr__ (as torch.compile's OptimizedModule does) is a controller too."""
+
+    class Forwarding:
+        def __init__(self, inner):
+            self._inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self._inner, name)
+
+        def __call__(self, *args, **kwargs):
+            return self._inner(*args, **kwargs)
+
+    ref = torch.zeros(1, 4, 2, dtype=torch.float64)
+    sim = simulate(LinearPlant(GAIN), Forwarding(_controller("mpc")), ref)
+    assert torch.isfinite(sim.rmse).all()

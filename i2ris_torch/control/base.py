@@ -312,8 +312,10 @@ class ControllerBase(nn.Module, ABC):
         # until reset), as the identifier's and the estimator's do; a saved U of another
         # horizon stays load_state_dict's size-mismatch error.
         saved = state_dict.get(prefix + "U")
-        if not isinstance(saved, Tensor) or (saved.ndim == 3 and saved.shape[1] == self.horizon):
-            resize_to_saved(self, state_dict, prefix, self._EPISODE_BUFFERS)
+        same_horizon = (not isinstance(saved, Tensor)
+                        or (saved.ndim == 3 and saved.shape[1] == self.horizon))
+        names = [n for n in self._EPISODE_BUFFERS if n != "U" or same_horizon]
+        resize_to_saved(self, state_dict, prefix, names)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def reset(self, batch_size: int, num_dofs: int = 2) -> None:

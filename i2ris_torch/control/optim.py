@@ -588,17 +588,24 @@ def torch_lbfgs(
 
     def closure() -> Tensor:
         value, grad = fun(P)
-        P.grad = grad.contiguous()
-        return value.sum()
+        # A row with a non-finite objective would make the summed loss non-finite and send
+        # the shared line search, and so every other row, off to 1e18: it counts as flat
+        # (value and gradient 0) and never moves. Finite rows are unchanged.
+        ok = torch.isfinite(value)
+        P.grad = torch.where(ok[:, None] & torch.isfinite(grad), grad, 0.0).contiguous()
+        return torch.where(ok, value, 0.0).sum()
 
     opt.step(closure)
     state = opt.state[P]
     B = x0.shape[0]
-    # A non-finite objective makes the shared step, and so every row, NaN: rows that left the
-    # finite numbers keep their start, as the batched solvers never accept a non-finite point.
     X = P.detach()
-    X = torch.where(torch.isfinite(X).all(-1, keepdim=True), X, x0.detach())
     value, grad = fun(X)
+    # Rows whose end point is not finite keep their start, as the batched solvers never
+    # accept a non-finite point.
+    bad = ~(torch.isfinite(value) & torch.isfinite(X).all(-1))
+    if bad.any():
+        X = torch.where(bad[:, None], x0.detach(), X)
+        value, grad = fun(X)
     iters = torch.full((B,), int(state.get("n_iter", 0)), dtype=torch.long, device=x0.device)
     evals = torch.full((B,), int(state.get("func_evals", 0)), dtype=torch.long,
                        device=x0.device)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from ..config import SKLEARN_SEED_LIMIT
 from ..types import whole_number
 
 
@@ -25,7 +26,7 @@ def check_dtype_device(dtype: object, device: object) -> None:
         raise TypeError(f"device must be a torch.device, a device string or None, got "
                         f"{device!r}") from None
     except RuntimeError:
-        raise ValueError(f"device must name an available torch device (such as 'cpu' or "
+        raise ValueError(f"device must be a valid torch device string (such as 'cpu' or "
                          f"'cuda:0'), got {device!r}") from None
 
 
@@ -35,3 +36,12 @@ def grid_points(name: str, value: object, least: int) -> int:
     if n < least:
         raise ValueError(f"{name} must be >= {least}, got {n}")
     return n
+
+
+def sklearn_seed(name: str, value: object) -> int:
+    """A seed for scikit-learn's ``random_state``, checked here: its own error names
+    ``random_state``, not the argument (the config's bound is the same)."""
+    seed = whole_number(name, value)
+    if not 0 <= seed < SKLEARN_SEED_LIMIT:
+        raise ValueError(f"{name} must be in [0, 2**32), got {seed}")
+    return seed

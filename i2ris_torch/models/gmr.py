@@ -31,6 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from ..types import real_number, whole_number
+from ._checks import sklearn_seed
 
 __all__ = ["GaussianMixtureRegression"]
 
@@ -209,10 +210,13 @@ class GaussianMixtureRegression(nn.Module):
         cond_cov = 0.5 * (cond_cov + cond_cov.transpose(-1, -2))
         # With S_ii positive definite the whole covariance is positive semi-definite exactly
         # when its Schur complement C_k is; a negative eigenvalue would come out of predict as
-        # a negative variance. The tolerance admits rounding of a singular (PSD) component.
+        # a negative variance. The tolerance admits rounding of a singular (PSD) component,
+        # in the stored dtype: a float32 mixture (or .float() of a float64 one) carries
+        # ~1e-7 relative rounding into C_k.
         lowest = torch.linalg.eigvalsh(cond_cov).amin(-1)  # (K,)
         scale = torch.diagonal(cov, dim1=-2, dim2=-1).abs().amax(-1)  # (K,)
-        bad = torch.nonzero(lowest < -1e-9 * scale).flatten().tolist()
+        tol = max(1e-9, 1e3 * torch.finfo(dtype).eps) if dtype.is_floating_point else 1e-9
+        bad = torch.nonzero(lowest < -tol * scale).flatten().tolist()
         if bad:
             raise ValueError(
                 f"GMR covariances must be positive semi-definite, got component {bad[0]} with "
@@ -260,9 +264,7 @@ class GaussianMixtureRegression(nn.Module):
                 f"num_components must be in [1, {x_in.shape[0]}], got {num_components!r}"
             )
         # scikit-learn's own errors name its parameters (random_state), not these arguments.
-        seed = whole_number("seed", seed)
-        if not 0 <= seed < 2**32:
-            raise ValueError(f"seed must be in [0, 2**32), got {seed}")
+        seed = sklearn_seed("seed", seed)
         reg_covar = gmm_kwargs.get("reg_covar", 0.0)
         if not 0.0 <= real_number("reg_covar", reg_covar) < math.inf:
             raise ValueError(f"reg_covar must be a finite number >= 0, got {reg_covar!r}")

@@ -758,11 +758,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         Returns:
             :class:`~i2ris_torch.types.PlantStep` with ``z[0]`` ``(B, D)`` [deg].
         """
-        # whole_number, as the controllers' reset: a numpy integer (a loop over np.arange)
-        # was refused here before.
-        batch_size = whole_number("batch_size", batch_size)
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        batch_size = self._batch_size(batch_size)
         require_generator("generator", generator)
         ref = self._ref()
         d = self.num_dofs

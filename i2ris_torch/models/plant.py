@@ -87,6 +87,15 @@ class PlantSimulation:
             raise TypeError(f"limits must be a ControlLimits, got {type(limits).__name__}")
 
     @staticmethod
+    def _batch_size(batch_size: object) -> int:
+        """``reset``'s ``batch_size`` as the controllers' ``reset`` takes it
+        (:func:`~i2ris_torch.types.whole_number`: a numpy integer too, which was refused)."""
+        batch_size = whole_number("batch_size", batch_size)
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        return batch_size
+
+    @staticmethod
     def _check_inversion(x_target: Tensor, iterations: int) -> None:
         """Arguments of ``motor_angle_for``: a NaN target would come back from the bisection
         as a motor limit, a plausible-looking angle."""
@@ -486,11 +495,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
         Returns:
             :class:`~i2ris_torch.types.PlantStep` with ``z[0]`` ``(B, D)`` [deg].
         """
-        # whole_number, as the controllers' reset: a numpy integer (a loop over np.arange)
-        # was refused here before.
-        batch_size = whole_number("batch_size", batch_size)
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        batch_size = self._batch_size(batch_size)
         require_generator("generator", generator)
         ref = self._ref()
         d = self.num_dofs

@@ -47,7 +47,7 @@ from ..types import (
     resize_to_saved,
     whole_number,
 )
-from ._checks import check_dtype_device, grid_points
+from ._checks import check_dtype_device, grid_points, sklearn_seed
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
@@ -80,10 +80,7 @@ def _structure(num_dofs: object, num_basis: object) -> tuple[int, int]:
 
 def _kmeans_args(seed: object, n_init: object) -> tuple[int, int]:
     """``seed`` and ``n_init`` checked here: scikit-learn's errors name ``random_state``."""
-    seed = whole_number("seed", seed)
-    if not 0 <= seed < 2**32:
-        raise ValueError(f"seed must be in [0, 2**32), got {seed}")
-    return seed, grid_points("n_init", n_init, 1)
+    return sklearn_seed("seed", seed), grid_points("n_init", n_init, 1)
 
 
 def _require_rbf_config(cfg: object) -> None:

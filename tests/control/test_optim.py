@@ -14,7 +14,12 @@ import torch
 from i2ris_torch.config import MPCConfig
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mpc import GradientMPC
-from i2ris_torch.control.optim import lbfgs_init, parallel_lbfgs, parallel_lbfgs_iterations
+from i2ris_torch.control.optim import (
+    lbfgs_init,
+    parallel_lbfgs,
+    parallel_lbfgs_iterations,
+    torch_lbfgs,
+)
 from tests.helpers import LinearModel, eager_cfg
 
 F64 = torch.float64
@@ -204,3 +209,17 @@ def test_compiled_equals_eager():
     torch.testing.assert_close(b.U, a.U, rtol=0.0, atol=1e-12)
     torch.testing.assert_close(b.cost, a.cost, rtol=1e-12, atol=0.0)
     assert torch.equal(a.iterations, b.iterations)
+
+
+def test_torch_lbfgs_keeps_the_healthy_rows_of_a_batch_with_a_nan_row():
+    """One row's NaN objective made the summed loss NaN and sent the shared strong-Wolfe
+    search, and with it every other row, to ~1e18; the bad row now stays at its start."""
+    def fun(X):
+        f, g = ((X - 1.0) ** 2).sum(-1), 2.0 * (X - 1.0)
+        bad = torch.arange(X.shape[0]) == 0
+        return torch.where(bad, torch.nan, f), torch.where(bad[:, None], torch.nan, g)
+
+    res = torch_lbfgs(fun, torch.zeros(3, 4, dtype=torch.float64), 20)
+    assert torch.equal(res.x[0], torch.zeros(4, dtype=torch.float64))
+    torch.testing.assert_close(res.x[1:], torch.ones(2, 4, dtype=torch.float64))
+    assert torch.isnan(res.value[0]) and (res.value[1:] < 1e-20).all()

@@ -289,3 +289,16 @@ def test_state_dict_with_integer_buffer_is_refused() -> None:
     with pytest.raises(ValueError, match=r"^GMR buffer 'means' must be a floating tensor, got "
                                          r"torch\.int64$"):
         GaussianMixtureRegression.from_state_dict(state)
+
+
+def test_a_singular_float32_mixture_and_a_float32_copy_are_accepted() -> None:
+    """The semi-definiteness tolerance follows the stored dtype: float32 rounding of a
+    singular component (outputs a linear function of the inputs) read as a negative
+    variance of ~-2e-7 and refused the mixture, and .float() of a valid float64 one."""
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(3, 3, 2, generator=g, dtype=torch.float64)
+    cov, w = A @ A.mT, torch.full((3,), 1.0 / 3.0, dtype=torch.float64)
+    mu = torch.randn(3, 3, generator=g, dtype=torch.float64)
+    module = GaussianMixtureRegression(w, mu, cov, 2)
+    assert module.float().means.dtype == torch.float32
+    GaussianMixtureRegression(w.float(), mu.float(), cov.float(), 2)

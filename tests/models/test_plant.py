@@ -455,7 +455,7 @@ def test_motor_angle_for_names_a_float_iterations(plant64) -> None:
 @pytest.mark.parametrize("kwargs,error,match", [
     ({"dtype": "float64"}, TypeError,
      r"^dtype must be a floating-point torch\.dtype or None, got 'float64'$"),
-    ({"device": "foo"}, ValueError, r"^device must name an available torch device"),
+    ({"device": "foo"}, ValueError, r"^device must be a valid torch device string"),
 ])
 def test_pretrained_names_dtype_and_device(kwargs, error, match) -> None:
     # Before: "to() received an invalid combination of arguments" / a RuntimeError.

@@ -719,7 +719,7 @@ def test_fit_centers_names_seed_and_n_init(cls, kwargs, error, match):
     ({"dtype": "float32"}, TypeError,
      r"^dtype must be a floating-point torch\.dtype or None, got 'float32'$"),
     ({"dtype": torch.int64}, TypeError, r"^dtype must be a floating-point torch\.dtype"),
-    ({"device": "foo"}, ValueError, r"^device must name an available torch device .* got 'foo'$"),
+    ({"device": "foo"}, ValueError, r"^device must be a valid torch device string .* got 'foo'$"),
     ({"device": [0]}, TypeError, r"^device must be a torch\.device, a device string or None"),
 ])
 def test_pretrained_names_dtype_and_device(kwargs, error, match):
