@@ -95,6 +95,12 @@ def test_range_intersection_is_unchanged():
 
 
 def test_a_late_dtype_rule_is_still_picked_up():
+    # The handler reads inductor's op rules, which lowering.py registers on import, and
+    # torch._inductor.codegen: as the first test of a process (run alone, or first on an
+    # xdist worker) neither was loaded yet, and the handler raised.
+    import torch._inductor.codegen.common  # noqa: F401
+    import torch._inductor.lowering  # noqa: F401
+
     handler = dtype_propagation.DtypePropagationOpsHandler
     rules = utils.op_dtype_propagation_rules
     name = "i2ris_test_only_op"
