@@ -6,8 +6,11 @@ reaches (``i2ris_torch.control.oracle.PlantOracle``, ``docs/method.md`` §10).
 
 Same plant, references, start, evaluation seeds, noise streams and metrics (RMSE of the true
 tip angle over the noise floor, per episode and DoF) as ``eval/run.py`` on the config; the
-controller is the oracle. Prints per reference the mean ratio over repeats and seeds per
-DoF, and the worst and mean over references and DoFs; writes JSON.
+controller is the oracle. Like the run it simulates every reference × repeat as one batch
+per seed, so with the config's references and repeats its episodes get the run's noise draws
+one for one (``--repeats`` or ``--references`` change the batch, and so the draws). Prints
+per reference the mean ratio over repeats and seeds per DoF, and the worst and mean over
+references and DoFs; writes JSON.
 
 ``--diagnose N`` (hysteresis plant) also runs the config's first controller with its
 identifier on the first ``N`` references (first seed) and splits the identifier's one-step
@@ -16,7 +19,7 @@ and not yet moved ``2 r`` since, so the play state, hence the tip, stands still)
 elsewhere. A model of ``(x, u)`` alone has no memory of the last direction and cannot tell
 the two apart.
 
-Runs on the CPU only (float64, a small batch of ``--repeats`` episodes): a config whose
+Runs on the CPU only (float64, one batch of references × repeats per seed): a config whose
 ``experiment.device`` is another device is refused, because ``eval/run.py`` would draw that
 config's noise streams on that device, and CPU streams would not be the same episodes.
 """
@@ -140,21 +143,24 @@ def main(argv: list[str] | None = None) -> int:
 
 def _episodes(plant: Any, oracle: PlantOracle, refs: dict[str, Any], exp: Any,
               repeats: int) -> list[dict[str, Any]]:
-    """The oracle's episodes: every reference and seed of the config, ``repeats`` each, on
-    the experiment's plant streams; one row per episode."""
+    """The oracle's episodes: every reference × repeat of the config as one batch per seed,
+    in the experiment's layout and on its plant stream for the seed, so that with the
+    config's references and repeats they are ``eval/run.py``'s episodes draw for draw (one
+    batch per reference, as before, gave every reference the same draws, none of them the
+    run's but the first reference's); one row per episode."""
+    layout = [(name, r) for name in refs for r in range(repeats)]
+    ref = torch.stack([torch.as_tensor(refs[name], dtype=torch.float64) for name, _ in layout])
+    starts = {name: (plant.motor_angle_for(torch.as_tensor(pts[:1], dtype=torch.float64))
+                     if exp.start == "reference"
+                     else torch.zeros(1, plant.num_dofs, dtype=torch.float64))
+              for name, pts in refs.items()}
+    theta0 = torch.cat([starts[name] for name, _ in layout])
     rows: list[dict[str, Any]] = []
-    for name, pts in refs.items():
-        ref = torch.as_tensor(pts, dtype=torch.float64)
-        theta0 = (plant.motor_angle_for(ref[:1]) if exp.start == "reference"
-                  else torch.zeros(1, plant.num_dofs, dtype=torch.float64))
-        for seed in exp.seeds:
-            # The experiment's plant stream for this seed.
-            sim = simulate(plant, oracle, ref.unsqueeze(0).expand(repeats, -1, -1),
-                           target="preview", feedback="measurement",
-                           theta0=theta0.expand(repeats, -1),
-                           plant_generator=episode_generators(seed)["plant_generator"])
-            rows += episode_rows("oracle", sim, [(name, r) for r in range(repeats)], seed,
-                                 float("nan"))
+    for seed in exp.seeds:
+        sim = simulate(plant, oracle, ref, target="preview", feedback="measurement",
+                       theta0=theta0,
+                       plant_generator=episode_generators(seed)["plant_generator"])
+        rows += episode_rows("oracle", sim, layout, seed, float("nan"))
     return rows
 
 

@@ -364,3 +364,33 @@ def test_fit_hysteresis_plant_constant_data_names_the_file(tmp_path, capsys):
     assert err == (f"fit_hysteresis_plant: {data}: theta_pitch_rad is constant over all 40 "
                    "rows: the data has no sweep segments to fit the hysteresis on\n")
     assert not out.exists()
+
+
+def test_oracle_bound_runs_the_experiments_batch_layout(monkeypatch):
+    """One batch per seed of every reference x repeat, as eval/run.py's (one batch per
+    reference gave every reference the same noise draws, none the run's but the first's)."""
+    from i2ris_torch.config import load_config
+    from i2ris_torch.experiment import BatchRunner
+
+    module = _script("oracle_bound")
+    calls: list[tuple[torch.Tensor, torch.Tensor]] = []
+    real = module.simulate
+
+    def recording(plant, controller, reference, **kwargs):
+        calls.append((reference, kwargs["theta0"]))
+        return real(plant, controller, reference, **kwargs)
+
+    monkeypatch.setattr(module, "simulate", recording)
+    cfg = load_config(SMOKE, ["experiment.num_points=6", "experiment.seeds=[3, 4]"])
+    runner = BatchRunner(cfg)
+    oracle = module.PlantOracle(runner.setup.plant, limits=cfg.limits)
+    rows = module._episodes(runner.setup.plant, oracle, runner.setup.references,
+                            cfg.experiment, cfg.experiment.repeats)
+    assert len(calls) == 2  # one batch per seed
+    # The run's layout (its references in the run dtype, here float64 for the plant).
+    expected = torch.stack([torch.as_tensor(runner.setup.references[n], dtype=torch.float64)
+                            for n, _ in runner.layout])
+    for reference, theta0 in calls:
+        assert torch.equal(reference, expected)
+        assert torch.equal(theta0, runner.theta0.double())
+    assert [(r["reference"], r["repeat"]) for r in rows[:len(runner.layout)]] == runner.layout
