@@ -14,10 +14,11 @@ of step ``i`` and a median pruner may stop the trial.
 
 ``multi_objective`` studies minimise (worst ratio, ms per control step). The time is the
 paper's metric, measured by a short timing run of the trial (one episode per tuning
-reference at B = 1 on ``experiment.timing_threads`` threads, its first 30 steps less the
-warm-up), not the batched µs per episode-step column, which measures throughput of the whole
-batch and changes with the batch size. Optuna cannot prune multi-objective trials, so those
-studies run without a pruner.
+reference at B = 1 on ``experiment.timing_threads`` threads, its first
+``experiment.timing_steps`` steps, or 30 where that is 0, less the warm-up), not the batched
+µs per episode-step column, which measures throughput of the whole batch and changes with
+the batch size. Optuna cannot prune multi-objective trials, so those studies run without a
+pruner.
 
 Storage: an RDB storage through SQLAlchemy, by default the SQLite file ``<out>/study.db``
 (any RDB URL, e.g. PostgreSQL, lets workers on many machines share one study). RDB storage is
@@ -346,7 +347,9 @@ def load_space(
             close = difflib.get_close_matches(key, list(settings), n=1, cutoff=0.5)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             fail(f"unknown config key{hint}")
-        if key == "name" or key.startswith("experiment."):
+        if key == "name":
+            fail("the run's name labels its folder and is not a setting; it cannot be tuned")
+        if key.startswith("experiment."):
             fail("experiment settings define the evaluation protocol (docs/method.md §9) and "
                  "are not tuned; set them in the config or with --set")
         kind = _scalar_kind(settings[key])

@@ -107,6 +107,7 @@ def test_shipped_spaces_validate():
     ("mppi.sampling: {low: 1, high: 2}", "mppi.sampling", "give choices"),
     ("mpc.horizon: {low: 5, high: 20}", "mpc.horizon", "tunes nothing"),
     ("experiment.repeats: {low: 1, high: 3}", "experiment.repeats", "not tuned"),
+    ("name: {choices: [a, b]}", "name", "is not a setting; it cannot be tuned"),
     ("mppi.horizon: {low: 5, high: 20}\nmppi.horizon: {low: 5, high: 9}", "mppi.horizon",
      "duplicate key"),
 ])

@@ -457,12 +457,16 @@ class HysteresisPlant(PlantSimulation, nn.Module):
 
     def save(self, directory: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
         """Write ``plant.pt`` (state, float64) and ``plant.json`` (metadata plus the sha256 of
-        ``plant.pt``) into ``directory``; return the directory."""
+        ``plant.pt``, and the fit's evidence :attr:`fit_info` under ``"fit"`` unless
+        ``metadata`` gives one) into ``directory``; return the directory."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         pt = directory / PLANT_FILE
         torch.save(self.plant_state(), pt)
         meta = dict(metadata or {})
+        if self.fit_info and "fit" not in meta:
+            # What fit() chose and why; from_directory restores it (it was dropped before).
+            meta["fit"] = self.fit_info
         meta.update({"format": _FORMAT, "version": _VERSION, "plant_file": PLANT_FILE,
                      "plant_sha256": _sha256(pt)})
         (directory / METADATA_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")

@@ -235,6 +235,8 @@ def test_asset_round_trip(tmp_path, realistic):
     torch.testing.assert_close(back.mean(play), realistic.mean(play), rtol=0, atol=0)
     assert back.inputs == realistic.inputs
     assert HysteresisPlant.asset_metadata(tmp_path / "p")["note"] == "test"
+    # The fit's evidence travels with it (save dropped it unless given in the metadata).
+    assert realistic.fit_info and back.fit_info == realistic.fit_info
 
 
 @pytest.mark.parametrize("damage", ["no_pt", "no_json", "bad_pt", "bad_json", "stale_sha"])
