@@ -27,7 +27,7 @@ from .config import (
     load_config,
 )
 from .sim import SimResult
-from .types import DOF_NAMES
+from .types import DOF_NAMES, require_path
 
 __all__ = [
     "CSV_COLUMNS",
@@ -115,14 +115,6 @@ def _fmt(v: Any) -> Any:
     return v
 
 
-def _as_path(value: object, arg: str) -> Path:
-    """``value`` as a Path; pathlib's TypeError for None ("expected str, bytes or
-    os.PathLike object") named no argument."""
-    if not isinstance(value, (str, os.PathLike)):
-        raise TypeError(f"{arg} must be a path (str or os.PathLike), got {type(value).__name__}")
-    return Path(value)
-
-
 def check_rows(rows: object, keys: Iterable[str] = CSV_COLUMNS, arg: str = "rows") -> None:
     """Raise unless ``rows`` is a sequence of mappings that all hold ``keys``.
 
@@ -156,7 +148,7 @@ def write_results_csv(path: str | Path, rows: Sequence[Mapping[str, Any]]) -> No
         ValueError: a row lacks a column of :data:`CSV_COLUMNS`, or ``path`` is a folder
             (checked before anything is written).
     """
-    path = _as_path(path, "path")
+    path = require_path("path", path)
     check_rows(rows)
     if path.is_dir():
         # The rename of <path>.tmp onto a folder failed with IsADirectoryError, and left
@@ -179,7 +171,7 @@ def read_results_csv(path: str | Path) -> list[dict[str, Any]]:
         TypeError: ``path`` is not a path.
         ValueError: the file is not a results table of this version (names the file).
     """
-    path = _as_path(path, "path")
+    path = require_path("path", path)
     try:
         with path.open(newline="") as fh:
             reader = csv.DictReader(fh)
@@ -265,7 +257,7 @@ def check_output_file(path: str | Path, arg: str = "--out") -> Path:
         ValueError: one line naming ``arg``, when ``path`` is a folder, or its folder is a
             file or cannot be created or written.
     """
-    p = _as_path(path, arg)
+    p = require_path(arg, path)
     if p.is_dir():
         raise ValueError(f"{arg} {p}: is a folder; give a file name (e.g. {p / 'out.json'})")
     folder = p.parent
@@ -307,7 +299,7 @@ def make_run_dir(root: str | Path, name: str, out: str | Path | None = None) -> 
             folder name (:func:`check_plain_name`); ``root`` is, or lies below, a file.
     """
     if out is not None:
-        p = _as_path(out, "--out")
+        p = require_path("--out", out)
         if p.exists() and not p.is_dir():
             raise ValueError(f"--out {p}: is a file, not a folder; choose a new folder")
         if p.exists() and any(p.iterdir()):
@@ -316,7 +308,7 @@ def make_run_dir(root: str | Path, name: str, out: str | Path | None = None) -> 
         return p
     # RunConfig checks its name, but a caller's could hold '../..' and leave root.
     check_plain_name(name, "name")
-    root = _as_path(root, "--root")
+    root = require_path("--root", root)
     existing = root
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent

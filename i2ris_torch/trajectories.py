@@ -35,14 +35,13 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .types import real_number, whole_number
+from .types import real_number, require_path, whole_number
 
 __all__ = [
     "REFERENCE_NAMES",
@@ -614,9 +613,7 @@ def load_reference(path: str | Path) -> np.ndarray:
             has no ``pitch``/``yaw`` columns or non-numeric values, or its curve leaves
             ±:data:`MAX_ANGLE_DEG` as the built-in references may not.
     """
-    if not isinstance(path, (str, os.PathLike)):
-        raise TypeError(f"path must be a str or os.PathLike, got {type(path).__name__}")
-    p = Path(path)
+    p = require_path("path", path)
     if not p.is_file():
         raise ValueError(f"{p}: reference file not found")
     try:

@@ -24,8 +24,10 @@ from __future__ import annotations
 import math
 import numbers
 import operator
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -43,6 +45,7 @@ __all__ = [
     "KalmanStep",
     "real_number",
     "require_generator",
+    "require_path",
     "resize_to_saved",
     "require_tensor",
     "whole_number",
@@ -246,6 +249,15 @@ def real_number(name: str, value: object, *, finite: bool = False) -> float:
     if finite and not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value}")
     return number
+
+
+def require_path(name: str, value: object) -> Path:
+    """``value`` as a ``Path``; pathlib's TypeError for None ("expected str, bytes or
+    os.PathLike object") named no argument."""
+    if not isinstance(value, (str, os.PathLike)):
+        raise TypeError(f"{name} must be a path (str or os.PathLike), got "
+                        f"{type(value).__name__}")
+    return Path(value)
 
 
 def resize_to_saved(module: torch.nn.Module, state_dict: Mapping[str, Any], prefix: str,
