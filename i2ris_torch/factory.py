@@ -33,6 +33,7 @@ from .estimation.state import TipAngleEstimator
 from .models.hysteresis import HysteresisPlant
 from .models.plant import I2RISPlant
 from .models.rbf import RBFIdentifier, RBFModel, shipped_assets
+from .types import require_instance
 
 __all__ = ["build_plant", "build_model", "build_controller", "build_loop", "LoopParts", "run_dtype"]
 
@@ -44,11 +45,9 @@ def _require(name: str, value: object, kind: type) -> None:
     """A ``TypeError`` naming the argument: a plain dict (a config not loaded through
     :func:`~.config.load_config` or :func:`~.config.from_dict`) failed before with an
     AttributeError from deep inside."""
-    if not isinstance(value, kind):
-        source = ("an entry of cfg.experiment.controllers" if kind is ControllerSpec
-                  else "config.load_config or config.from_dict builds one")
-        raise TypeError(f"{name} must be a {kind.__name__} ({source}), got "
-                        f"{type(value).__name__}")
+    source = ("an entry of cfg.experiment.controllers" if kind is ControllerSpec
+              else "config.load_config or config.from_dict builds one")
+    require_instance(name, value, kind, hint=f" ({source})")
 
 
 def _bench_data(cfg: RunConfig) -> Any:

@@ -45,6 +45,7 @@ __all__ = [
     "KalmanStep",
     "real_number",
     "require_generator",
+    "require_instance",
     "require_path",
     "resize_to_saved",
     "require_tensor",
@@ -249,6 +250,15 @@ def real_number(name: str, value: object, *, finite: bool = False) -> float:
     if finite and not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value}")
     return number
+
+
+def require_instance(name: str, value: object, kind: type, article: str = "a",
+                     hint: str = "") -> None:
+    """Raise a ``TypeError`` naming ``name`` unless ``value`` is a ``kind`` (a config passed
+    as a plain dict failed with an AttributeError from deep inside, naming no argument)."""
+    if not isinstance(value, kind):
+        raise TypeError(f"{name} must be {article} {kind.__name__}{hint}, got "
+                        f"{type(value).__name__}")
 
 
 def require_path(name: str, value: object) -> Path:

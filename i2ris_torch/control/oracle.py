@@ -32,7 +32,7 @@ from torch import Tensor
 from ..config import ControlLimits
 from ..models.hysteresis import HysteresisPlant
 from ..models.plant import I2RISPlant
-from ..types import ControlResult, require_tensor, whole_number
+from ..types import ControlResult, require_instance, require_tensor, whole_number
 
 __all__ = ["PlantOracle"]
 
@@ -71,8 +71,8 @@ class PlantOracle:
         if (isinstance(reach, bool) or not isinstance(reach, int | float)
                 or not 1.0 <= reach < math.inf):  # a NaN reach gave NaN increments
             raise ValueError(f"reach must be a finite number >= 1 (increments), got {reach!r}")
-        if limits is not None and not isinstance(limits, ControlLimits):
-            raise TypeError(f"limits must be a ControlLimits, got {type(limits).__name__}")
+        if limits is not None:
+            require_instance("limits", limits, ControlLimits)
         self.plant: I2RISPlant | HysteresisPlant = plant
         self.limits = ControlLimits() if limits is None else limits
         self.grid, self.rounds, self.reach = grid, rounds, reach

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import BenchDataConfig, DoFBenchConfig
-from ..types import DOF_NAMES
+from ..types import DOF_NAMES, require_instance
 
 __all__ = [
     "BenchData",
@@ -249,8 +249,7 @@ def generate_bench_data(cfg: BenchDataConfig | None = None) -> BenchData:
     is drawn from ``numpy.random.default_rng(cfg.seed)`` as one ``(T, D)`` array.
     """
     cfg = BenchDataConfig() if cfg is None else cfg
-    if not isinstance(cfg, BenchDataConfig):
-        raise TypeError(f"cfg must be a BenchDataConfig, got {type(cfg).__name__}")
+    require_instance("cfg", cfg, BenchDataConfig)
     dofs = (cfg.pitch, cfg.yaw)
     theta = motor_angles(cfg)  # (T, D)
     identity = tuple(map(tuple, cfg.coupling)) == ((1.0, 0.0), (0.0, 1.0))

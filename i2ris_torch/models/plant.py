@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
-from ..types import DOF_NAMES, PlantStep, require_generator, whole_number
+from ..types import DOF_NAMES, PlantStep, require_generator, require_instance, whole_number
 from ._checks import check_dtype_device, grid_points
 from .gmr import GaussianMixtureRegression
 
@@ -81,10 +81,8 @@ class PlantSimulation:
     def _check_settings(noise: object, limits: object) -> None:
         """The constructors' ``noise`` and ``limits``, read at once or at ``reset``: a dict
         would fail there with an ``AttributeError`` naming no argument."""
-        if not isinstance(noise, NoiseConfig):
-            raise TypeError(f"noise must be a NoiseConfig, got {type(noise).__name__}")
-        if not isinstance(limits, ControlLimits):
-            raise TypeError(f"limits must be a ControlLimits, got {type(limits).__name__}")
+        require_instance("noise", noise, NoiseConfig)
+        require_instance("limits", limits, ControlLimits)
 
     @staticmethod
     def _batch_size(batch_size: object) -> int:

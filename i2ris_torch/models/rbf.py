@@ -43,6 +43,7 @@ from ..types import (
     KalmanStep,
     real_number,
     require_generator,
+    require_instance,
     require_tensor,
     resize_to_saved,
     whole_number,
@@ -81,11 +82,6 @@ def _structure(num_dofs: object, num_basis: object) -> tuple[int, int]:
 def _kmeans_args(seed: object, n_init: object) -> tuple[int, int]:
     """``seed`` and ``n_init`` checked here: scikit-learn's errors name ``random_state``."""
     return sklearn_seed("seed", seed), grid_points("n_init", n_init, 1)
-
-
-def _require_rbf_config(cfg: object) -> None:
-    if not isinstance(cfg, RBFConfig):
-        raise TypeError(f"cfg must be an RBFConfig, got {type(cfg).__name__}")
 
 
 def _refresh_after_load(module: RBFModel, _incompatible_keys: Any) -> None:
@@ -297,7 +293,7 @@ class RBFModel(nn.Module):
                 :class:`CoupledRBFModel` (docs/method.md §10).
         """
         cfg = cfg if cfg is not None else RBFConfig()
-        _require_rbf_config(cfg)
+        require_instance("cfg", cfg, RBFConfig, "an")
         if cfg.coupled and cls is RBFModel:
             return CoupledRBFModel.from_data(x, u, x_next, cfg)
         xt = _as_tensor(x, "x")
@@ -619,7 +615,7 @@ class CoupledRBFModel(RBFModel):
             cfg: structure (N, ridge, k-means seed, cross weight); ``coupled`` is implied.
         """
         cfg = cfg if cfg is not None else RBFConfig(coupled=True)
-        _require_rbf_config(cfg)
+        require_instance("cfg", cfg, RBFConfig, "an")
         xt = _as_tensor(x, "x")
         model = cls(xt.shape[1], cfg.num_basis).to(torch.float64)
         model.fit_centers(x, u, seed=cfg.kmeans_seed, n_init=cfg.kmeans_n_init,
@@ -743,10 +739,8 @@ class RBFIdentifier(nn.Module):
         self.noise = noise if noise is not None else NoiseConfig()
         # A dict would fail with an AttributeError naming no argument: kalman at once (_p0
         # below), noise only in the first update.
-        if not isinstance(self.kalman, KalmanConfig):
-            raise TypeError(f"kalman must be a KalmanConfig, got {type(self.kalman).__name__}")
-        if not isinstance(self.noise, NoiseConfig):
-            raise TypeError(f"noise must be a NoiseConfig, got {type(self.noise).__name__}")
+        require_instance("kalman", self.kalman, KalmanConfig)
+        require_instance("noise", self.noise, NoiseConfig)
         self.init = init
         D, N = model.num_dofs, model.num_basis
         ref = model.prior_weights
@@ -783,8 +777,8 @@ class RBFIdentifier(nn.Module):
     ) -> RBFIdentifier:
         """An identifier on the shipped model; ``rbf`` gives the init mode (its ``num_basis``
         must match the asset)."""
-        if rbf is not None and not isinstance(rbf, RBFConfig):
-            raise TypeError(f"rbf must be an RBFConfig, got {type(rbf).__name__}")
+        if rbf is not None:
+            require_instance("rbf", rbf, RBFConfig, "an")
         model = RBFModel.pretrained(None if rbf is None else rbf.num_basis, dtype, device)
         return cls(model, kalman, "pretrained" if rbf is None else rbf.init, noise)
 
