@@ -43,8 +43,6 @@ Shapes: ``B`` episodes, ``D`` = 2 DoFs, ``T`` samples. Units: theta, p, u in rad
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -55,11 +53,10 @@ import torch
 from torch import Tensor, nn
 
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
-from ..noise import process_variance
 from ..types import DOF_NAMES, PlantStep, real_number, require_generator, whole_number
 from ._checks import check_dtype_device, grid_points
 from .gmr import GaussianMixtureRegression
-from .plant import ASSET_DIR, PlantSimulation
+from .plant import ASSET_DIR, PlantSimulation, file_sha256, load_state, read_metadata, write_asset
 
 __all__ = [
     "HysteresisPlant",
@@ -83,10 +80,6 @@ _GMR_KEYS = ("weights", "means", "covariances", "data_mean", "data_std", "_extra
 _COLLINEAR = 0.9  # |corr| of two motor angles above which a coupling is not identifiable
 # Most samples of a triangle_sweep: 80 MB of float64, far above any plot or loop-width use.
 _MAX_SWEEP_POINTS = 10_000_000
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def hysteresis_asset_dir(bench_data: str = "realistic") -> Path:
@@ -448,29 +441,18 @@ class HysteresisPlant(PlantSimulation, nn.Module):
             "dofs": list(DOF_NAMES[: self.num_dofs]),
             "play_width": [float(v) for v in self.play_width.detach().cpu().double()],
             "inputs": [list(s) for s in self.inputs],
-            "gmrs": [
-                {k: (v.detach().to("cpu", torch.float64) if isinstance(v, Tensor) else v)
-                 for k, v in g.state_dict().items()}
-                for g in self.gmrs
-            ],
+            "gmrs": self._gmr_states(),
         }
 
     def save(self, directory: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
         """Write ``plant.pt`` (state, float64) and ``plant.json`` (metadata plus the sha256 of
         ``plant.pt``, and the fit's evidence :attr:`fit_info` under ``"fit"`` unless
         ``metadata`` gives one) into ``directory``; return the directory."""
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        pt = directory / PLANT_FILE
-        torch.save(self.plant_state(), pt)
         meta = dict(metadata or {})
         if self.fit_info and "fit" not in meta:
             # What fit() chose and why; from_directory restores it (it was dropped before).
             meta["fit"] = self.fit_info
-        meta.update({"format": _FORMAT, "version": _VERSION, "plant_file": PLANT_FILE,
-                     "plant_sha256": _sha256(pt)})
-        (directory / METADATA_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        return directory
+        return write_asset(directory, self.plant_state(), meta, _FORMAT, _VERSION)
 
     @classmethod
     def from_directory(
@@ -496,19 +478,13 @@ class HysteresisPlant(PlantSimulation, nn.Module):
             raise ValueError(f"{pt}: hysteresis plant asset not found")
         if not js.is_file():
             raise ValueError(f"{js}: hysteresis plant metadata not found")
-        meta = _read_json(js)
+        meta = read_metadata(js, "hysteresis plant")
         if meta.get("format") != _FORMAT or meta.get("plant_file") != PLANT_FILE:
             raise ValueError(f"{js}: not the metadata of an i2ris_torch hysteresis plant")
-        if meta.get("plant_sha256") != _sha256(pt):
+        if meta.get("plant_sha256") != file_sha256(pt):
             raise ValueError(f"{pt}: sha256 does not match {js.name} (asset and metadata out "
                              f"of sync; rerun train/fit_hysteresis_plant.py)")
-        try:
-            state = torch.load(pt, map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises many types for a bad zip/pickle
-            raise ValueError(
-                f"{pt}: cannot read hysteresis plant asset ({type(err).__name__}: {err})"
-            ) from None
-        gmrs, width, inputs = _from_state(state, str(pt))
+        gmrs, width, inputs = _from_state(load_state(pt, "hysteresis plant"), str(pt))
         plant = cls(gmrs, width, inputs, cfg, noise=noise, limits=limits)
         plant.fit_info = dict(meta.get("fit", {}))
         dtype = torch.get_default_dtype() if dtype is None else dtype
@@ -535,39 +511,13 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         """The ``plant.json`` of a saved plant (default: the shipped realistic one; empty
         when there is none)."""
         js = Path(hysteresis_asset_dir() if directory is None else directory) / METADATA_FILE
-        return _read_json(js) if js.is_file() else {}
+        return read_metadata(js, "hysteresis plant") if js.is_file() else {}
 
     # ---------------------------------------------------------------- model
-    @property
-    def num_dofs(self) -> int:
-        """``D``."""
-        return len(self.gmrs)
-
-    @property
-    def batch_size(self) -> int:
-        """``B`` of the current episode batch (0 before :meth:`reset`)."""
-        return int(self.theta.shape[0])
-
     @property
     def coupled(self) -> bool:
         """Whether any DoF follows another motor."""
         return any(len(s) > 1 for s in self.inputs)
-
-    def _ref(self) -> Tensor:
-        return self._gmr(0).means
-
-    def _gmr(self, i: int) -> GaussianMixtureRegression:
-        g = self.gmrs[i]
-        assert isinstance(g, GaussianMixtureRegression)
-        return g
-
-    def _check_dofs(self, name: str, value: Tensor) -> None:
-        if not isinstance(value, Tensor) or not value.dtype.is_floating_point:
-            raise ValueError(f"{name} must be a floating-point tensor")
-        if value.ndim < 1 or value.shape[-1] != self.num_dofs:
-            raise ValueError(
-                f"{name} must have shape (..., {self.num_dofs}), got {tuple(value.shape)}"
-            )
 
     def _dof_mean(self, play: Tensor, i: int) -> Tensor:
         return self._gmr(i)(play[..., list(self.inputs[i])])  # (..., 1)
@@ -764,21 +714,9 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         """
         batch_size = self._batch_size(batch_size)
         require_generator("generator", generator)
-        ref = self._ref()
-        d = self.num_dofs
-
-        def batch(name: str, value: Tensor) -> Tensor:
-            value = torch.as_tensor(value)
-            if value.shape not in ((batch_size, d), (d,)):
-                raise ValueError(f"{name} must have shape ({batch_size}, {d}) or ({d},), got "
-                                 f"{tuple(value.shape)}")
-            if not torch.isfinite(value).all():
-                raise ValueError(f"{name} must be finite")
-            return value.to(dtype=ref.dtype, device=ref.device).expand(batch_size, d).clone()
-
-        theta = ref.new_zeros(batch_size, d) if theta0 is None else batch("theta0", theta0)
-        self.theta = theta.clamp(self.limits.motor_min, self.limits.motor_max)
-        play = self.rising_play(self.theta) if play0 is None else batch("play0", play0)
+        self.theta = self._start_angles(batch_size, theta0)
+        play = (self.rising_play(self.theta) if play0 is None
+                else self._episode_batch("play0", play0, batch_size))
         self.play = self.advance_play(play, self.theta)
         self._generator = generator
         m = self.mean(self.play)
@@ -800,20 +738,7 @@ class HysteresisPlant(PlantSimulation, nn.Module):
         gen = self._generator if generator is None else generator
         self.theta = (self.theta + u).clamp(self.limits.motor_min, self.limits.motor_max)
         self.play = self.advance_play(self.play, self.theta)
-        m_old, m = self.model_output, self.mean(self.play)
-        self.noise_variance = process_variance(m, self.noise)
-        w = self._randn(m, gen) * self.noise_variance.sqrt()
-        if self.cfg.disturbance == "output":
-            self.load = self.load_term(m)
-            self.state = m + self.load + w
-        elif self.cfg.increment_load == "difference":
-            self.load = self.load_term(m) - self.load_term(m_old)
-            self.state = self.state + (m - m_old) + self.load + w
-        else:
-            self.load = self.load_term(self.state)
-            self.state = self.state + (m - m_old) + self.load + w
-        self.model_output = m
-        return self._measure(gen)
+        return self._advance(self.mean(self.play), gen)
 
     def extra_repr(self) -> str:
         """Settings shown by ``repr``."""
@@ -833,16 +758,6 @@ def _check_inputs(inputs: list[list[int]], d: int, where: str) -> None:
                 0 <= j < d for j in idx):
             raise ValueError(f"{where}[{i}] must list distinct motors in [0, {d}) starting "
                              f"with its own ({i}), got {idx}")
-
-
-def _read_json(js: Path) -> dict[str, Any]:
-    try:
-        meta = json.loads(js.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{js}: cannot read hysteresis plant metadata: {err}") from None
-    if not isinstance(meta, dict):
-        raise ValueError(f"{js}: hysteresis plant metadata must be a JSON object")
-    return meta
 
 
 def _from_state(
@@ -986,7 +901,7 @@ def fit_hysteresis_assets(
         "model": "gmr_hysteresis",
         "gmr_config": config_to_dict(gmr_cfg),
         "bench_data_file": csv_path.name,
-        "bench_data_sha256": _sha256(csv_path),
+        "bench_data_sha256": file_sha256(csv_path),
         "bench_data_rows": len(data),
         "fit": plant.fit_info,
         "characteristics": plant_summary(plant, data.theta, data.x),

@@ -58,8 +58,44 @@ _VERSION = 1
 _GMR_KEYS = ("weights", "means", "covariances", "data_mean", "data_std", "_extra_state")
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """Hex sha256 of a file's bytes (the assets' checksums)."""
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def read_metadata(js: Path, what: str) -> dict[str, Any]:
+    """A plant asset's ``plant.json`` as a dict; ``ValueError`` naming the file (``what``:
+    the kind of plant, for the message)."""
+    try:
+        meta = json.loads(js.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{js}: cannot read {what} metadata: {err}") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{js}: {what} metadata must be a JSON object")
+    return meta
+
+
+def load_state(pt: Path, what: str) -> Any:
+    """A plant asset's ``plant.pt`` (tensors only); ``ValueError`` naming the file."""
+    try:
+        return torch.load(pt, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a bad zip/pickle
+        raise ValueError(f"{pt}: cannot read {what} asset ({type(err).__name__}: {err})"
+                         ) from None
+
+
+def write_asset(directory: str | Path, state: Mapping[str, Any], meta: dict[str, Any],
+                fmt: str, version: int) -> Path:
+    """Write ``state`` to ``plant.pt`` and ``meta`` plus the format tag and the sha256 of
+    ``plant.pt`` to ``plant.json`` in ``directory`` (made if missing); return the directory."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    pt = directory / PLANT_FILE
+    torch.save(dict(state), pt)
+    meta.update({"format": fmt, "version": version, "plant_file": PLANT_FILE,
+                 "plant_sha256": file_sha256(pt)})
+    (directory / METADATA_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return directory
 
 
 class PlantSimulation:
@@ -74,8 +110,80 @@ class PlantSimulation:
     measurement: Tensor
     measurement_noise_var: Tensor
     noise: NoiseConfig
+    limits: ControlLimits
     load: Tensor
+    gmrs: nn.ModuleList
     _generator: torch.Generator | None
+
+    @property
+    def num_dofs(self) -> int:
+        """``D``."""
+        return len(self.gmrs)
+
+    @property
+    def batch_size(self) -> int:
+        """``B`` of the current episode batch (0 before ``reset``)."""
+        return int(self.theta.shape[0])
+
+    def _ref(self) -> Tensor:
+        return self._gmr(0).means
+
+    def _gmr(self, i: int) -> GaussianMixtureRegression:
+        g = self.gmrs[i]
+        assert isinstance(g, GaussianMixtureRegression)
+        return g
+
+    def _check_dofs(self, name: str, value: Tensor) -> None:
+        if not isinstance(value, Tensor) or not value.dtype.is_floating_point:
+            raise ValueError(f"{name} must be a floating-point tensor")
+        if value.ndim < 1 or value.shape[-1] != self.num_dofs:
+            raise ValueError(
+                f"{name} must have shape (..., {self.num_dofs}), got {tuple(value.shape)}"
+            )
+
+    def _gmr_states(self) -> list[dict[str, Any]]:
+        """One GMR ``state_dict`` per DoF, float64 on the CPU, as the assets store them."""
+        return [
+            {k: (v.detach().to("cpu", torch.float64) if isinstance(v, Tensor) else v)
+             for k, v in g.state_dict().items()}
+            for g in self.gmrs
+        ]
+
+    def _episode_batch(self, name: str, value: Tensor, batch_size: int) -> Tensor:
+        """``reset``'s per-episode argument ``value`` (``(B, D)`` or ``(D,)``, finite) as a
+        ``(B, D)`` tensor in the plant's dtype/device."""
+        ref, d = self._ref(), self.num_dofs
+        value = torch.as_tensor(value)
+        if value.shape not in ((batch_size, d), (d,)):
+            raise ValueError(f"{name} must have shape ({batch_size}, {d}) or ({d},), got "
+                             f"{tuple(value.shape)}")
+        if not torch.isfinite(value).all():
+            raise ValueError(f"{name} must be finite")
+        return value.to(dtype=ref.dtype, device=ref.device).expand(batch_size, d).clone()
+
+    def _start_angles(self, batch_size: int, theta0: Tensor | None) -> Tensor:
+        """``reset``'s motor angles: ``theta0`` (zeros if ``None``) clipped to the motor range."""
+        theta = (self._ref().new_zeros(batch_size, self.num_dofs) if theta0 is None
+                 else self._episode_batch("theta0", theta0, batch_size))
+        return theta.clamp(self.limits.motor_min, self.limits.motor_max)
+
+    def _advance(self, m: Tensor, gen: torch.Generator | None) -> PlantStep:
+        """A step's new state from the new model output ``m`` (``docs/method.md`` §2: the
+        output or increment form, see the module docstring), then its measurement."""
+        m_old = self.model_output
+        self.noise_variance = process_variance(m, self.noise)
+        w = self._randn(m, gen) * self.noise_variance.sqrt()
+        if self.cfg.disturbance == "output":
+            self.load = self.load_term(m)
+            self.state = m + self.load + w
+        elif self.cfg.increment_load == "difference":
+            self.load = self.load_term(m) - self.load_term(m_old)
+            self.state = self.state + (m - m_old) + self.load + w
+        else:
+            self.load = self.load_term(self.state)
+            self.state = self.state + (m - m_old) + self.load + w
+        self.model_output = m
+        return self._measure(gen)
 
     @staticmethod
     def _check_settings(noise: object, limits: object) -> None:
@@ -273,25 +381,14 @@ class I2RISPlant(PlantSimulation, nn.Module):
             "format": _FORMAT,
             "version": _VERSION,
             "dofs": list(DOF_NAMES[: self.num_dofs]),
-            "gmrs": [
-                {k: (v.detach().to("cpu", torch.float64) if isinstance(v, Tensor) else v)
-                 for k, v in g.state_dict().items()}
-                for g in self.gmrs
-            ],
+            "gmrs": self._gmr_states(),
         }
 
     def save(self, directory: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
         """Write ``plant.pt`` (GMR state_dicts, float64) and ``plant.json`` (metadata plus the
         sha256 of ``plant.pt``) into ``directory``; return the directory."""
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        pt = directory / PLANT_FILE
-        torch.save(self.plant_state(), pt)
-        meta = dict(metadata or {})
-        meta.update({"format": _FORMAT, "version": _VERSION, "plant_file": PLANT_FILE,
-                     "plant_sha256": _sha256(pt)})
-        (directory / METADATA_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        return directory
+        return write_asset(directory, self.plant_state(), dict(metadata or {}), _FORMAT,
+                           _VERSION)
 
     @classmethod
     def from_directory(
@@ -316,23 +413,13 @@ class I2RISPlant(PlantSimulation, nn.Module):
         if not pt.is_file():
             raise ValueError(f"{pt}: plant asset not found")
         if js.is_file():
-            try:
-                meta = json.loads(js.read_text())
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-                raise ValueError(f"{js}: cannot read plant metadata: {err}") from None
-            expected = meta.get("plant_sha256") if isinstance(meta, dict) else None
-            if expected is not None and expected != _sha256(pt):
+            expected = read_metadata(js, "plant").get("plant_sha256")
+            if expected is not None and expected != file_sha256(pt):
                 raise ValueError(
                     f"{pt}: sha256 does not match {js.name} (asset and metadata out of sync; "
                     f"rerun train/fit_plant.py)"
                 )
-        try:
-            state = torch.load(pt, map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises many types for a bad zip/pickle
-            raise ValueError(
-                f"{pt}: cannot read plant asset ({type(err).__name__}: {err})"
-            ) from None
-        gmrs = _gmrs_from_state(state, str(pt))
+        gmrs = _gmrs_from_state(load_state(pt, "plant"), str(pt))
         plant = cls(gmrs, cfg, noise=noise, limits=limits)
         dtype = torch.get_default_dtype() if dtype is None else dtype
         return plant.to(dtype=dtype, device=device)
@@ -358,41 +445,9 @@ class I2RISPlant(PlantSimulation, nn.Module):
     def asset_metadata(directory: str | Path = ASSET_DIR) -> dict[str, Any]:
         """The ``plant.json`` metadata of a saved plant (empty when there is none)."""
         js = Path(directory) / METADATA_FILE
-        if not js.is_file():
-            return {}
-        try:
-            meta = json.loads(js.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{js}: cannot read plant metadata: {err}") from None
-        return meta if isinstance(meta, dict) else {}
+        return read_metadata(js, "plant") if js.is_file() else {}
 
     # ---------------------------------------------------------------- model helpers
-    @property
-    def num_dofs(self) -> int:
-        """``D``."""
-        return len(self.gmrs)
-
-    @property
-    def batch_size(self) -> int:
-        """``B`` of the current episode batch (0 before :meth:`reset`)."""
-        return int(self.theta.shape[0])
-
-    def _ref(self) -> Tensor:
-        return self._gmr(0).means
-
-    def _gmr(self, i: int) -> GaussianMixtureRegression:
-        g = self.gmrs[i]
-        assert isinstance(g, GaussianMixtureRegression)
-        return g
-
-    def _check_dofs(self, name: str, value: Tensor) -> None:
-        if not isinstance(value, Tensor) or not value.dtype.is_floating_point:
-            raise ValueError(f"{name} must be a floating-point tensor")
-        if value.ndim < 1 or value.shape[-1] != self.num_dofs:
-            raise ValueError(
-                f"{name} must have shape (..., {self.num_dofs}), got {tuple(value.shape)}"
-            )
-
     def mean(self, theta: Tensor) -> Tensor:
         """GMR mean ``m(theta)`` per DoF: ``(..., D)`` [rad] -> ``(..., D)`` [deg]
         (differentiable)."""
@@ -495,21 +550,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
         """
         batch_size = self._batch_size(batch_size)
         require_generator("generator", generator)
-        ref = self._ref()
-        d = self.num_dofs
-        if theta0 is None:
-            theta = ref.new_zeros(batch_size, d)
-        else:
-            theta0 = torch.as_tensor(theta0)
-            if theta0.shape not in ((batch_size, d), (d,)):
-                raise ValueError(
-                    f"theta0 must have shape ({batch_size}, {d}) or ({d},), got "
-                    f"{tuple(theta0.shape)}"
-                )
-            if not torch.isfinite(theta0).all():
-                raise ValueError("theta0 must be finite")
-            theta = theta0.to(dtype=ref.dtype, device=ref.device).expand(batch_size, d).clone()
-        self.theta = theta.clamp(self.limits.motor_min, self.limits.motor_max)
+        self.theta = self._start_angles(batch_size, theta0)
         self._generator = generator
         m = self.mean(self.theta)
         return self._start_episode(m, generator)
@@ -529,20 +570,7 @@ class I2RISPlant(PlantSimulation, nn.Module):
         u = self._checked_increment(u)
         gen = self._generator if generator is None else generator
         self.theta = (self.theta + u).clamp(self.limits.motor_min, self.limits.motor_max)
-        m_old, m = self.model_output, self.mean(self.theta)
-        self.noise_variance = process_variance(m, self.noise)
-        w = self._randn(m, gen) * self.noise_variance.sqrt()
-        if self.cfg.disturbance == "output":
-            self.load = self.load_term(m)
-            self.state = m + self.load + w
-        elif self.cfg.increment_load == "difference":
-            self.load = self.load_term(m) - self.load_term(m_old)
-            self.state = self.state + (m - m_old) + self.load + w
-        else:
-            self.load = self.load_term(self.state)
-            self.state = self.state + (m - m_old) + self.load + w
-        self.model_output = m
-        return self._measure(gen)
+        return self._advance(self.mean(self.theta), gen)
 
     def extra_repr(self) -> str:
         """Settings shown by ``repr``."""
@@ -640,7 +668,7 @@ def fit_plant_assets(
         "num_components": gmr_cfg.num_components,
         "gmr_config": config_to_dict(gmr_cfg),
         "bench_data_file": Path(csv_path).name,
-        "bench_data_sha256": _sha256(Path(csv_path)),
+        "bench_data_sha256": file_sha256(Path(csv_path)),
         "bench_data_rows": len(data),
         "characteristics": plant_characteristics(plant, data.theta, data.x),
     }

@@ -84,6 +84,23 @@ def _kmeans_args(seed: object, n_init: object) -> tuple[int, int]:
     return sklearn_seed("seed", seed), grid_points("n_init", n_init, 1)
 
 
+def _kmeans_basis(s: np.ndarray, N: int, seed: int, n_init: int, where: str
+                  ) -> tuple[Tensor, float]:
+    """Centres ``(N, k)`` by scikit-learn's ``KMeans`` on standardised inputs ``s (T, k)``
+    and the width ``sigma = d_max / sqrt(2N)`` of ``docs/method.md`` §3 (paper ref.
+    [yang2018fast]); ``ValueError`` naming ``where`` when the centres coincide (zero widths:
+    every basis value 0/0)."""
+    from sklearn.cluster import KMeans
+
+    km = KMeans(n_clusters=N, random_state=seed, n_init=n_init).fit(s)
+    c = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
+    d_max = float(torch.cdist(c, c).max()) if N > 1 else 1.0
+    if not d_max > 0.0:
+        raise ValueError(f"{where}: the {s.shape[0]} (x, u) rows have no spread (the centres "
+                         "coincide); fit on data that moves the motor")
+    return c, d_max / math.sqrt(2.0 * N)
+
+
 def _refresh_after_load(module: RBFModel, _incompatible_keys: Any) -> None:
     module._refresh()
 
@@ -312,8 +329,6 @@ class RBFModel(nn.Module):
             x: ``(T, D)`` tip angles [deg]. u: ``(T, D)`` motor increments [rad].
             seed: ``random_state`` of scikit-learn's ``KMeans``. n_init: its restarts.
         """
-        from sklearn.cluster import KMeans
-
         seed, n_init = _kmeans_args(seed, n_init)
         xt, ut = _as_tensor(x, "x"), _as_tensor(u, "u")
         D, N = self.num_dofs, self.num_basis
@@ -334,16 +349,7 @@ class RBFModel(nn.Module):
             mean[d] = pair.mean(0)
             std[d] = pair.std(0).clamp_min(1e-12)
             s = ((pair - mean[d]) / std[d]).numpy()
-            km = KMeans(n_clusters=N, random_state=seed, n_init=n_init).fit(s)
-            c = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
-            d_max = torch.cdist(c, c).max() if N > 1 else torch.tensor(1.0, dtype=torch.float64)
-            if not float(d_max) > 0.0:
-                # All centres on one point: zero widths, and every basis value 0/0 = NaN.
-                raise ValueError(f"DoF {d}: the {pair.shape[0]} (x, u) pairs have no spread "
-                                 "(the centres coincide); fit on data that moves the motor")
-            centers[d] = c
-            # Width rule of docs/method.md §3 (paper ref. [yang2018fast]): sigma = d_max/sqrt(2N).
-            widths[d] = float(d_max) / math.sqrt(2.0 * N)
+            centers[d], widths[d] = _kmeans_basis(s, N, seed, n_init, f"DoF {d}")
         self.input_mean.copy_(mean)
         self.input_std.copy_(std)
         self.centers.copy_(centers)
@@ -445,32 +451,43 @@ class RBFModel(nn.Module):
         js.write_text(json.dumps(meta, indent=2) + "\n")
         return pt, js
 
+    #: How an asset's layout is named in messages.
+    _LAYOUT = ""
+
     @staticmethod
-    def _check_asset_tensors(pt: Path, tensors: dict[str, Any], D: int, N: int) -> None:
+    def _input_columns(D: int) -> int:
+        """The standardised input columns of each DoF's basis for ``D`` DoFs: its own
+        ``x, u``."""
+        return 2
+
+    @classmethod
+    def _check_asset_tensors(cls, pt: Path, tensors: dict[str, Any], D: int, N: int) -> None:
         """Reject a loaded asset whose buffers have the wrong shape or non-finite values.
 
         ``copy_`` would broadcast e.g. a ``(D, N, 1)`` centres tensor into ``(D, N, 2)``
         silently, and NaN/inf buffers would make every prediction NaN, so both are checked
         against the layout implied by ``D, N`` (from ``centers``) before anything is copied.
         """
+        k = cls._input_columns(D)
         expected = {
-            "input_mean": (D, 2), "input_std": (D, 2), "centers": (D, N, 2), "widths": (D, N),
+            "input_mean": (D, k), "input_std": (D, k), "centers": (D, N, k), "widths": (D, N),
             "prior_weights": (D, N), "model_error_var": (D,), "residual_var": (D,),
         }
-        for k, shape in expected.items():
-            t = tensors[k]
+        for key, shape in expected.items():
+            t = tensors[key]
             if not isinstance(t, Tensor) or not t.dtype.is_floating_point:
-                raise ValueError(f"{pt}: identifier asset buffer {k!r} must be a floating "
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} must be a floating "
                                  f"tensor, got {type(t).__name__}")
             if tuple(t.shape) != shape:
-                raise ValueError(f"{pt}: identifier asset buffer {k!r} has shape "
-                                 f"{tuple(t.shape)}, expected {shape} (D={D}, N={N})")
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} has shape "
+                                 f"{tuple(t.shape)}, expected {shape} ({cls._LAYOUT}D={D}, "
+                                 f"N={N})")
             if not torch.isfinite(t).all():
-                raise ValueError(f"{pt}: identifier asset buffer {k!r} has non-finite values")
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} has non-finite values")
         # Zero widths or scales would make the folded feature constants (_refresh) infinite.
-        for k in ("input_std", "widths"):
-            if not (tensors[k] > 0).all():
-                raise ValueError(f"{pt}: identifier asset buffer {k!r} must be positive")
+        for key in ("input_std", "widths"):
+            if not (tensors[key] > 0).all():
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} must be positive")
 
     @classmethod
     def load(
@@ -638,8 +655,6 @@ class CoupledRBFModel(RBFModel):
             seed: ``random_state`` of scikit-learn's ``KMeans``. n_init: its restarts.
             cross_weight: in ``(0, 1]``; 1 is the isotropic joint basis.
         """
-        from sklearn.cluster import KMeans
-
         seed, n_init = _kmeans_args(seed, n_init)
         xt, ut = _as_tensor(x, "x"), _as_tensor(u, "u")
         D, N = self.num_dofs, self.num_basis
@@ -660,13 +675,11 @@ class CoupledRBFModel(RBFModel):
             w = torch.full((2 * D,), float(cross_weight), dtype=torch.float64)
             w[d] = w[D + d] = 1.0  # the DoF's own x and u
             s = ((z - mean) / std * w).numpy()
-            km = KMeans(n_clusters=N, random_state=seed, n_init=n_init).fit(s)
-            c = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
-            d_max = torch.cdist(c, c).max() if N > 1 else torch.tensor(1.0, dtype=torch.float64)
+            c, width = _kmeans_basis(s, N, seed, n_init, f"DoF {d}")
             self.input_mean[d] = mean.to(dt)
             self.input_std[d] = (std / w).to(dt)
             self.centers[d] = c.to(dt)
-            self.widths[d] = float(d_max) / math.sqrt(2.0 * N)
+            self.widths[d] = width
         self._refresh()
         return self
 
@@ -674,27 +687,12 @@ class CoupledRBFModel(RBFModel):
         """As :meth:`RBFModel.save`, with ``"coupled": true`` in the metadata."""
         return super().save(path, {"coupled": True, **(metadata or {})})
 
+    _LAYOUT = "coupled, "
+
     @staticmethod
-    def _check_asset_tensors(pt: Path, tensors: dict[str, Any], D: int, N: int) -> None:
-        """As :meth:`RBFModel._check_asset_tensors` for the ``2D``-column layout."""
-        k = 2 * D
-        expected = {
-            "input_mean": (D, k), "input_std": (D, k), "centers": (D, N, k), "widths": (D, N),
-            "prior_weights": (D, N), "model_error_var": (D,), "residual_var": (D,),
-        }
-        for key, shape in expected.items():
-            t = tensors[key]
-            if not isinstance(t, Tensor) or not t.dtype.is_floating_point:
-                raise ValueError(f"{pt}: identifier asset buffer {key!r} must be a floating "
-                                 f"tensor, got {type(t).__name__}")
-            if tuple(t.shape) != shape:
-                raise ValueError(f"{pt}: identifier asset buffer {key!r} has shape "
-                                 f"{tuple(t.shape)}, expected {shape} (coupled, D={D}, N={N})")
-            if not torch.isfinite(t).all():
-                raise ValueError(f"{pt}: identifier asset buffer {key!r} has non-finite values")
-        for key in ("input_std", "widths"):
-            if not (tensors[key] > 0).all():
-                raise ValueError(f"{pt}: identifier asset buffer {key!r} must be positive")
+    def _input_columns(D: int) -> int:
+        """Every DoF's ``x`` and ``u``."""
+        return 2 * D
 
 
 class RBFIdentifier(nn.Module):

@@ -665,13 +665,15 @@ def test_plant_paper_preset_chases_noise(plant_runs, seed):
     assert (upd > frz).all(), (upd, frz)
 
 
-def test_fit_centers_on_data_without_spread_is_an_error():
+@pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
+def test_fit_centers_on_data_without_spread_is_an_error(cls):
     """Constant bench data put every centre on one point: zero widths and NaN basis values,
-    which train/fit_identifier.py then saved as an asset."""
+    which train/fit_identifier.py then saved as an asset. The coupled model's fit gave zero
+    widths and infinite feature constants without a word."""
     x = torch.full((40, 2), 3.0, dtype=torch.float64)
     u = torch.zeros(40, 2, dtype=torch.float64)
-    with pytest.raises(ValueError, match=r"^DoF 0: the 40 \(x, u\) pairs have no spread"):
-        RBFModel(2, 4).fit_centers(x, u, n_init=1)
+    with pytest.raises(ValueError, match=r"^DoF 0: the 40 \(x, u\) rows have no spread"):
+        cls(2, 4).fit_centers(x, u, n_init=1)
 
 
 @pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
