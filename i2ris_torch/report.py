@@ -43,6 +43,11 @@ def summary_rows(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             column of :data:`~i2ris_torch.results.CSV_COLUMNS`.
     """
     check_rows(rows, CSV_COLUMNS)
+    return _summary(rows)
+
+
+def _summary(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`summary_rows` of rows already checked."""
     out = []
     refs = list(dict.fromkeys(r["reference"] for r in rows))
     ctrls = list(dict.fromkeys(r["controller"] for r in rows))
@@ -101,7 +106,7 @@ def results_markdown(
         "ratio yaw | ms / step (B = 1) | batched µs / episode-step |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    summ = summary_rows(rows)
+    summ = _summary(rows)
     for s in summ:
         lines.append(
             f"| {s['reference']} | {s['controller']} | {s['rmse_pitch'].format(3)} | "
