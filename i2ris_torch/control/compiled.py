@@ -325,15 +325,93 @@ def _sources_unchanged(sources: Any) -> bool:
     return True
 
 
+#: Guards that a serialised trace cannot hold (torch drops them from ahead-of-time traces).
+_UNSERIALISABLE_GUARDS = ("DICT_VERSION", "NN_MODULE", "ID_MATCH", "FUNCTION_MATCH",
+                          "CLASS_MATCH", "MODULE_MATCH", "CLOSURE_MATCH", "WEAKREF_ALIVE")
+#: What a global may name without being a user's state: its code is in the traced modules'
+#: sources, which a kept trace compares.
+_CODE_TYPES = (types.ModuleType, types.FunctionType, types.BuiltinFunctionType,
+               types.MethodType, type)
+
+
+def _own_module(name: str) -> bool:
+    """Whether a module is torch's, the package's or the standard library's: its globals are
+    settings and constants, not a user's state."""
+    root = name.partition(".")[0]
+    return root in ("torch", __name__.partition(".")[0]) or root in sys.stdlib_module_names
+
+
+def _modules_on_path(base: Any, source: Any) -> list[types.ModuleType]:
+    """The modules met from a global's value ``base`` along the attribute reads of a guard's
+    ``source`` (``G['__import_mymodel'].math.pi``: ``mymodel``, ``math``)."""
+    from torch._dynamo.source import AttrSource
+
+    names = []
+    while isinstance(source, AttrSource):
+        names.append(source.member)
+        source = source.base
+    out, value = [], base
+    for name in [None, *reversed(names)]:
+        if name is not None:
+            value = getattr(value, name, None)
+        if isinstance(value, types.ModuleType):
+            out.append(value)
+    return out
+
+
+def _filter_guards(scope: Mapping[str, Any], unchecked: list[str],
+                   entries: Any) -> list[bool]:
+    """Dynamo's ``guard_filter_fn`` for an ahead-of-time trace (``Precompiled._trace``).
+
+    torch's default drops every guard on a global, so a trace that read a user's module-level
+    value (``GAIN = 2.0`` in the model's module) ran with the value of its trace after the
+    value changed, in the same process and in every later one. Such a guard is kept here,
+    so the traced graph is checked in this process; and since a loaded trace rebuilds it from
+    the value at load time, the guard's name is added to ``unchecked``: such a trace is never
+    kept on disk. The rest is torch's default: no guard of a type that does not serialise,
+    none on torch's, the package's or the standard library's globals, and none on the modules,
+    functions and classes a user's global names (their code is in the compared sources).
+
+    Args:
+        scope: the traced function's globals, where Dynamo puts its module aliases.
+        unchecked: appended to: what a kept trace could not check.
+        entries: Dynamo's ``GuardFilterEntry`` records.
+    """
+    from torch._dynamo.source import NumpyTensorSource, get_global_source_name
+
+    keep = []
+    for e in entries:
+        if not e.is_global:
+            keep.append(e.guard_type not in _UNSERIALISABLE_GUARDS)  # torch's default
+            continue
+        source = e.orig_guard.originating_source
+        base = scope.get(get_global_source_name(source) or "")
+        if ((base is not None and not isinstance(base, types.ModuleType))
+                or any(_own_module(m.__name__) for m in _modules_on_path(base, source))
+                or (e.has_value and isinstance(e.value, _CODE_TYPES))):
+            keep.append(False)  # torch's default
+            continue
+        unchecked.append(e.name)
+        # A numpy global is a graph input like a tensor, but torch 2.13 fails to build the
+        # guard of its conversion twice (the trace would fall back to plain torch.compile).
+        keep.append(not any(t in _UNSERIALISABLE_GUARDS
+                            for t in (e.guard_type, *e.derived_guard_types))
+                    and not isinstance(e.orig_guard.originating_source, NumpyTensorSource))
+    return keep
+
+
 class _Entry:
     """One ahead-of-time traced graph: its guards, closure locals and forward callables:
     ``fn`` (Dynamo's function) and, after the first call, ``direct``
     (:func:`.direct_call.direct_function`'s version of it) where that applies."""
 
-    __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh")
+    __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh", "keep")
 
-    def __init__(self, aot: Any, closure: dict[str, Any]) -> None:
+    def __init__(self, aot: Any, closure: dict[str, Any], keep: bool = True) -> None:
         self.aot = aot
+        # False: the trace depends on what a kept trace cannot check in a later process
+        # (``Precompiled._trace``), so it is used in this process only and never saved.
+        self.keep = keep
         manager = aot._artifacts.guard_manager
         # The root's own check: the wrapper's method is one more Python call per step.
         root = getattr(manager, "root", None)
@@ -485,7 +563,7 @@ class Precompiled:
                 return entry
         entry = self._trace(args)
         self.traced += 1
-        if path is not None:
+        if path is not None and entry.keep:
             self._save(entry, path)
         return entry
 
@@ -493,6 +571,7 @@ class Precompiled:
         from unittest import mock
 
         from torch._dynamo import output_graph
+        from torch._dynamo.package import SourceInfo
         from torch._dynamo.symbolic_convert import TensorifyState
 
         # Dynamo names each graph "__compiled_fn_<process counter>_<uuid4>", and AOTAutograd's
@@ -516,13 +595,33 @@ class Precompiled:
             _GRAPH_NAMES[kind] = n + 1
             return f"__compiled_fn_{kind}_{n}"
 
-        compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False,
-                                      **self.options)
+        # What a kept trace could not check in a later process (docs/method.md §5, compile
+        # cache): code with no source module to compare, and the user's globals.
+        unchecked: list[str] = []
+        options = dict(self.options)
+        guards = {"guard_filter_fn": functools.partial(_filter_guards, self.own.__globals__,
+                                                       unchecked)}
+        if "mode" in options:  # torch.compile takes a mode or options, not both
+            options = _with_inductor_options(options, guards)
+        else:
+            options["options"] = {**options.get("options", {}), **guards}
+        compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False, **options)
+        add_code = SourceInfo.add_code
+
+        def add_checked_code(info: SourceInfo, code: types.CodeType) -> None:
+            # Dynamo records the source of a module for each code a trace inlined, and skips
+            # code with no module (a class made by exec(), a notebook cell): nothing would
+            # then tell a later process's redefinition from this one.
+            if inspect.getmodule(code) is None:
+                unchecked.append(f"source of {code.co_qualname}")
+            add_code(info, code)
+
         try:
             # faster_codegen: inductor's per-operation code generation costs, repaired for
             # the trace (compile_time.py; the same generated code).
             with warnings.catch_warnings(), faster_codegen(), \
                     mock.patch.object(output_graph, "unique_id", stable_unique_id), \
+                    mock.patch.object(SourceInfo, "add_code", add_checked_code), \
                     (stack_buffers_codegen() if self.stack_buffers else nullcontext()):
                 # torch 2.13's ahead-of-time path imports a module that uses the deprecated
                 # torch.jit.script_method: not the caller's concern.
@@ -541,7 +640,7 @@ class Precompiled:
                             raise
         finally:
             TensorifyState.clear()
-        return _Entry(aot, self._closure)
+        return _Entry(aot, self._closure, keep=not unchecked)
 
     def _load(self, path: Path, args: tuple[Any, ...]) -> _Entry | None:
         try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import pytest
@@ -134,6 +135,63 @@ def test_off_switch_uses_plain_compile(monkeypatch, tmp_path):
     assert torch.equal(fn(m, x), affine(m, x, k=1.0))
     assert not isinstance(fn._compiled["cpu"][1], Precompiled)
     assert not list(tmp_path.glob("*.bin"))
+
+
+#: A user's module-level setting, read by ``Scaled.forward`` (not a buffer or attribute).
+SCALE = 2.0
+
+
+class Scaled(nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return SCALE * x
+
+
+def call(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    return m(x) + 0.0
+
+
+def test_a_users_module_global_is_guarded_and_its_trace_never_kept(cache, monkeypatch):
+    """torch drops the guards on globals from ahead-of-time traces: the same instance kept
+    the traced value after a change, and a kept trace gave a later process the value of the
+    process that traced it (docs/method.md §5, compile cache)."""
+    x = torch.ones(3)
+    fn = CompiledFunction(call, "Toy")
+    assert torch.equal(fn(Scaled(), x), 2.0 * x)
+    assert _pre(fn).traced == 1 and not list(cache.glob("Toy-*.bin"))
+    monkeypatch.setattr(sys.modules[__name__], "SCALE", 5.0)
+    assert torch.equal(fn(Scaled(), x), 5.0 * x)  # the same instance: guarded, traced again
+    fresh = CompiledFunction(call, "Toy")  # as in a new process
+    assert torch.equal(fresh(Scaled(), x), 5.0 * x)
+    assert (_pre(fresh).traced, _pre(fresh).loaded) == (1, 0)
+    # A model that reads no global of its own keeps its trace (the fast path of a later
+    # process), whatever torch globals it calls.
+    keep = CompiledFunction(affine, "Toy", settings={"k": 1.0})
+    keep(Gain(), torch.ones(4, 2))
+    assert len(list(cache.glob("Toy-*.bin"))) == 1
+
+
+MODEL_SOURCE = """
+class Exec(nn.Module):
+    def forward(self, x):
+        return x * {k}
+"""
+
+
+def test_a_model_without_a_source_file_is_never_taken_from_a_kept_trace(cache, monkeypatch):
+    """A class made by exec() in a module's namespace (a notebook cell, a generated model) has
+    no source that a kept trace could compare: a redefinition under the same name ran the old
+    forward, in the same process and in later ones."""
+    x = torch.ones(3)
+    scope = sys.modules[__name__].__dict__
+    monkeypatch.setitem(scope, "Exec", None)  # removed again after the test
+    exec(MODEL_SOURCE.format(k=2.0), scope)  # noqa: S102 - the case under test
+    first = CompiledFunction(call, "Toy")
+    assert torch.equal(first(scope["Exec"](), x), 2.0 * x)
+    assert _pre(first).traced == 1 and not list(cache.glob("Toy-*.bin"))
+    exec(MODEL_SOURCE.format(k=5.0), scope)  # noqa: S102 - the same name, another forward
+    second = CompiledFunction(call, "Toy")
+    assert torch.equal(second(scope["Exec"](), x), 5.0 * x)
+    assert (_pre(second).traced, _pre(second).loaded) == (1, 0)
 
 
 def old_style_cost() -> nn.Module:
