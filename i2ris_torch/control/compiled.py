@@ -14,10 +14,14 @@ Dynamo's frame evaluation (``docs/method.md`` §5, compile cache).
 
 from __future__ import annotations
 
+import builtins
+import enum
 import functools
 import hashlib
 import importlib
 import inspect
+import io
+import json
 import os
 import platform
 import sys
@@ -328,10 +332,18 @@ def _sources_unchanged(sources: Any) -> bool:
 #: Guards that a serialised trace cannot hold (torch drops them from ahead-of-time traces).
 _UNSERIALISABLE_GUARDS = ("DICT_VERSION", "NN_MODULE", "ID_MATCH", "FUNCTION_MATCH",
                           "CLASS_MATCH", "MODULE_MATCH", "CLOSURE_MATCH", "WEAKREF_ALIVE")
-#: What a global may name without being a user's state: its code is in the traced modules'
-#: sources, which a kept trace compares.
-_CODE_TYPES = (types.ModuleType, types.FunctionType, types.BuiltinFunctionType,
-               types.MethodType, type)
+#: Code values: a pin compares them by module and qualified name (:func:`_fingerprint`).
+_CODE_TYPES = (types.FunctionType, types.BuiltinFunctionType, types.MethodType, type)
+#: Other callables a pin names the same way (numpy's ufuncs, C methods and slots).
+_CODE_TYPE_NAMES = frozenset({"ufunc", "method-wrapper", "wrapper_descriptor",
+                              "method_descriptor", "builtin_function_or_method"})
+#: Values a pin compares by type and ``repr``: what a guard on a constant checks.
+_PLAIN_TYPES = (type(None), bool, int, float, complex, str, bytes, torch.dtype, torch.device)
+#: Guards on a value that a loaded trace reads again from a live object (docs/method.md §5,
+#: compile cache): an attribute of an argument's class.
+_CONSTANT_GUARDS = ("CONSTANT_MATCH", "EQUALS_MATCH")
+#: The first bytes of a kept trace's file, before its pins (``Precompiled._save``).
+_PIN_MAGIC = b"i2ris_torch pins 1\n"
 
 
 def _own_module(name: str) -> bool:
@@ -359,45 +371,141 @@ def _modules_on_path(base: Any, source: Any) -> list[types.ModuleType]:
     return out
 
 
-def _filter_guards(scope: Mapping[str, Any], unchecked: list[str],
+def _fingerprint(value: Any) -> str | None:
+    """What a pin compares of a value a guard read (docs/method.md §5, compile cache): a
+    constant by type and ``repr``, an enum member by class and name, code (a function, class,
+    builtin or method) by module and qualified name, a tuple by its items; ``None`` for
+    anything else (a tensor, a list, a module instance: state a later process cannot
+    compare)."""
+    if isinstance(value, enum.Enum):
+        t = type(value)
+        return f"enum:{t.__module__}.{t.__qualname__}.{value.name}"
+    if isinstance(value, _PLAIN_TYPES):
+        return f"{type(value).__name__}:{value!r}"
+    if isinstance(value, tuple):
+        items = [_fingerprint(v) for v in value]
+        return None if None in items else f"tuple({','.join(items)})"  # type: ignore[arg-type]
+    if isinstance(value, _CODE_TYPES) or type(value).__name__ in _CODE_TYPE_NAMES:
+        name = getattr(value, "__qualname__", None) or getattr(value, "__name__", None)
+        owner = getattr(value, "__module__", None) or type(getattr(value, "__self__", None))
+        return None if name is None else f"code:{type(value).__name__}:{owner}:{name}"
+    return None
+
+
+class _Scope:
+    """The ``G`` of a guard's expression: the traced function's globals, where Dynamo puts its
+    module aliases (``__import_mymodel``); an alias not there (a trace loaded in another
+    process) is the module it names."""
+
+    __slots__ = ("globals",)
+
+    def __init__(self, scope: Mapping[str, Any]) -> None:
+        self.globals = scope
+
+    def __getitem__(self, key: str) -> Any:
+        try:
+            return self.globals[key]
+        except KeyError:
+            if not key.startswith("__import_"):
+                raise
+            return importlib.import_module(key[len("__import_"):].replace("_dot_", "."))
+
+
+#: A pin: a guard's expression (over ``G``, the call's ``args`` and the closure), compiled,
+#: the fingerprint of its value when traced, and whether it is checked on every call (its
+#: guard is one torch drops from ahead-of-time traces) or only when a kept trace is loaded.
+Pin = tuple[str, str, bool]
+
+
+def _pins_hold(pins: list[tuple[Any, str]], scope: _Scope, local: Mapping[str, Any]) -> bool:
+    """Whether every pin's expression still has its traced value; one that cannot be
+    evaluated (a missing attribute or module) does not."""
+    env = {"G": scope, "__builtins__": builtins}
+    try:
+        return all(_fingerprint(eval(code, env, local)) == fp  # noqa: S307 - Dynamo's own
+                   for code, fp in pins)  # guard expressions
+    except Exception:  # noqa: BLE001 - what the trace read is gone: trace again
+        return False
+
+
+def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
+                  pins: list[Pin]) -> bool:
+    """One guard of :func:`_filter_guards`: whether it is kept; what a kept trace could not
+    check is appended to ``unchecked``, what it compares to ``pins``."""
+    from torch._dynamo.source import NumpyTensorSource, get_global_source_name
+
+    serialisable = not any(t in _UNSERIALISABLE_GUARDS
+                           for t in (e.guard_type, *e.derived_guard_types))
+    if not e.is_global:
+        if e.guard_type in _CONSTANT_GUARDS and "type(" in e.name and e.has_value:
+            fp = _fingerprint(e.value)
+            if fp is None:
+                unchecked.append(e.name)
+            else:
+                pins.append((e.name, fp, False))
+        return e.guard_type not in _UNSERIALISABLE_GUARDS  # torch's default
+    source = e.orig_guard.originating_source
+    base = scope.get(get_global_source_name(source) or "")
+    if ((base is not None and not isinstance(base, types.ModuleType))
+            or any(_own_module(m.__name__) for m in _modules_on_path(base, source))
+            or (e.has_value and isinstance(e.value, types.ModuleType))):
+        return False  # torch's default: settings, constants and modules
+    fp = _fingerprint(e.value) if e.has_value else None
+    # Code keeps torch's default (its guards may not pickle); its pin checks it on every call.
+    # A numpy array global is a graph input like a tensor, but torch 2.13 fails to build the
+    # guard of its conversion twice (the trace would fall back to plain torch.compile).
+    kept = (serialisable and not isinstance(source, NumpyTensorSource)
+            and not (fp or "").startswith("code:"))
+    if fp is None:
+        if e.has_value or kept:
+            unchecked.append(e.name)
+    else:
+        pins.append((e.name, fp, not kept))
+    return kept
+
+
+def _filter_guards(scope: Mapping[str, Any], unchecked: list[str], pins: list[Pin],
                    entries: Any) -> list[bool]:
     """Dynamo's ``guard_filter_fn`` for an ahead-of-time trace (``Precompiled._trace``).
 
-    torch's default drops every guard on a global, so a trace that read a user's module-level
-    value (``GAIN = 2.0`` in the model's module) ran with the value of its trace after the
-    value changed, in the same process and in every later one. Such a guard is kept here,
-    so the traced graph is checked in this process; and since a loaded trace rebuilds it from
-    the value at load time, the guard's name is added to ``unchecked``: such a trace is never
-    kept on disk. The rest is torch's default: no guard of a type that does not serialise,
-    none on torch's, the package's or the standard library's globals, and none on the modules,
-    functions and classes a user's global names (their code is in the compared sources).
+    torch's default drops every guard on a global, and a loaded trace rebuilds the rest from
+    live objects: a trace that read a user's module-level value (``GAIN = 2.0`` beside the
+    model), a global naming a function (``ACT = torch.tanh``) or an attribute of a model's
+    class ran with what it had read when traced after that changed, in the same process and
+    in every later one. Here a guard on a user's global is kept where it serialises, and each
+    such read, and each constant read from an argument's class, is *pinned*: its expression
+    and the fingerprint of its value (:func:`_fingerprint`) are kept with the trace and
+    compared when it is loaded, and on every call where torch cannot keep the guard
+    (functions, classes). A value without a fingerprint (a tensor, a list, a module
+    instance) goes to ``unchecked``: such a trace is never kept on disk. The rest is torch's
+    default: no guard of a type that does not serialise, none on torch's, the package's or
+    the standard library's globals or on modules. A guard this cannot read (another torch)
+    keeps torch's default and marks the trace unchecked.
 
     Args:
         scope: the traced function's globals, where Dynamo puts its module aliases.
         unchecked: appended to: what a kept trace could not check.
+        pins: appended to: ``(expression, fingerprint, every call)``.
         entries: Dynamo's ``GuardFilterEntry`` records.
     """
-    from torch._dynamo.source import NumpyTensorSource, get_global_source_name
-
     keep = []
+    unchecked.append("")  # removed below: the filter ran
     for e in entries:
-        if not e.is_global:
-            keep.append(e.guard_type not in _UNSERIALISABLE_GUARDS)  # torch's default
-            continue
-        source = e.orig_guard.originating_source
-        base = scope.get(get_global_source_name(source) or "")
-        if ((base is not None and not isinstance(base, types.ModuleType))
-                or any(_own_module(m.__name__) for m in _modules_on_path(base, source))
-                or (e.has_value and isinstance(e.value, _CODE_TYPES))):
-            keep.append(False)  # torch's default
-            continue
-        unchecked.append(e.name)
-        # A numpy global is a graph input like a tensor, but torch 2.13 fails to build the
-        # guard of its conversion twice (the trace would fall back to plain torch.compile).
-        keep.append(not any(t in _UNSERIALISABLE_GUARDS
-                            for t in (e.guard_type, *e.derived_guard_types))
-                    and not isinstance(e.orig_guard.originating_source, NumpyTensorSource))
+        try:
+            keep.append(_filter_entry(scope, e, unchecked, pins))
+        except Exception as err:  # noqa: BLE001 - another torch: its default, not kept
+            unchecked.append(f"guard filter: {type(err).__name__}")
+            keep.append(not getattr(e, "is_global", True)
+                        and getattr(e, "guard_type", None) not in _UNSERIALISABLE_GUARDS)
     return keep
+
+
+def _generated(code: types.CodeType) -> bool:
+    """Methods that dataclasses and namedtuple make with ``exec``/``eval`` (no module): their
+    behaviour is their class definition's, in a source a kept trace compares, and the values
+    they read are guarded like any other."""
+    return code.co_filename == "<string>" and (
+        code.co_qualname.startswith("__create_fn__.") or code.co_names == ("_tuple_new",))
 
 
 class _Entry:
@@ -405,13 +513,20 @@ class _Entry:
     ``fn`` (Dynamo's function) and, after the first call, ``direct``
     (:func:`.direct_call.direct_function`'s version of it) where that applies."""
 
-    __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh", "keep")
+    __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh", "keep", "live", "pins",
+                 "scope")
 
-    def __init__(self, aot: Any, closure: dict[str, Any], keep: bool = True) -> None:
+    def __init__(self, aot: Any, closure: dict[str, Any], scope: Mapping[str, Any],
+                 keep: bool = True, pins: list[Pin] | tuple[Pin, ...] = ()) -> None:
         self.aot = aot
         # False: the trace depends on what a kept trace cannot check in a later process
         # (``Precompiled._trace``), so it is used in this process only and never saved.
         self.keep = keep
+        # What the trace read that its guards do not check after a load (_filter_guards).
+        self.pins = list(pins)
+        self.scope = _Scope(scope)
+        self.live = [(compile(e, "<guard>", "eval"), fp) for e, fp, every in self.pins
+                     if every]
         manager = aot._artifacts.guard_manager
         # The root's own check: the wrapper's method is one more Python call per step.
         root = getattr(manager, "root", None)
@@ -424,7 +539,14 @@ class _Entry:
     def matches(self, args: tuple[Any, ...]) -> bool:
         local = dict(self.closure)
         local["args"] = args
-        return bool(self.check(local))
+        return bool(self.check(local)) and (not self.live
+                                            or _pins_hold(self.live, self.scope, local))
+
+    def pinned(self, args: tuple[Any, ...]) -> bool:
+        """Whether every pin (not only the per-call ones) still holds on ``args``."""
+        local = {**self.closure, "args": args}
+        pins = [(compile(e, "<guard>", "eval"), fp) for e, fp, _ in self.pins]
+        return _pins_hold(pins, self.scope, local)
 
 
 def _inductor_settings() -> str:
@@ -598,30 +720,38 @@ class Precompiled:
         # What a kept trace could not check in a later process (docs/method.md §5, compile
         # cache): code with no source module to compare, and the user's globals.
         unchecked: list[str] = []
+        pins: list[Pin] = []
         options = dict(self.options)
         guards = {"guard_filter_fn": functools.partial(_filter_guards, self.own.__globals__,
-                                                       unchecked)}
+                                                       unchecked, pins)}
         if "mode" in options:  # torch.compile takes a mode or options, not both
             options = _with_inductor_options(options, guards)
         else:
             options["options"] = {**options.get("options", {}), **guards}
         compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False, **options)
-        add_code = SourceInfo.add_code
+        add_code = getattr(SourceInfo, "add_code", None)
+        seen: set[types.CodeType] = set()
 
-        def add_checked_code(info: SourceInfo, code: types.CodeType) -> None:
+        def add_checked_code(info: Any, code: types.CodeType) -> None:
             # Dynamo records the source of a module for each code a trace inlined, and skips
             # code with no module (a class made by exec(), a notebook cell): nothing would
             # then tell a later process's redefinition from this one.
-            if inspect.getmodule(code) is None:
-                unchecked.append(f"source of {code.co_qualname}")
-            add_code(info, code)
+            if code not in seen:
+                seen.add(code)
+                if not _generated(code) and inspect.getmodule(code) is None:
+                    unchecked.append(f"source of {code.co_qualname}")
+            add_code(info, code)  # type: ignore[misc]
+
+        if add_code is None:  # another torch: no way to see what has no source
+            unchecked.append("inlined sources")
 
         try:
             # faster_codegen: inductor's per-operation code generation costs, repaired for
             # the trace (compile_time.py; the same generated code).
             with warnings.catch_warnings(), faster_codegen(), \
                     mock.patch.object(output_graph, "unique_id", stable_unique_id), \
-                    mock.patch.object(SourceInfo, "add_code", add_checked_code), \
+                    (mock.patch.object(SourceInfo, "add_code", add_checked_code)
+                     if add_code is not None else nullcontext()), \
                     (stack_buffers_codegen() if self.stack_buffers else nullcontext()):
                 # torch 2.13's ahead-of-time path imports a module that uses the deprecated
                 # torch.jit.script_method: not the caller's concern.
@@ -631,6 +761,8 @@ class Precompiled:
                 # plain torch.compile then restarts with it specialised, aot_compile raises
                 # the restart instead: trace again with the specialisation it recorded.
                 for attempt in range(4):
+                    unchecked.clear()
+                    pins.clear()
                     try:
                         aot = compiled.aot_compile((args, {}))
                         break
@@ -640,7 +772,20 @@ class Precompiled:
                             raise
         finally:
             TensorifyState.clear()
-        return _Entry(aot, self._closure, keep=not unchecked)
+        # The filter's mark that it ran: without it (a torch that ignores guard_filter_fn)
+        # nothing says what the trace read.
+        ran = "" in unchecked
+        unchecked[:] = [u for u in unchecked if u]
+        if not ran:
+            unchecked.append("guards unfiltered")
+        entry = _Entry(aot, self._closure, self.own.__globals__, pins=list(dict.fromkeys(pins)))
+        if not entry.pinned(args):
+            # A pin that does not hold on the very call it was traced for (an expression this
+            # cannot evaluate) would fail every call: such a trace goes without its pins and is
+            # never kept.
+            entry = _Entry(aot, self._closure, self.own.__globals__, keep=False)
+        entry.keep = entry.keep and not unchecked
+        return entry
 
     def _load(self, path: Path, args: tuple[Any, ...]) -> _Entry | None:
         try:
@@ -649,13 +794,18 @@ class Precompiled:
             # Unpickling a guard state that names an imported module installs a guard into
             # the current trace (torch 2.13); a throwaway context takes it (the same guard
             # is rebuilt from the state).
-            with path.open("rb") as fh, tracing(TracingContext(None)):
+            data = path.read_bytes()
+            if not data.startswith(_PIN_MAGIC):
+                return None
+            head, _, data = data[len(_PIN_MAGIC):].partition(b"\n")
+            pins = [(str(e), str(fp), bool(every)) for e, fp, every in json.loads(head)]
+            with io.BytesIO(data) as fh, tracing(TracingContext(None)):
                 aot: Any = torch.compiler.load_compiled_function(
                     fh, external_data=self._closure)
             if not _sources_unchanged(aot.source_info().inlined_sources):
                 return None
-            entry = _Entry(aot, self._closure)
-            return entry if entry.matches(args) else None
+            entry = _Entry(aot, self._closure, self.own.__globals__, pins=pins)
+            return entry if entry.pinned(args) and entry.matches(args) else None
         except Exception:  # noqa: BLE001 - a stale or unreadable trace is traced again
             return None
 
@@ -663,8 +813,10 @@ class Precompiled:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             data = type(entry.aot).serialize(entry.aot, self._closure).serialized_data
+            # The pins first (one JSON line): what the guards of the loaded trace do not check.
+            head = _PIN_MAGIC + json.dumps(entry.pins).encode() + b"\n"
             tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(data)
+            tmp.write_bytes(head + data)
             os.replace(tmp, path)
         except Exception:  # noqa: BLE001 - not kept: the next process traces again
             return

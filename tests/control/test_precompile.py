@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import warnings
 
@@ -139,6 +140,10 @@ def test_off_switch_uses_plain_compile(monkeypatch, tmp_path):
 
 #: A user's module-level setting, read by ``Scaled.forward`` (not a buffer or attribute).
 SCALE = 2.0
+#: A user's module-level choice of function, read by ``Activated.forward``.
+ACT = torch.tanh
+#: A constant imported by name (``from math import pi``): a global of this module.
+PI = math.pi
 
 
 class Scaled(nn.Module):
@@ -146,28 +151,83 @@ class Scaled(nn.Module):
         return SCALE * x
 
 
+class Activated(nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ACT(x)
+
+
+class ClassGain(nn.Module):
+    GAIN = 1.5  # a class attribute, read through the instance
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.GAIN * x
+
+
+class Ordinary(nn.Module):
+    """A model as users write them: layers, torch and math functions, constants by name."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lin = nn.Linear(3, 3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.lin(x)) * math.pi + torch.pi * nn.functional.relu(x) + PI
+
+
 def call(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return m(x) + 0.0
 
 
-def test_a_users_module_global_is_guarded_and_its_trace_never_kept(cache, monkeypatch):
-    """torch drops the guards on globals from ahead-of-time traces: the same instance kept
-    the traced value after a change, and a kept trace gave a later process the value of the
-    process that traced it (docs/method.md §5, compile cache)."""
+@pytest.mark.parametrize("model,name,value,new", [
+    (Scaled, "SCALE", None, 5.0),
+    (Activated, "ACT", None, torch.sigmoid),
+    (ClassGain, "GAIN", ClassGain, 3.0),
+])
+def test_what_a_model_reads_from_its_module_or_class_is_never_taken_stale(
+        cache, monkeypatch, model, name, value, new):
+    """torch drops the guards on globals from ahead-of-time traces, and a loaded trace reads
+    the rest again from live objects: after a change of a user's module-level value, of the
+    function a global names, or of a class attribute, the same instance ran the traced
+    value, and a kept trace gave a later process the value of the process that traced it
+    (docs/method.md §5, compile cache: pins)."""
+    x = torch.full((3,), 0.5)
+    m = model()
+    fn = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(fn(m, x), call(m, x), rtol=0, atol=0)
+    assert _pre(fn).traced == 1 and len(list(cache.glob("Toy-*.bin"))) == 1  # kept, pinned
+    owner = value if value is not None else sys.modules[__name__]
+    monkeypatch.setattr(owner, name, new)
+    torch.testing.assert_close(fn(m, x), call(m, x), rtol=0, atol=0)  # the same instance
+    assert _pre(fn).traced == 2
+    fresh = CompiledFunction(call, "Toy")  # as in a new process: the kept trace is the new one
+    torch.testing.assert_close(fresh(m, x), call(m, x), rtol=0, atol=0)
+    assert (_pre(fresh).traced, _pre(fresh).loaded) == (0, 1)
+    monkeypatch.undo()  # the first value again: the kept trace's pins no longer hold
+    again = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(again(m, x), call(m, x), rtol=0, atol=0)
+    assert (_pre(again).traced, _pre(again).loaded) == (1, 0)
+
+
+def test_an_ordinary_model_keeps_its_trace(cache):
+    """Layers, torch and math functions and a constant imported by name are kept on disk and
+    loaded by a later process (a trace never kept would cost every process its tracing)."""
+    m, x = Ordinary(), torch.randn(4, 3)
+    first = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(first(m, x), call(m, x))
+    (entry,) = _pre(first).entries
+    assert entry.keep and not entry.live  # nothing checked per call
+    second = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(second(m, x), call(m, x))
+    assert (_pre(second).traced, _pre(second).loaded) == (0, 1)
+
+
+def test_a_user_global_without_a_fingerprint_is_never_kept(cache, monkeypatch):
+    """A global tensor is state a later process cannot compare: used in its process only."""
+    monkeypatch.setattr(sys.modules[__name__], "SCALE", torch.tensor(2.0))
     x = torch.ones(3)
     fn = CompiledFunction(call, "Toy")
-    assert torch.equal(fn(Scaled(), x), 2.0 * x)
-    assert _pre(fn).traced == 1 and not list(cache.glob("Toy-*.bin"))
-    monkeypatch.setattr(sys.modules[__name__], "SCALE", 5.0)
-    assert torch.equal(fn(Scaled(), x), 5.0 * x)  # the same instance: guarded, traced again
-    fresh = CompiledFunction(call, "Toy")  # as in a new process
-    assert torch.equal(fresh(Scaled(), x), 5.0 * x)
-    assert (_pre(fresh).traced, _pre(fresh).loaded) == (1, 0)
-    # A model that reads no global of its own keeps its trace (the fast path of a later
-    # process), whatever torch globals it calls.
-    keep = CompiledFunction(affine, "Toy", settings={"k": 1.0})
-    keep(Gain(), torch.ones(4, 2))
-    assert len(list(cache.glob("Toy-*.bin"))) == 1
+    torch.testing.assert_close(fn(Scaled(), x), 2.0 * x)
+    assert not _pre(fn).entries[0].keep and not list(cache.glob("Toy-*.bin"))
 
 
 MODEL_SOURCE = """
@@ -236,7 +296,8 @@ def test_the_controllers_graphs_are_traced_ahead_of_time(monkeypatch):
     mpc = GradientMPC(ident, MPCConfig(horizon=5, compile=True))
     mpc(x, target)
     for fn in (mppi._step, mpc._start_fn, mpc._block_fn, mpc._finish_fn):
-        _pre(fn)
+        # Kept on disk, nothing checked per call: their traces read no user state.
+        assert all(e.keep and not e.live for e in _pre(fn).entries)
 
 
 
