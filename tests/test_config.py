@@ -244,3 +244,38 @@ def test_run_checks_name_the_key(override, key, message):
     with pytest.raises(ConfigError) as info:
         validate_config(cfg, "smoke.yaml")
     assert info.value.key == key and message in str(info.value), str(info.value)
+
+
+def test_defaults_are_the_documented_values():
+    """Every default docs/method.md states, beside the paper preset above: random-walk
+    sampling and 12 bisection steps (§5), the limits (§1), the noise law and load (§2.3), the
+    Kalman preset and u_eps (§4), the MPC's solver settings (§6), the estimator (§7), the
+    GMR's EM settings (§2.2), the identifier's ridge and k-means restarts (§3), and the
+    cost module's own defaults (the paper's weights, used when a controller gets no cost)."""
+    from i2ris_torch.control.cost import QuadraticCost
+
+    cfg = load_config(None)
+    m = cfg.mppi
+    assert m.sampling == "random_walk" and m.temperature_iterations == 12
+    assert not m.adaptive_temperature and not m.include_nominal
+    lim = cfg.limits
+    assert (lim.max_increment, lim.motor_min, lim.motor_max) == (0.2, -3.5, 3.5)
+    assert (cfg.noise.process_coeff, cfg.noise.camera_var) == (0.02, 0.01)
+    p = cfg.plant
+    assert (p.disturbance, p.load_coeff, p.load_frequency, p.load_unit) == (
+        "output", 0.03, 10.0, "rad")
+    k = cfg.kalman
+    assert (k.preset, k.measurement, k.u_eps) == ("default", "increment", 1e-6)
+    assert cfg.rbf.init == "pretrained" and cfg.rbf.ridge == 1e-3 and cfg.rbf.kmeans_n_init == 10
+    g = cfg.gmr
+    assert (g.reg_covar, g.max_iter, g.n_init, g.seed) == (1e-6, 500, 3, 0)
+    c = cfg.mpc
+    assert (c.optimizer, c.horizon, c.history_size, c.max_step) == ("lbfgs", 20, 10, 0.5)
+    assert (c.tolerance_grad, c.tolerance_change, c.max_iterations) == (1e-7, 1e-9, 100)
+    assert (c.learning_rate, c.iterations_per_call) == (0.01, 4)
+    assert c.per_dof and c.hold_start and c.parallel_line_search
+    e = cfg.estimator
+    assert (e.innovation_decay, e.process_noise_min) == (0.95, 1e-3)
+    q = QuadraticCost()
+    assert (q.state_weight.item(), q.control_weight.item(), q.terminal_weight.item()) == (
+        0.2, 0.6, 17.0)

@@ -86,3 +86,30 @@ def test_metric_inputs_that_stay_valid():
     assert rmse(e, dim=np.int64(-1))[0] == pytest.approx(math.sqrt(12.5))
     assert mean_std([]).n == 0 and mean_std([math.nan, 1.0]).n == 1
     assert math.isnan(timing_summary(())["median_ms"])
+
+
+def test_timing_summary_matches_numpy():
+    """p95 is the 95th percentile and std the sample std (ddof 1), in ms."""
+    rng = np.random.default_rng(3)
+    t = rng.exponential(1e-3, size=41)
+    s = timing_summary(t)
+    ms = t * 1e3
+    assert s["median_ms"] == pytest.approx(np.median(ms), rel=1e-12)
+    assert s["mean_ms"] == pytest.approx(ms.mean(), rel=1e-12)
+    assert s["std_ms"] == pytest.approx(ms.std(ddof=1), rel=1e-12)
+    assert s["p95_ms"] == pytest.approx(np.percentile(ms, 95), rel=1e-12)
+    assert timing_summary([0.004])["std_ms"] == 0.0
+
+
+def test_paired_test_drops_pairs_with_a_missing_value():
+    """A NaN on either side drops that pair (the same episodes, docs/method.md §8): the test
+    equals scipy's on the complete pairs."""
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=9), rng.normal(size=9) + 0.4
+    a[2], b[6] = float("nan"), float("nan")
+    keep = np.isfinite(a) & np.isfinite(b)
+    t = paired_test(a, b)
+    assert t.n == 7
+    assert t.mean_difference == pytest.approx((a[keep] - b[keep]).mean())
+    assert t.t_pvalue == pytest.approx(stats.ttest_rel(a[keep], b[keep]).pvalue)
+    assert t.w_pvalue == pytest.approx(stats.wilcoxon(a[keep], b[keep]).pvalue)

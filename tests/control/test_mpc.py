@@ -597,3 +597,94 @@ def test_a_saved_mpc_loads_into_a_fresh_controller():
     b.load_state_dict(a.state_dict())
     assert torch.equal(a.U, b.U)
     assert torch.equal(a(x, target).U, b(x, target).U)
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_a_warm_start_on_the_limit_is_pulled_inside_and_leaves_it(parallel):
+    """docs/method.md §6: the warm start is mapped to v with a 1e-3 margin inside an active
+    limit, since exactly on it (v = π/2) the gradient in v vanishes and the solver could not
+    move. Without the hold start, a warm start with every increment at +a on a linear plant
+    whose optimum is interior must leave the limit: its cost falls by orders of magnitude
+    (slowly from there: active limits converge slowly in P, so no closed-form match here)."""
+    mpc = GradientMPC(LinearModel(), eager_cfg(horizon=H, hold_start=False,
+                                               parallel_line_search=parallel),
+                      paper_cost()).double()
+    a = mpc.limits.max_increment
+    on_limit = torch.full((1, H, 2), a, dtype=F64)
+    v = inverse_reparametrize_controls(on_limit, mpc.limits, None)
+    torch.testing.assert_close(torch.sin(v), torch.full_like(v, 1.0 - 1e-3), rtol=0, atol=1e-15)
+    x = torch.zeros(1, 2, dtype=F64)
+    target = torch.tensor([[1.0, -0.5]], dtype=F64)
+    J_warm = mpc.evaluate(x, on_limit, mpc.expand_target(x, target))[1]
+    mpc.warm_start(on_limit)
+    res = mpc(x, target)
+    assert (res.cost < 1e-3 * J_warm).all(), (res.cost, J_warm)
+    assert (res.iterations > 1).all()
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_grad_norm_is_the_euclidean_norm_of_the_gradient_in_p(parallel):
+    """``grad_norm`` is ||grad_P J|| over the episode's rows (docs/method.md §6), checked on
+    an unconverged solve (2 iterations) against autograd through the map written out here:
+    v = diff(P), u = a sin(v), x_k = x_0 + g sum_{j<=k} u_j."""
+    h = 6
+    plant = LinearModel()
+    mpc = GradientMPC(plant, eager_cfg(horizon=h, max_iterations=2,
+                                       parallel_line_search=parallel),
+                      paper_cost()).double()
+    a = mpc.limits.max_increment
+    x = torch.tensor([[1.0, -2.0]], dtype=F64)
+    target = torch.tensor([[4.0, 1.0]], dtype=F64)
+    res = mpc(x, target)
+    assert (res.U.abs() < a).all()
+    P = torch.asin(res.U / a).cumsum(1).requires_grad_(True)  # (1, h, D)
+    V = torch.diff(P, dim=1, prepend=torch.zeros_like(P[:, :1]))
+    states = x.unsqueeze(1) + plant.gain * (a * torch.sin(V)).cumsum(1)
+    err = states - target.unsqueeze(1)
+    J = (Q * err.square().sum(1) + R * (a * torch.sin(V)).square().sum(1)
+         + QH * err[:, -1].square())  # (1, D), per-DoF rows
+    (grad,) = torch.autograd.grad(J.sum(), P)
+    assert grad.abs().max() > 1e-3  # not converged: the norm is a real check
+    torch.testing.assert_close(res.grad_norm, grad.reshape(1, -1).norm(dim=-1), rtol=1e-6,
+                               atol=0)
+
+
+def test_the_near_limit_flag_covers_angles_within_max_increment():
+    """docs/method.md §6: the increment-only map is kept only while no evaluated running
+    angle comes within max_increment of the motor range, where the exact map's bounds are
+    active; an angle inside that band but not past the limit must raise the flag."""
+    mpc = GradientMPC(LinearModel(), eager_cfg(horizon=4), paper_cost()).double()
+    a = mpc.limits.max_increment
+    P = torch.zeros(1, 1, 4, 2, dtype=F64)  # u = 0: the angles stay at theta
+    for inside, flagged in ((0.5 * a, True), (1.5 * a, False)):
+        theta = torch.tensor([[mpc.limits.motor_max - inside, 0.0]], dtype=F64)
+        near: list[torch.Tensor] = []
+        mpc._trial_controls(P, theta, near)
+        assert bool(torch.stack(near).any()) == flagged, inside
+        near = []
+        mpc._trial_controls(P, -theta, near)
+        assert bool(torch.stack(near).any()) == flagged, inside
+
+
+@pytest.mark.xfail(strict=True, reason="known bug (mutation audit 2026-12-24): started within "
+                   "max_increment of the motor range, the exact map's bounds switch at "
+                   "theta_j = motor_max - a (a kink in u(v)) and L-BFGS stalls there")
+def test_a_start_near_the_motor_range_reaches_the_interior_optimum():
+    """0.05 rad below motor_max (and above motor_min), with targets that move both motors
+    away from the limits: the optimum is interior (its running angles stay inside the range),
+    so it is the closed form of the linear plant, which the default solver must reach.
+    Measured at the time of writing: 100 iterations, 660x the optimal cost (8.84 vs 0.0134);
+    the same problem from 0.2 rad away converges in 29 iterations."""
+    plant = LinearModel()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H), paper_cost()).double()
+    theta = torch.tensor([[3.45, -3.45]], dtype=F64)
+    x = torch.zeros(1, 2, dtype=F64)
+    target = torch.tensor([[-3.0, 3.0]], dtype=F64)
+    U_star = torch.stack([torch.tensor(_closed_form(float(plant.gain[d]), 0.0,
+                                                    np.full(H, target[0, d].item())))
+                          for d in range(2)], -1).unsqueeze(0)
+    angle = theta.unsqueeze(1) + U_star.cumsum(1)
+    assert (angle.abs() < mpc.limits.motor_max).all() and (U_star.abs() < 0.2).all()
+    J_star = mpc.evaluate(x, U_star, mpc.expand_target(x, target))[1]
+    res = mpc(x, target, theta=theta)
+    torch.testing.assert_close(res.cost, J_star, rtol=1e-6, atol=1e-12)

@@ -785,3 +785,48 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     with pytest.raises(ValueError, match="user model failed"):
         ctrl(x, target)
     assert ctrl.compiled
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 3, 6, 12])
+def test_adaptive_temperature_is_the_upper_end_of_the_last_bracket(iterations):
+    """docs/method.md §5: the bisection returns the upper end of its last bracket, so at any
+    iteration count ESS >= target, and ln(lambda) lies at most one bracket width,
+    ln(1e9) / 2**iterations, above the exact root (found by brentq in float64 on
+    ESS(lambda) = f M)."""
+    from scipy.optimize import brentq
+
+    g = torch.Generator().manual_seed(3)
+    M, frac = 200, 0.1
+    costs = torch.rand(2, M, D, generator=g, dtype=torch.float64) ** 2 * 50.0
+    _, ess, lam, valid = adaptive_temperature(costs, frac, iterations)
+    assert valid.all()
+    target = frac * M
+    width = math.log(1e9) / 2**iterations
+    for b in range(2):
+        for d in range(D):
+            delta = (costs[b, :, d] - costs[b, :, d].min()).numpy()
+
+            def excess(log_lam: float, delta: np.ndarray = delta) -> float:
+                e = np.exp(-delta / math.exp(log_lam))
+                return e.sum() ** 2 / (e * e).sum() - target
+
+            root = brentq(excess, math.log(1e-6 * delta.max()), math.log(1e3 * delta.max()),
+                          xtol=1e-14)
+            got = math.log(lam[b, d].item())
+            assert root - 1e-9 <= got <= root + width + 1e-9, (b, d, root, got, width)
+            assert ess[b, d] >= target * (1.0 - 1e-9)
+
+
+def test_adaptive_temperature_targets_the_finite_samples_only():
+    """The target is ``f · M_finite`` (docs/method.md §5): non-finite samples get weight 0,
+    so they must not count towards the ESS asked for."""
+    g = torch.Generator().manual_seed(8)
+    M, frac = 120, 0.5
+    costs = torch.rand(1, M, D, generator=g, dtype=torch.float64) * 10.0
+    costs[0, 40:, 0] = float("inf")  # 40 finite samples: target 20
+    costs[0, 90:, 1] = float("nan")  # 90 finite samples: target 45
+    w, ess, lam, valid = adaptive_temperature(costs, frac, iterations=20)
+    assert valid.all()
+    assert (w[0, 40:, 0] == 0).all() and (w[0, 90:, 1] == 0).all()
+    ratio = ess[0] / torch.tensor([20.0, 45.0], dtype=torch.float64)
+    assert (ratio >= 1 - 1e-3).all() and (ratio < 1.02).all(), ratio

@@ -395,3 +395,29 @@ def test_compiled_default_equals_compiled_neutral_switches_bit_for_bit():
         for name in ("u", "U", "cost", "weights", "ess"):
             assert torch.equal(getattr(ra, name), getattr(rb, name)), name
 
+
+
+def test_random_walk_samples_only_the_first_iteration():
+    """docs/method.md §5 ``iterations``: the paper's random walk starts the first iteration at
+    ``u_prev``; every later iteration samples, with fresh noise, Gaussian around the previous
+    iteration's weighted mean."""
+    limits, model, cost = ControlLimits(), LinearModel(GAIN), QuadraticCost()
+    B, M, sigma = 2, 32, 0.02
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(B, D, generator=g)
+    targets = x[:, None] + _preview(B)
+    eps = torch.randn(B, 2, M, H, D, generator=g)
+    U = torch.zeros(B, H, D)
+    u_prev = torch.tensor([[0.05, -0.03], [0.0, 0.1]])
+    kw = dict(limits=limits, noise_std=sigma, include_nominal=False, temperature=1.0,
+              adaptive=True, target_ess_fraction=0.1, iterations=12)
+    both = mppi_step(model, cost, x, targets, eps, U, u_prev, None, mppi_iterations=2,
+                     sampling="random_walk", **kw)
+    one = mppi_step(model, cost, x, targets, eps[:, 0], U, u_prev, None,
+                    sampling="random_walk", **kw)
+    expected = project_controls(one["U"][:, None] + sigma * eps[:, 1], limits)
+    torch.testing.assert_close(both["samples"], expected, rtol=0, atol=1e-7)
+    two = mppi_step(model, cost, x, targets, eps[:, 1], one["U"], u_prev, None,
+                    sampling="gaussian", **kw)
+    for k in ("U", "samples", "weights", "ess"):
+        assert torch.equal(both[k], two[k]), k

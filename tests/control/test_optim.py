@@ -15,6 +15,8 @@ from i2ris_torch.config import MPCConfig
 from i2ris_torch.control.cost import QuadraticCost
 from i2ris_torch.control.mpc import GradientMPC
 from i2ris_torch.control.optim import (
+    batched_adam,
+    batched_lbfgs,
     lbfgs_init,
     parallel_lbfgs,
     parallel_lbfgs_iterations,
@@ -223,3 +225,68 @@ def test_torch_lbfgs_keeps_the_healthy_rows_of_a_batch_with_a_nan_row():
     assert torch.equal(res.x[0], torch.zeros(4, dtype=torch.float64))
     torch.testing.assert_close(res.x[1:], torch.ones(2, 4, dtype=torch.float64))
     assert torch.isnan(res.value[0]) and (res.value[1:] < 1e-20).all()
+
+
+def test_trust_region_caps_the_largest_entry_of_the_step():
+    """docs/method.md §6: the first trial step is capped at t <= max_step / max|d|, so a
+    steepest-descent step from far away moves its largest entry by exactly max_step (both
+    line searches). Quadratic f = |x - c|^2 / 2 from 0: d = c, t0 = 1/|g|_1 = 1/15, cap
+    0.5/10 = 0.05 < 2 t0, and f falls along d up to t = 1, so the capped trial is taken."""
+    c = torch.tensor([[10.0, -4.0, 1.0]], dtype=F64)
+
+    def rows(X):  # (B, T, n)
+        return 0.5 * (X - c.unsqueeze(1)).square().sum(-1), X - c.unsqueeze(1)
+
+    x0 = torch.zeros(1, 3, dtype=F64)
+    f0, g0 = rows(x0.unsqueeze(1))
+    state = lbfgs_init(x0, f0[:, 0], g0[:, 0], 5, 1e-7)
+    X_par = parallel_lbfgs_iterations(rows, state, 1, 100, max_step=0.5)[0]
+    X_seq = batched_lbfgs(lambda X: (0.5 * (X - c).square().sum(-1), X - c), x0,
+                          max_iterations=1, max_step=0.5).x
+    for X in (X_par, X_seq):
+        torch.testing.assert_close(X, 0.05 * c, rtol=1e-12, atol=0)
+
+
+def test_a_trial_that_raises_the_cost_is_never_accepted():
+    """Armijo's sufficient decrease, f(X + t d) <= f + c t g^T d with g^T d < 0 (docs/method.md
+    §6): at a rounding floor the values can rise along a direction the gradient calls
+    descending, and such a point must be refused (both line searches), not accepted within
+    c t |g^T d| above f. Here the reported gradient is -1 everywhere while the value rises by
+    1e-6 per unit along d = +1."""
+    x0 = torch.zeros(2, 4, dtype=F64)
+
+    def rows(X):  # (B, T, n): value 1 + 1e-6 sum(X - x0), "gradient" -1
+        return 1.0 + 1e-6 * X.sum(-1), -torch.ones_like(X)
+
+    f0, g0 = rows(x0.unsqueeze(1))
+    state = lbfgs_init(x0, f0[:, 0], g0[:, 0], 5, 1e-7)
+    X, f, *_ = parallel_lbfgs_iterations(rows, state, 1, 100)
+    assert torch.equal(X, x0) and torch.equal(f, f0[:, 0])
+    res = batched_lbfgs(lambda X: (1.0 + 1e-6 * X.sum(-1), -torch.ones_like(X)), x0,
+                        max_iterations=5)
+    assert torch.equal(res.x, x0) and torch.equal(res.value, f0[:, 0])
+
+
+def test_batched_adam_is_torch_adam_per_row():
+    """docs/method.md §6: ``batched_adam`` is the ``torch.optim.Adam`` update (betas (0.9,
+    0.999), eps 1e-8, bias correction) on every row. Gradients of order 1e-4 make the
+    placement of eps matter (sqrt(v) + eps, not sqrt(v + eps))."""
+    g = torch.Generator().manual_seed(2)
+    B, n, steps, lr = 3, 5, 25, 0.01
+    scale = torch.tensor([1e-4, 1e-3, 1.0], dtype=F64).view(B, 1)
+    c = torch.randn(B, n, generator=g, dtype=F64)
+
+    def fun(X):
+        return 0.5 * (scale * (X - c).square()).sum(-1), scale * (X - c)
+
+    x0 = torch.zeros(B, n, dtype=F64)
+    res = batched_adam(fun, x0, steps, lr, tolerance_grad=0.0)
+    assert (res.iterations == steps).all()
+    for b in range(B):
+        p = torch.zeros(n, dtype=F64, requires_grad=True)
+        opt = torch.optim.Adam([p], lr=lr, betas=(0.9, 0.999), eps=1e-8)
+        for _ in range(steps):
+            opt.zero_grad()
+            (0.5 * (scale[b] * (p - c[b]).square()).sum()).backward()
+            opt.step()
+        torch.testing.assert_close(res.x[b], p.detach(), rtol=1e-12, atol=1e-15)

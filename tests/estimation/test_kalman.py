@@ -164,3 +164,32 @@ def test_dtypes_and_devices(device, dtype):
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(w1.cpu().double(), ref[0], rtol=tol, atol=tol)
     torch.testing.assert_close(P1.cpu().double(), ref[1], rtol=tol, atol=tol)
+
+
+def test_exact_measurement_r0_updates_and_matches_filterpy():
+    """R = 0 (a noise-free measurement) is a valid update, S = H^T P H > 0 (docs/method.md
+    §4 skips only for S <= 0): filterpy's numbers, and the posterior meets H^T w = z exactly
+    with P H = 0."""
+    rng = np.random.default_rng(5)
+    n, batch = 4, 3
+    w = rng.standard_normal((batch, n))
+    P = np.stack([_spd(n, rng) for _ in range(batch)])
+    H = rng.standard_normal((batch, n))
+    z = rng.standard_normal(batch)
+    w_t, P_t, info = kalman_update(torch.tensor(w), torch.tensor(P), torch.tensor(H),
+                                   torch.tensor(z), 0.0, 0.05)
+    assert not info.skipped.any()
+    for b in range(batch):
+        kf = KalmanFilter(dim_x=n, dim_z=1)
+        kf.x, kf.P = w[b].reshape(n, 1).copy(), P[b].copy()
+        kf.Q, kf.F = 0.05 * np.eye(n), np.eye(n)
+        kf.H, kf.R = H[b].reshape(1, n).copy(), np.zeros((1, 1))
+        kf.predict()
+        kf.update(np.array([[z[b]]]))
+        np.testing.assert_allclose(w_t[b].numpy(), kf.x.ravel(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(P_t[b].numpy(), kf.P, rtol=0, atol=1e-9)
+    Ht = torch.tensor(H)
+    torch.testing.assert_close((Ht * w_t).sum(-1), torch.tensor(z), rtol=0, atol=1e-10)
+    torch.testing.assert_close(P_t @ Ht.unsqueeze(-1), torch.zeros(batch, n, 1,
+                                                                   dtype=torch.float64),
+                               rtol=0, atol=1e-10)

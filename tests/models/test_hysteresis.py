@@ -362,3 +362,15 @@ def test_pretrained_names_a_string_dtype():
     with pytest.raises(TypeError, match=r"^dtype must be a floating-point torch\.dtype or None, "
                                         r"got 'float64'$"):
         HysteresisPlant.pretrained(dtype="float64")
+
+
+def test_play_operator_starts_centred_on_the_first_angle():
+    """``p[-1]`` defaults to ``theta[0]`` (centred in the dead zone): a path that starts away
+    from 0 keeps its output there until it has moved by more than r; an explicit initial
+    state is clamped into ``theta[0] ± r`` first."""
+    theta = np.array([[0.5, -1.0], [0.6, -1.1], [0.75, -1.3], [0.5, -1.0]])
+    p = play_operator(theta, [0.2, 0.2])
+    expected = np.array([[0.5, -1.0], [0.5, -1.0], [0.55, -1.1], [0.55, -1.1]])
+    np.testing.assert_allclose(p, expected, rtol=0, atol=1e-15)
+    p0 = play_operator(theta, [0.2, 0.2], initial=np.zeros(2))
+    np.testing.assert_allclose(p0[0], [0.3, -0.8], rtol=0, atol=1e-15)

@@ -745,3 +745,35 @@ def test_identifier_settings_must_be_config_objects(kwargs, match):
 def test_pretrained_identifier_names_a_dict_rbf_config():
     with pytest.raises(TypeError, match=r"^rbf must be an RBFConfig, got dict$"):
         RBFIdentifier.pretrained(rbf={"num_basis": 10})
+
+
+def test_update_skips_below_u_eps_and_uses_u_eps_itself(toy_model):
+    """docs/method.md §4: the measurement update is skipped for |u| < kalman.u_eps only, so an
+    increment of exactly u_eps (either sign) is used and the next float below it is not."""
+    eps = 1e-3
+    m = _fresh(toy_model, KalmanConfig(u_eps=eps)).to(torch.float64)
+    x = torch.tensor([[5.0, -3.0]], dtype=torch.float64)
+    below = math.nextafter(eps, 0.0)
+    for value, skip in ((eps, False), (-eps, False), (below, True), (-below, True)):
+        m.reset(1)
+        u = torch.full((1, 2), value, dtype=torch.float64)
+        step = m.update(x, u, x + 20.0 * u + 0.01)
+        assert step.skipped.tolist() == [[skip, skip]], value
+        assert torch.equal(m.weights[0], m.model.prior_weights.double()) == skip
+
+
+def test_prediction_error_uses_the_weights_before_the_update(toy_model):
+    """``KalmanStep.prediction_error`` is ``x_next - x_hat`` with the weights *before* the
+    update (docs/method.md §4): the identifier's one-step error of the run's metrics."""
+    m = _fresh(toy_model).to(torch.float64)
+    m.reset(3)
+    g = torch.Generator().manual_seed(6)
+    m.weights.add_(torch.randn(3, 2, 10, generator=g, dtype=torch.float64))
+    x = 10 * torch.randn(3, 2, generator=g, dtype=torch.float64)
+    u = 0.05 + 0.1 * torch.rand(3, 2, generator=g, dtype=torch.float64)
+    xn = x + 18 * u + 0.5 * torch.randn(3, 2, generator=g, dtype=torch.float64)
+    before = x + _naive_f_hat(m.model, x, u, m.weights.clone()) * u
+    step = m.update(x, u, xn)
+    torch.testing.assert_close(step.prediction_error, xn - before, rtol=1e-12, atol=1e-12)
+    after = x + _naive_f_hat(m.model, x, u, m.weights) * u
+    assert ((after - before).abs() > 1e-6).all()  # the update moved every prediction
