@@ -92,7 +92,9 @@ def kalman_update(
         P: ``(..., N, N)`` state covariance before the predict (symmetric PSD).
         H: ``(..., N)`` measurement vector (``z = H^T w + v``).
         z: ``(...)`` scalar measurements.
-        R: ``(...)`` (or broadcastable, or a float) measurement-noise variance, > 0 to update.
+        R: ``(...)`` (or broadcastable, or a float) measurement-noise variance, ``>= 0``
+            (0: an exact measurement; only a non-positive innovation variance skips the
+            update, docs/method.md §4).
         Q: process noise added in the predict: ``None`` (no predict), a scalar ``q`` meaning
             ``q·I``, or a tensor broadcastable to ``(..., N, N)``.
         mask: ``(...)`` bool, True where the measurement may be used; ``None`` means all.
