@@ -530,7 +530,7 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     assert len(record) == 1 and not mpc.compiled
     tanh = {"cpp.use_decompose_tanh": True}
     stack = {STACK_OPTION: True, "post_grad_custom_pre_pass": (StackBuffersMarker(),)}
-    assert [c.get("options") for c in calls] == [
+    assert [_without_guard_filter(c) for c in calls] == [
         {"cpp_wrapper": True, **tanh, **stack}] + [{"cpp_wrapper": True, **tanh}] * 2 + [tanh]
     assert [c.get("fullgraph", False) for c in calls] == [True, True, False, False]
     assert torch.equal(res.U, ref.U) and torch.equal(res.cost, ref.cost)
@@ -540,8 +540,18 @@ def test_compile_failure_falls_back_to_eager_once(monkeypatch):
     assert not exact._block_fn.fast_tanh and mpc._block_fn.fast_tanh
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         exact.double()(x, x + 0.5)
-    assert [c.get("options") for c in calls] == [{"cpp_wrapper": True, **stack}] + [
+    assert [_without_guard_filter(c) for c in calls] == [{"cpp_wrapper": True, **stack}] + [
         {"cpp_wrapper": True}] * 2 + [None]
+
+
+def _without_guard_filter(call: dict) -> dict | None:
+    """A recorded ``torch.compile`` call's ``options`` without the kept-trace guard filter
+    (docs/method.md §5, pins), which the ahead-of-time candidates, and only they, pass."""
+    options = call.get("options")
+    if options is None:
+        return None
+    assert ("guard_filter_fn" in options) == call.get("fullgraph", False)
+    return {k: v for k, v in options.items() if k != "guard_filter_fn"}
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
