@@ -388,8 +388,20 @@ def _fingerprint(value: Any) -> str | None:
     if isinstance(value, _CODE_TYPES) or type(value).__name__ in _CODE_TYPE_NAMES:
         name = getattr(value, "__qualname__", None) or getattr(value, "__name__", None)
         owner = getattr(value, "__module__", None) or type(getattr(value, "__self__", None))
-        return None if name is None else f"code:{type(value).__name__}:{owner}:{name}"
+        # Two functions of one name (lambdas, a factory's) differ in their code, if at all.
+        code = getattr(getattr(value, "__func__", value), "__code__", None)
+        digest = _code_digest(code) if isinstance(code, types.CodeType) else ""
+        return None if name is None else f"code:{type(value).__name__}:{owner}:{name}:{digest}"
     return None
+
+
+def _code_digest(code: types.CodeType) -> str:
+    """A short digest of a code object's bytecode, names and constants (nested code too)."""
+    h = hashlib.sha256(code.co_code)
+    h.update(repr(code.co_names).encode())
+    for c in code.co_consts:
+        h.update((_code_digest(c) if isinstance(c, types.CodeType) else repr(c)).encode())
+    return h.hexdigest()[:16]
 
 
 class _Scope:
@@ -411,21 +423,31 @@ class _Scope:
             return importlib.import_module(key[len("__import_"):].replace("_dot_", "."))
 
 
-#: A pin: a guard's expression (over ``G``, the call's ``args`` and the closure), compiled,
-#: the fingerprint of its value when traced, and whether it is checked on every call (its
-#: guard is one torch drops from ahead-of-time traces) or only when a kept trace is loaded.
+#: A pin: a guard's expression (over ``G``, the call's ``args`` and the closure), the
+#: fingerprint of its value when traced, and whether it is checked on every call (its guard
+#: is one torch drops from ahead-of-time traces) or only when a kept trace is loaded.
 Pin = tuple[str, str, bool]
 
 
-def _pins_hold(pins: list[tuple[Any, str]], scope: _Scope, local: Mapping[str, Any]) -> bool:
-    """Whether every pin's expression still has its traced value; one that cannot be
-    evaluated (a missing attribute or module) does not."""
+def _evaluate(expressions: list[str], scope: _Scope, local: Mapping[str, Any]) -> list[Any]:
+    """The values of guard expressions now (``KeyError``, ``AttributeError``... where what the
+    trace read is gone)."""
     env = {"G": scope, "__builtins__": builtins}
-    try:
-        return all(_fingerprint(eval(code, env, local)) == fp  # noqa: S307 - Dynamo's own
-                   for code, fp in pins)  # guard expressions
-    except Exception:  # noqa: BLE001 - what the trace read is gone: trace again
-        return False
+    return [eval(e, env, local) for e in expressions]  # noqa: S307 - Dynamo's own expressions
+
+
+def _holding(pins: list[Pin], scope: _Scope, local: Mapping[str, Any]) -> list[Pin]:
+    """The pins whose expression still has its traced value; one that cannot be evaluated
+    does not hold."""
+    out = []
+    for pin in pins:
+        try:
+            (value,) = _evaluate([pin[0]], scope, local)
+        except Exception:  # noqa: BLE001 - what the trace read is gone
+            continue
+        if _fingerprint(value) == pin[1]:
+            out.append(pin)
+    return out
 
 
 def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
@@ -437,13 +459,21 @@ def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
     serialisable = not any(t in _UNSERIALISABLE_GUARDS
                            for t in (e.guard_type, *e.derived_guard_types))
     if not e.is_global:
-        if e.guard_type in _CONSTANT_GUARDS and "type(" in e.name and e.has_value:
-            fp = _fingerprint(e.value)
-            if fp is None:
-                unchecked.append(e.name)
-            else:
-                pins.append((e.name, fp, False))
-        return e.guard_type not in _UNSERIALISABLE_GUARDS  # torch's default
+        kept = e.guard_type not in _UNSERIALISABLE_GUARDS  # torch's default
+        fp = _fingerprint(e.value) if e.has_value else None
+        if fp is not None and kept and (e.guard_type in _CONSTANT_GUARDS
+                                        or fp.startswith(("code:", "enum:"))):
+            # A loaded trace reads the value again from the live object: from a class, the
+            # value at load time (a class attribute, ``self.cfg = SomeClass``).
+            pins.append((e.name, fp, False))
+        elif fp is not None and not kept and e.guard_type != "CLOSURE_MATCH" and (
+                fp.startswith("enum:") or (fp.startswith("code:")
+                                           and not _own_module(fp.split(":")[2]))):
+            # Dropped by torch: an enum member or a user's function or class held by an
+            # argument or its class (``self.mode = Mode.A``, ``ACT = torch.tanh``); not the
+            # traced function itself (its closure's ``fn``, fixed for the instance).
+            pins.append((e.name, fp, True))
+        return kept
     source = e.orig_guard.originating_source
     base = scope.get(get_global_source_name(source) or "")
     if ((base is not None and not isinstance(base, types.ModuleType))
@@ -500,21 +530,13 @@ def _filter_guards(scope: Mapping[str, Any], unchecked: list[str], pins: list[Pi
     return keep
 
 
-def _generated(code: types.CodeType) -> bool:
-    """Methods that dataclasses and namedtuple make with ``exec``/``eval`` (no module): their
-    behaviour is their class definition's, in a source a kept trace compares, and the values
-    they read are guarded like any other."""
-    return code.co_filename == "<string>" and (
-        code.co_qualname.startswith("__create_fn__.") or code.co_names == ("_tuple_new",))
-
-
 class _Entry:
     """One ahead-of-time traced graph: its guards, closure locals and forward callables:
     ``fn`` (Dynamo's function) and, after the first call, ``direct``
     (:func:`.direct_call.direct_function`'s version of it) where that applies."""
 
-    __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh", "keep", "live", "pins",
-                 "scope")
+    __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh", "keep", "live",
+                 "live_values", "pins", "scope")
 
     def __init__(self, aot: Any, closure: dict[str, Any], scope: Mapping[str, Any],
                  keep: bool = True, pins: list[Pin] | tuple[Pin, ...] = ()) -> None:
@@ -525,8 +547,10 @@ class _Entry:
         # What the trace read that its guards do not check after a load (_filter_guards).
         self.pins = list(pins)
         self.scope = _Scope(scope)
-        self.live = [(compile(e, "<guard>", "eval"), fp) for e, fp, every in self.pins
-                     if every]
+        # The per-call pins as one expression, and the objects it must give (set by bind()).
+        every = [e for e, _, live in self.pins if live]
+        self.live: Any = compile(f"({', '.join(every)},)", "<guards>", "eval") if every else None
+        self.live_values: tuple[Any, ...] = ()
         manager = aot._artifacts.guard_manager
         # The root's own check: the wrapper's method is one more Python call per step.
         root = getattr(manager, "root", None)
@@ -539,14 +563,27 @@ class _Entry:
     def matches(self, args: tuple[Any, ...]) -> bool:
         local = dict(self.closure)
         local["args"] = args
-        return bool(self.check(local)) and (not self.live
-                                            or _pins_hold(self.live, self.scope, local))
+        if not self.check(local):
+            return False
+        if self.live is None:
+            return True
+        try:  # the same objects as when traced or loaded: identity
+            now = eval(self.live, {"G": self.scope, "__builtins__": builtins}, local)  # noqa: S307
+        except Exception:  # noqa: BLE001 - what the trace read is gone
+            return False
+        return all(a is b for a, b in zip(now, self.live_values, strict=True))
 
-    def pinned(self, args: tuple[Any, ...]) -> bool:
-        """Whether every pin (not only the per-call ones) still holds on ``args``."""
-        local = {**self.closure, "args": args}
-        pins = [(compile(e, "<guard>", "eval"), fp) for e, fp, _ in self.pins]
-        return _pins_hold(pins, self.scope, local)
+    def holding(self, args: tuple[Any, ...]) -> list[Pin]:
+        """The pins that still hold on ``args`` (all of them: the trace may be used)."""
+        return _holding(self.pins, self.scope, {**self.closure, "args": args})
+
+    def bind(self, args: tuple[Any, ...]) -> None:
+        """Take the per-call pins' objects from ``args`` (after :meth:`holding` said they
+        have their traced fingerprints)."""
+        if self.live is not None:
+            local = {**self.closure, "args": args}
+            self.live_values = tuple(eval(self.live, {"G": self.scope,  # noqa: S307
+                                                      "__builtins__": builtins}, local))
 
 
 def _inductor_settings() -> str:
@@ -608,6 +645,7 @@ class Precompiled:
         self._closure = closure_vars(own)
         self.entries: list[_Entry] = []
         self.loaded = 0  # traces read from disk (for tests and benchmarks)
+        self._paths: set[Path] = set()  # the files this instance's graphs are kept in
         self.traced = 0  # traces made in this process
 
     def __getstate__(self) -> dict[str, Any]:
@@ -678,23 +716,35 @@ class Precompiled:
             folder = path = None
         if folder is not None:
             _prime_vec_isa(folder)
-        if path is not None and path.is_file():
+        # A file this instance already holds a graph from is not read again: that graph's
+        # guards have just failed, and the file's, rebuilt from live objects, could pass on
+        # what changed (a class attribute) and run the old graph.
+        if path is not None and path not in self._paths and path.is_file():
             entry = self._load(path, args)
             if entry is not None:
                 self.loaded += 1
+                self._paths.add(path)
                 return entry
         entry = self._trace(args)
         self.traced += 1
-        if path is not None and entry.keep:
-            self._save(entry, path)
+        if path is not None:
+            self._paths.add(path)
+            if entry.keep:
+                self._save(entry, path)
         return entry
 
     def _trace(self, args: tuple[Any, ...]) -> _Entry:
         from unittest import mock
 
         from torch._dynamo import output_graph
-        from torch._dynamo.package import SourceInfo
         from torch._dynamo.symbolic_convert import TensorifyState
+
+        try:
+            from torch._dynamo import package as dynamo_package
+
+            source_info: Any = dynamo_package.SourceInfo
+        except (ImportError, AttributeError):  # another torch: no way to see what has no source
+            source_info = None
 
         # Dynamo names each graph "__compiled_fn_<process counter>_<uuid4>", and AOTAutograd's
         # cache key holds that name: every ahead-of-time trace missed inductor's cache, which
@@ -729,28 +779,24 @@ class Precompiled:
         else:
             options["options"] = {**options.get("options", {}), **guards}
         compiled: Any = torch.compile(self.own, fullgraph=True, dynamic=False, **options)
-        add_code = getattr(SourceInfo, "add_code", None)
-        seen: set[types.CodeType] = set()
+        add_code = getattr(source_info, "add_code", None)
+        seen: dict[types.CodeType, bool] = {}  # code -> has a module
 
         def add_checked_code(info: Any, code: types.CodeType) -> None:
             # Dynamo records the source of a module for each code a trace inlined, and skips
-            # code with no module (a class made by exec(), a notebook cell): nothing would
-            # then tell a later process's redefinition from this one.
+            # code with no module (a class made by exec(), a notebook cell; the methods that
+            # dataclasses and namedtuple generate): nothing would then tell a later process's
+            # redefinition from this one.
             if code not in seen:
-                seen.add(code)
-                if not _generated(code) and inspect.getmodule(code) is None:
-                    unchecked.append(f"source of {code.co_qualname}")
+                seen[code] = inspect.getmodule(code) is not None
             add_code(info, code)  # type: ignore[misc]
-
-        if add_code is None:  # another torch: no way to see what has no source
-            unchecked.append("inlined sources")
 
         try:
             # faster_codegen: inductor's per-operation code generation costs, repaired for
             # the trace (compile_time.py; the same generated code).
             with warnings.catch_warnings(), faster_codegen(), \
                     mock.patch.object(output_graph, "unique_id", stable_unique_id), \
-                    (mock.patch.object(SourceInfo, "add_code", add_checked_code)
+                    (mock.patch.object(source_info, "add_code", add_checked_code)
                      if add_code is not None else nullcontext()), \
                     (stack_buffers_codegen() if self.stack_buffers else nullcontext()):
                 # torch 2.13's ahead-of-time path imports a module that uses the deprecated
@@ -778,13 +824,22 @@ class Precompiled:
         unchecked[:] = [u for u in unchecked if u]
         if not ran:
             unchecked.append("guards unfiltered")
-        entry = _Entry(aot, self._closure, self.own.__globals__, pins=list(dict.fromkeys(pins)))
-        if not entry.pinned(args):
+        if add_code is None:
+            unchecked.append("inlined sources")
+        unchecked.extend(f"source of {c.co_qualname}" for c, has in seen.items() if not has)
+        pins = list(dict.fromkeys(pins))
+        try:
+            entry = _Entry(aot, self._closure, self.own.__globals__, pins=pins)
+            holding = entry.holding(args)
+        except Exception:  # noqa: BLE001 - an expression that does not compile
+            holding = []
+        if len(holding) < len(pins):
             # A pin that does not hold on the very call it was traced for (an expression this
-            # cannot evaluate) would fail every call: such a trace goes without its pins and is
-            # never kept.
-            entry = _Entry(aot, self._closure, self.own.__globals__, keep=False)
-        entry.keep = entry.keep and not unchecked
+            # cannot evaluate) would fail every call: the trace goes without it, never kept.
+            unchecked.append("a pin that does not hold")
+            entry = _Entry(aot, self._closure, self.own.__globals__, pins=holding)
+        entry.bind(args)
+        entry.keep = not unchecked
         return entry
 
     def _load(self, path: Path, args: tuple[Any, ...]) -> _Entry | None:
@@ -805,7 +860,10 @@ class Precompiled:
             if not _sources_unchanged(aot.source_info().inlined_sources):
                 return None
             entry = _Entry(aot, self._closure, self.own.__globals__, pins=pins)
-            return entry if entry.pinned(args) and entry.matches(args) else None
+            if len(entry.holding(args)) < len(pins):
+                return None
+            entry.bind(args)
+            return entry if entry.matches(args) else None
         except Exception:  # noqa: BLE001 - a stale or unreadable trace is traced again
             return None
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import math
 import sys
 import warnings
@@ -163,6 +164,42 @@ class ClassGain(nn.Module):
         return self.GAIN * x
 
 
+class ClassAct(nn.Module):
+    ACT = torch.tanh  # a class attribute naming a function
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.ACT(x)
+
+
+class Mode(enum.Enum):
+    DOUBLE = 2.0
+    HALF = 0.5
+
+
+class Moded(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.mode = Mode.DOUBLE  # an enum member on the instance: torch drops its guard
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * (2.0 if self.mode is Mode.DOUBLE else 0.5)
+
+
+def make_act(k: float):  # noqa: ANN201 - functions of one qualified name, other code
+    if k == 2.0:
+        return lambda x: 2.0 * x
+    return lambda x: x * 3.0
+
+
+#: A global naming one of two lambdas with the same qualified name.
+LAMBDA = make_act(2.0)
+
+
+class UsesLambda(nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return LAMBDA(x)
+
+
 class Ordinary(nn.Module):
     """A model as users write them: layers, torch and math functions, constants by name."""
 
@@ -182,27 +219,34 @@ def call(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
     (Scaled, "SCALE", None, 5.0),
     (Activated, "ACT", None, torch.sigmoid),
     (ClassGain, "GAIN", ClassGain, 3.0),
+    (ClassAct, "ACT", ClassAct, torch.sigmoid),
+    (Moded, "mode", "instance", Mode.HALF),
+    (UsesLambda, "LAMBDA", None, make_act(3.0)),
 ])
 def test_what_a_model_reads_from_its_module_or_class_is_never_taken_stale(
         cache, monkeypatch, model, name, value, new):
-    """torch drops the guards on globals from ahead-of-time traces, and a loaded trace reads
-    the rest again from live objects: after a change of a user's module-level value, of the
-    function a global names, or of a class attribute, the same instance ran the traced
-    value, and a kept trace gave a later process the value of the process that traced it
-    (docs/method.md §5, compile cache: pins)."""
+    """torch drops the guards on globals and on enum members from ahead-of-time traces, and a
+    loaded trace reads the rest again from live objects: after a change of a user's
+    module-level value, of the function a global or a class attribute names (also another
+    lambda of the same name), of a class attribute or of an enum member on the instance,
+    the same instance ran the traced value, and a kept trace gave a later process the value
+    of the process that traced it (docs/method.md §5, compile cache: pins)."""
     x = torch.full((3,), 0.5)
     m = model()
     fn = CompiledFunction(call, "Toy")
     torch.testing.assert_close(fn(m, x), call(m, x), rtol=0, atol=0)
     assert _pre(fn).traced == 1 and len(list(cache.glob("Toy-*.bin"))) == 1  # kept, pinned
-    owner = value if value is not None else sys.modules[__name__]
+    owner = m if value == "instance" else value if value is not None else sys.modules[__name__]
+    old = getattr(owner, name)
     monkeypatch.setattr(owner, name, new)
     torch.testing.assert_close(fn(m, x), call(m, x), rtol=0, atol=0)  # the same instance
     assert _pre(fn).traced == 2
     fresh = CompiledFunction(call, "Toy")  # as in a new process: the kept trace is the new one
     torch.testing.assert_close(fresh(m, x), call(m, x), rtol=0, atol=0)
     assert (_pre(fresh).traced, _pre(fresh).loaded) == (0, 1)
-    monkeypatch.undo()  # the first value again: the kept trace's pins no longer hold
+    # The first value again (not monkeypatch.undo(), which would also undo the cache folder):
+    # the kept trace's pins no longer hold.
+    monkeypatch.setattr(owner, name, old)
     again = CompiledFunction(call, "Toy")
     torch.testing.assert_close(again(m, x), call(m, x), rtol=0, atol=0)
     assert (_pre(again).traced, _pre(again).loaded) == (1, 0)
