@@ -400,7 +400,13 @@ def _code_digest(code: types.CodeType) -> str:
     h = hashlib.sha256(code.co_code)
     h.update(repr(code.co_names).encode())
     for c in code.co_consts:
-        h.update((_code_digest(c) if isinstance(c, types.CodeType) else repr(c)).encode())
+        if isinstance(c, types.CodeType):
+            part = _code_digest(c)
+        elif isinstance(c, frozenset):  # a set literal: its order follows the hash seed
+            part = repr(sorted(map(repr, c)))
+        else:
+            part = repr(c)
+        h.update(part.encode())
     return h.hexdigest()[:16]
 
 
@@ -466,12 +472,13 @@ def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
             # A loaded trace reads the value again from the live object: from a class, the
             # value at load time (a class attribute, ``self.cfg = SomeClass``).
             pins.append((e.name, fp, False))
-        elif fp is not None and not kept and e.guard_type != "CLOSURE_MATCH" and (
-                fp.startswith("enum:") or (fp.startswith("code:")
-                                           and not _own_module(fp.split(":")[2]))):
-            # Dropped by torch: an enum member or a user's function or class held by an
-            # argument or its class (``self.mode = Mode.A``, ``ACT = torch.tanh``); not the
-            # traced function itself (its closure's ``fn``, fixed for the instance).
+        elif (fp is not None and not kept and not e.name.isidentifier()
+              and fp.startswith(("code:", "enum:"))
+              and not _own_module(str(getattr(e.value, "__module__", None)
+                                      or type(e.value).__module__))):
+            # Dropped by torch: a user's enum member, function or class held by an argument
+            # or its class (``self.mode = Mode.A``, ``self.act = f``, ``ACT = torch.tanh``);
+            # not the traced function's closure itself (``fn``, fixed for the instance).
             pins.append((e.name, fp, True))
         return kept
     source = e.orig_guard.originating_source
@@ -536,7 +543,7 @@ class _Entry:
     (:func:`.direct_call.direct_function`'s version of it) where that applies."""
 
     __slots__ = ("aot", "check", "closure", "direct", "fn", "fresh", "keep", "live",
-                 "live_values", "pins", "scope")
+                 "live_fingerprints", "live_values", "pins", "scope")
 
     def __init__(self, aot: Any, closure: dict[str, Any], scope: Mapping[str, Any],
                  keep: bool = True, pins: list[Pin] | tuple[Pin, ...] = ()) -> None:
@@ -551,6 +558,7 @@ class _Entry:
         every = [e for e, _, live in self.pins if live]
         self.live: Any = compile(f"({', '.join(every)},)", "<guards>", "eval") if every else None
         self.live_values: tuple[Any, ...] = ()
+        self.live_fingerprints = [fp for _, fp, live in self.pins if live]
         manager = aot._artifacts.guard_manager
         # The root's own check: the wrapper's method is one more Python call per step.
         root = getattr(manager, "root", None)
@@ -571,7 +579,14 @@ class _Entry:
             now = eval(self.live, {"G": self.scope, "__builtins__": builtins}, local)  # noqa: S307
         except Exception:  # noqa: BLE001 - what the trace read is gone
             return False
-        return all(a is b for a, b in zip(now, self.live_values, strict=True))
+        if all(a is b for a, b in zip(now, self.live_values, strict=True)):
+            return True
+        # Another object (a model built again each step): the same fingerprint (a function
+        # of the same code; its closure's values are guarded on their own) is the same read.
+        if [_fingerprint(v) for v in now] != self.live_fingerprints:
+            return False
+        self.live_values = tuple(now)
+        return True
 
     def holding(self, args: tuple[Any, ...]) -> list[Pin]:
         """The pins that still hold on ``args`` (all of them: the trace may be used)."""
@@ -651,7 +666,7 @@ class Precompiled:
     def __getstate__(self) -> dict[str, Any]:
         """Without the traced graphs (guard managers do not pickle): what a pickled owner
         (a controller in a saved trace's guard state) needs is the function, not its graphs."""
-        return {**self.__dict__, "entries": []}
+        return {**self.__dict__, "entries": [], "_paths": set()}
 
     def __call__(self, *args: Any) -> Any:
         """Run the first traced graph whose guards pass, tracing (or loading) a new one."""
@@ -828,12 +843,13 @@ class Precompiled:
             unchecked.append("inlined sources")
         unchecked.extend(f"source of {c.co_qualname}" for c, has in seen.items() if not has)
         pins = list(dict.fromkeys(pins))
+        entry: _Entry | None
         try:
             entry = _Entry(aot, self._closure, self.own.__globals__, pins=pins)
             holding = entry.holding(args)
         except Exception:  # noqa: BLE001 - an expression that does not compile
-            holding = []
-        if len(holding) < len(pins):
+            entry, holding = None, []
+        if entry is None or len(holding) < len(pins):
             # A pin that does not hold on the very call it was traced for (an expression this
             # cannot evaluate) would fail every call: the trace goes without it, never kept.
             unchecked.append("a pin that does not hold")

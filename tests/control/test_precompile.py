@@ -185,6 +185,23 @@ class Moded(nn.Module):
         return x * (2.0 if self.mode is Mode.DOUBLE else 0.5)
 
 
+def double(x: torch.Tensor) -> torch.Tensor:
+    return 2.0 * x
+
+
+def triple(x: torch.Tensor) -> torch.Tensor:
+    return 3.0 * x
+
+
+class Held(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.act = double  # a user's function held by the instance
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(x)
+
+
 def make_act(k: float):  # noqa: ANN201 - functions of one qualified name, other code
     if k == 2.0:
         return lambda x: 2.0 * x
@@ -221,6 +238,7 @@ def call(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
     (ClassGain, "GAIN", ClassGain, 3.0),
     (ClassAct, "ACT", ClassAct, torch.sigmoid),
     (Moded, "mode", "instance", Mode.HALF),
+    (Held, "act", "instance", triple),
     (UsesLambda, "LAMBDA", None, make_act(3.0)),
 ])
 def test_what_a_model_reads_from_its_module_or_class_is_never_taken_stale(
