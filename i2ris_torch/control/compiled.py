@@ -339,8 +339,8 @@ _CODE_TYPE_NAMES = frozenset({"ufunc", "method-wrapper", "wrapper_descriptor",
                               "method_descriptor", "builtin_function_or_method"})
 #: Values a pin compares by type and ``repr``: what a guard on a constant checks.
 _PLAIN_TYPES = (type(None), bool, int, float, complex, str, bytes, torch.dtype, torch.device)
-#: Guards on a value that a loaded trace reads again from a live object (docs/method.md §5,
-#: compile cache): an attribute of an argument's class.
+#: Guards on a constant. A loaded trace rebuilds them from live objects (from a class: the
+#: value at load time), so each is pinned (docs/method.md §5, pins).
 _CONSTANT_GUARDS = ("CONSTANT_MATCH", "EQUALS_MATCH")
 #: The first bytes of a kept trace's file, before its pins (``Precompiled._save``).
 _PIN_MAGIC = b"i2ris_torch pins 1\n"
@@ -510,14 +510,14 @@ def _filter_guards(scope: Mapping[str, Any], unchecked: list[str], pins: list[Pi
     model), a global naming a function (``ACT = torch.tanh``) or an attribute of a model's
     class ran with what it had read when traced after that changed, in the same process and
     in every later one. Here a guard on a user's global is kept where it serialises, and each
-    such read, and each constant read from an argument's class, is *pinned*: its expression
-    and the fingerprint of its value (:func:`_fingerprint`) are kept with the trace and
-    compared when it is loaded, and on every call where torch cannot keep the guard
-    (functions, classes). A value without a fingerprint (a tensor, a list, a module
-    instance) goes to ``unchecked``: such a trace is never kept on disk. The rest is torch's
-    default: no guard of a type that does not serialise, none on torch's, the package's or
-    the standard library's globals or on modules. A guard this cannot read (another torch)
-    keeps torch's default and marks the trace unchecked.
+    such read, and each constant, function or enum member an argument or its class holds,
+    is *pinned*: its expression and the fingerprint of its value (:func:`_fingerprint`) are
+    kept with the trace and compared when it is loaded, and on every call where torch keeps
+    no guard (a user's functions, classes and enum members). A value without a fingerprint
+    (a tensor, a list, a module instance) goes to ``unchecked``: such a trace is never kept
+    on disk. The rest is torch's default: no guard of a type that does not serialise, none
+    on torch's, the package's or the standard library's globals or on modules. A guard this
+    cannot read (another torch) keeps torch's default and marks the trace unchecked.
 
     Args:
         scope: the traced function's globals, where Dynamo puts its module aliases.
