@@ -435,11 +435,28 @@ class _Scope:
 Pin = tuple[str, str, bool]
 
 
-def _evaluate(expressions: list[str], scope: _Scope, local: Mapping[str, Any]) -> list[Any]:
-    """The values of guard expressions now (``KeyError``, ``AttributeError``... where what the
-    trace read is gone)."""
-    env = {"G": scope, "__builtins__": builtins}
-    return [eval(e, env, local) for e in expressions]  # noqa: S307 - Dynamo's own expressions
+class _Reads:
+    """What :func:`_filter_guards` found while one trace was made: what a kept trace could
+    not check (``unchecked``), what it compares (``pins``), and whether the filter ran at all
+    (a torch that ignores ``guard_filter_fn`` says nothing of what the trace read)."""
+
+    __slots__ = ("pins", "ran", "unchecked")
+
+    def __init__(self) -> None:
+        self.unchecked: list[str] = []
+        self.pins: list[Pin] = []
+        self.ran = False
+
+    def clear(self) -> None:
+        """Forget a trace that was restarted."""
+        self.unchecked.clear()
+        self.pins.clear()
+        self.ran = False
+
+
+def _eval(expression: Any, scope: _Scope, local: Mapping[str, Any]) -> Any:
+    """A guard expression's value now (an error where what the trace read is gone)."""
+    return eval(expression, {"G": scope, "__builtins__": builtins}, local)  # noqa: S307 - Dynamo's
 
 
 def _holding(pins: list[Pin], scope: _Scope, local: Mapping[str, Any]) -> list[Pin]:
@@ -448,7 +465,7 @@ def _holding(pins: list[Pin], scope: _Scope, local: Mapping[str, Any]) -> list[P
     out = []
     for pin in pins:
         try:
-            (value,) = _evaluate([pin[0]], scope, local)
+            value = _eval(pin[0], scope, local)
         except Exception:  # noqa: BLE001 - what the trace read is gone
             continue
         if _fingerprint(value) == pin[1]:
@@ -456,10 +473,9 @@ def _holding(pins: list[Pin], scope: _Scope, local: Mapping[str, Any]) -> list[P
     return out
 
 
-def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
-                  pins: list[Pin]) -> bool:
+def _filter_entry(scope: Mapping[str, Any], e: Any, reads: _Reads) -> bool:
     """One guard of :func:`_filter_guards`: whether it is kept; what a kept trace could not
-    check is appended to ``unchecked``, what it compares to ``pins``."""
+    check goes to ``reads.unchecked``, what it compares to ``reads.pins``."""
     from torch._dynamo.source import NumpyTensorSource, get_global_source_name
 
     serialisable = not any(t in _UNSERIALISABLE_GUARDS
@@ -471,7 +487,7 @@ def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
                                         or fp.startswith(("code:", "enum:"))):
             # A loaded trace reads the value again from the live object: from a class, the
             # value at load time (a class attribute, ``self.cfg = SomeClass``).
-            pins.append((e.name, fp, False))
+            reads.pins.append((e.name, fp, False))
         elif (fp is not None and not kept and not e.name.isidentifier()
               and fp.startswith(("code:", "enum:"))
               and not _own_module(str(getattr(e.value, "__module__", None)
@@ -479,7 +495,7 @@ def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
             # Dropped by torch: a user's enum member, function or class held by an argument
             # or its class (``self.mode = Mode.A``, ``self.act = f``, ``ACT = torch.tanh``);
             # not the traced function's closure itself (``fn``, fixed for the instance).
-            pins.append((e.name, fp, True))
+            reads.pins.append((e.name, fp, True))
         return kept
     source = e.orig_guard.originating_source
     base = scope.get(get_global_source_name(source) or "")
@@ -495,14 +511,13 @@ def _filter_entry(scope: Mapping[str, Any], e: Any, unchecked: list[str],
             and not (fp or "").startswith("code:"))
     if fp is None:
         if e.has_value or kept:
-            unchecked.append(e.name)
+            reads.unchecked.append(e.name)
     else:
-        pins.append((e.name, fp, not kept))
+        reads.pins.append((e.name, fp, not kept))
     return kept
 
 
-def _filter_guards(scope: Mapping[str, Any], unchecked: list[str], pins: list[Pin],
-                   entries: Any) -> list[bool]:
+def _filter_guards(scope: Mapping[str, Any], reads: _Reads, entries: Any) -> list[bool]:
     """Dynamo's ``guard_filter_fn`` for an ahead-of-time trace (``Precompiled._trace``).
 
     torch's default drops every guard on a global, and a loaded trace rebuilds the rest from
@@ -514,24 +529,24 @@ def _filter_guards(scope: Mapping[str, Any], unchecked: list[str], pins: list[Pi
     is *pinned*: its expression and the fingerprint of its value (:func:`_fingerprint`) are
     kept with the trace and compared when it is loaded, and on every call where torch keeps
     no guard (a user's functions, classes and enum members). A value without a fingerprint
-    (a tensor, a list, a module instance) goes to ``unchecked``: such a trace is never kept
+    (a tensor, a list, a module instance) goes to ``reads.unchecked``: such a trace is never kept
     on disk. The rest is torch's default: no guard of a type that does not serialise, none
     on torch's, the package's or the standard library's globals or on modules. A guard this
     cannot read (another torch) keeps torch's default and marks the trace unchecked.
 
     Args:
         scope: the traced function's globals, where Dynamo puts its module aliases.
-        unchecked: appended to: what a kept trace could not check.
-        pins: appended to: ``(expression, fingerprint, every call)``.
+        reads: added to: what a kept trace could not check, and the pins
+            ``(expression, fingerprint, every call)``.
         entries: Dynamo's ``GuardFilterEntry`` records.
     """
     keep = []
-    unchecked.append("")  # removed below: the filter ran
+    reads.ran = True
     for e in entries:
         try:
-            keep.append(_filter_entry(scope, e, unchecked, pins))
+            keep.append(_filter_entry(scope, e, reads))
         except Exception as err:  # noqa: BLE001 - another torch: its default, not kept
-            unchecked.append(f"guard filter: {type(err).__name__}")
+            reads.unchecked.append(f"guard filter: {type(err).__name__}")
             keep.append(not getattr(e, "is_global", True)
                         and getattr(e, "guard_type", None) not in _UNSERIALISABLE_GUARDS)
     return keep
@@ -576,7 +591,7 @@ class _Entry:
         if self.live is None:
             return True
         try:  # the same objects as when traced or loaded: identity
-            now = eval(self.live, {"G": self.scope, "__builtins__": builtins}, local)  # noqa: S307
+            now = _eval(self.live, self.scope, local)
         except Exception:  # noqa: BLE001 - what the trace read is gone
             return False
         if all(a is b for a, b in zip(now, self.live_values, strict=True)):
@@ -596,9 +611,8 @@ class _Entry:
         """Take the per-call pins' objects from ``args`` (after :meth:`holding` said they
         have their traced fingerprints)."""
         if self.live is not None:
-            local = {**self.closure, "args": args}
-            self.live_values = tuple(eval(self.live, {"G": self.scope,  # noqa: S307
-                                                      "__builtins__": builtins}, local))
+            self.live_values = tuple(_eval(self.live, self.scope,
+                                           {**self.closure, "args": args}))
 
 
 def _inductor_settings() -> str:
@@ -784,11 +798,10 @@ class Precompiled:
 
         # What a kept trace could not check in a later process (docs/method.md §5, compile
         # cache): code with no source module to compare, and the user's globals.
-        unchecked: list[str] = []
-        pins: list[Pin] = []
+        reads = _Reads()
         options = dict(self.options)
         guards = {"guard_filter_fn": functools.partial(_filter_guards, self.own.__globals__,
-                                                       unchecked, pins)}
+                                                       reads)}
         if "mode" in options:  # torch.compile takes a mode or options, not both
             options = _with_inductor_options(options, guards)
         else:
@@ -822,8 +835,7 @@ class Precompiled:
                 # plain torch.compile then restarts with it specialised, aot_compile raises
                 # the restart instead: trace again with the specialisation it recorded.
                 for attempt in range(4):
-                    unchecked.clear()
-                    pins.clear()
+                    reads.clear()
                     try:
                         aot = compiled.aot_compile((args, {}))
                         break
@@ -833,16 +845,13 @@ class Precompiled:
                             raise
         finally:
             TensorifyState.clear()
-        # The filter's mark that it ran: without it (a torch that ignores guard_filter_fn)
-        # nothing says what the trace read.
-        ran = "" in unchecked
-        unchecked[:] = [u for u in unchecked if u]
-        if not ran:
+        unchecked = list(reads.unchecked)
+        if not reads.ran:  # a torch that ignores guard_filter_fn: what the trace read is unknown
             unchecked.append("guards unfiltered")
         if add_code is None:
             unchecked.append("inlined sources")
         unchecked.extend(f"source of {c.co_qualname}" for c, has in seen.items() if not has)
-        pins = list(dict.fromkeys(pins))
+        pins = list(dict.fromkeys(reads.pins))
         entry: _Entry | None
         try:
             entry = _Entry(aot, self._closure, self.own.__globals__, pins=pins)
