@@ -47,11 +47,19 @@ path (:func:`.optim.parallel_lbfgs_iterations`) evaluates all trial steps of the
 as the sample dim of one rollout, with the gradient from ``torch.func.grad_and_value`` in the
 same graph, and keeps stopped rows under masks; a solve is one start graph (warm/hold start
 and first gradient), one graph per ``iterations_per_call`` iterations with one host read
-each, and one finish graph. With ``theta`` the iterations first use the increment-only map
-``u = a·sin(v)`` and flag any evaluated running angle within ``a`` of the motor range: where
-none is, the exact map's clamps are all inactive and both maps agree in value and gradient
-at every evaluated point, so the iterates are the exact map's; otherwise the problem is
-solved again with the exact map (its sequential clamps cost ~60 % of an iteration).
+each, and one finish graph.
+
+**Motor range** (``theta`` given; ``docs/method.md`` §6). Every solve first minimises the
+relaxation without the motor range (``u = a·sin(v)``, the increment limit only). A local
+minimum of the relaxation whose running angles stay inside the range is a local minimum of
+the constrained problem (its feasible set is a subset), and is kept. Only the problems
+whose relaxed solution leaves the range are solved again with the exact map (the bounds of
+step ``j`` follow the running angle), started from the cheapest of the warm start, the hold
+start and the relaxed solution clipped onto the range as the plant clips it. Started inside
+``max_increment`` of the range, the exact map alone crawled where the optimum leaves it:
+``d theta_{j+1} / d theta_j = (1 - sin v_j) / 2`` there, so an early variable barely moves the
+later angles and the cumulative-sum preconditioner no longer fits (660x the optimal cost after
+100 iterations on a linear plant, measured before this order of passes).
 """
 
 from __future__ import annotations
@@ -87,6 +95,23 @@ from .optim import (
 )
 
 __all__ = ["GradientMPC"]
+
+
+def _merge(first: BatchedOptimResult, second: BatchedOptimResult, start: Tensor,
+           keep: Tensor) -> BatchedOptimResult:
+    """The two passes of a solve with ``theta`` (module docstring, motor range) as one
+    result: rows in ``keep (R,)`` are the relaxation's solution, at ``start (R, n)`` in the
+    exact map, with the relaxation's gradient and counts; the others the exact map's, with
+    the iterations and evaluations of both passes."""
+    rows = keep.unsqueeze(-1)
+    zero = torch.zeros_like(second.iterations)
+    return BatchedOptimResult(
+        torch.where(rows, start, second.x),
+        torch.where(keep, first.value, second.value),
+        torch.where(rows, first.grad, second.grad),
+        first.iterations + torch.where(keep, zero, second.iterations),
+        first.evaluations + torch.where(keep, zero, second.evaluations),
+    )
 
 
 def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
@@ -213,36 +238,30 @@ class GradientMPC(ControllerBase):
         if self.cfg.optimizer == "lbfgs" and self.cfg.parallel_line_search:
             return self._solve_parallel(x, target, theta)
         B, D = x.shape
-        c = self.cfg
         # Inputs may come from inference mode or carry a graph: use plain detached copies.
         with torch.inference_mode(False), torch.enable_grad():
             x = x.detach().clone()
             targets = self.expand_target(x, target.detach().to(x.dtype)).clone()
             theta = None if theta is None else theta.detach().to(x.dtype).clone()
             U0 = self._nominal(x).detach().clone()
-            P0 = running_sum(inverse_reparametrize_controls(U0, self.limits, theta), 1)
-            per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
-            if c.hold_start:
-                P0 = self._better_start(P0, x, targets, theta, per_dof)
-            # Rows of the batched optimiser: (episode, DoF) problems of H variables when the
-            # DoFs are independent (docs/method.md §1), else episodes of H·D variables.
-            rows = (B, D, self.horizon) if per_dof else (B, self.horizon, D)
-
-            def fun(X: Tensor) -> tuple[Tensor, Tensor]:
-                leaf = X.detach().view(rows).requires_grad_(True)
-                f = self._objective_fn(leaf, x, targets, theta, per_dof)
-                (grad,) = torch.autograd.grad(f.sum(), leaf)
-                return f.detach().reshape(-1), grad.reshape(X.shape)
-
-            if per_dof:
-                start = P0.transpose(1, 2).reshape(B * D, self.horizon)
-            else:
-                start = P0.reshape(B, self.horizon * D)
-            res = self._optimise(fun, start)
+            per_dof = self.cfg.per_dof and not self._joint_cost(x, U0, targets)
+            # The relaxation first, then the exact map where its solution leaves the motor
+            # range (module docstring, motor range).
+            X0 = self._better_start(U0, x, targets, None, per_dof)
+            res = self._optimise(self._row_objective(x, targets, None, per_dof), X0)
+            relaxed = True
+            if theta is not None:
+                keep = self._feasible(res.x, theta, per_dof)
+                if not bool(keep.all()):
+                    X0 = self._better_start(U0, x, targets, theta, per_dof, res.x, keep)
+                    res2 = self._optimise(self._row_objective(x, targets, theta, per_dof), X0,
+                                          frozen=keep)
+                    res = _merge(res, res2, X0, keep)
+                    relaxed = False
         with torch.no_grad():
-            P = res.x.view(rows)
-            U = self._controls(P.transpose(1, 2) if per_dof else P, theta)
-            U = project_controls(U, self.limits, theta)
+            P = self._from_rows(res.x.unsqueeze(1), B, D, per_dof)[:, 0]
+            U = project_controls(self._controls(P, None if relaxed else theta), self.limits,
+                                 theta)
             _, cost, states = self.evaluate(x, U, targets)
             iters, evals = res.iterations.view(B, -1), res.evaluations.view(B, -1)
             result = ControlResult(
@@ -259,6 +278,21 @@ class GradientMPC(ControllerBase):
             )
             return result, {"U": shift_warm_start(U)}, None
 
+    def _row_objective(
+        self, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+    ) -> Objective:
+        """``X (R, n) -> (f (R,), grad (R, n))`` of the rows with the map of ``theta``."""
+        B, D = x.shape
+        shape = (B, D, self.horizon) if per_dof else (B, self.horizon, D)
+
+        def fun(X: Tensor) -> tuple[Tensor, Tensor]:
+            leaf = X.detach().view(shape).requires_grad_(True)
+            f = self._objective_fn(leaf, x, targets, theta, per_dof)
+            (grad,) = torch.autograd.grad(f.sum(), leaf)
+            return f.detach().reshape(-1), grad.reshape(X.shape)
+
+        return fun
+
     # ----------------------------------------------------------------------------------
     # Parallel line search: the whole solve in three kinds of graph (docs/method.md §6, §11)
     # ----------------------------------------------------------------------------------
@@ -268,9 +302,10 @@ class GradientMPC(ControllerBase):
 
         One start graph (warm/hold start, first value and gradient), ``~iterations /
         iterations_per_call`` block graphs with one host read each, one finish graph
-        (controls, projection, cost, prediction, warm start, per-episode statistics).
+        (controls, projection, cost, prediction, warm start, per-episode statistics); with
+        ``theta``, a second start and blocks for the problems whose relaxed solution left
+        the motor range (module docstring).
         """
-        B, D = x.shape
         c = self.cfg
         # torch.func.grad differentiates whatever the outer grad mode (it is a function
         # transform), and under no_grad nothing else records a graph, e.g. through a model
@@ -282,36 +317,45 @@ class GradientMPC(ControllerBase):
                 theta = canonical_strides(theta.detach().to(x.dtype).clone())
             U0 = canonical_strides(self._nominal(x).detach().clone())
             per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
-            X, f, g = self._start_fn(U0, x, targets, theta, per_dof)
-            # With theta, first solve with the increment-only map u = a·sin(v) and a flag
-            # telling whether any evaluated running angle came within max_increment of the
-            # motor range; if none did, every clamp of the exact map was inactive at every
-            # evaluated point, so values, gradients and hence iterates are exactly those of
-            # the exact map (docs/method.md §6), at a fraction of its cost: its sequential
-            # clamps were 60 % of an iteration. Otherwise solve again with the exact map.
-            for exact in ((False, True) if theta is not None else (True,)):
+
+            def solve(start: tuple[Tensor, ...], mapped: Tensor | None,
+                      frozen: Tensor | None = None) -> tuple[BatchedOptimResult, Tensor | None]:
+                """L-BFGS with the map of ``mapped`` from ``start = (X, f, g)``; with
+                ``theta``, also the rows whose last iterate keeps the motor range."""
                 flags: list[Tensor] = []
 
-                def block(state: LBFGSState, exact: bool = exact,
-                          flags: list[Tensor] = flags) -> LBFGSState:
+                def block(state: LBFGSState) -> LBFGSState:
                     # Outputs of a graph come back with arbitrary strides on size-1 dims; a
                     # graph compiled with dynamic=False would recompile for them.
                     st = tuple(canonical_strides(t) for t in state)
-                    *new, near = self._block_fn(*st, x, targets, theta, per_dof, exact)
-                    flags.append(near)
+                    *new, inside = self._block_fn(*st, x, targets, mapped, per_dof,
+                                                  theta if mapped is None else None)
+                    flags.append(inside)
                     return tuple(new)
 
                 def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
-                    return self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
+                    return self._trial_value_and_grad(Xt, x, targets, mapped, per_dof)
 
+                X, f, g = start
                 res = parallel_lbfgs(trials, X, c.max_iterations, c.tolerance_grad,
                                      c.tolerance_change, c.history_size,
                                      c.max_step if c.max_step > 0 else None, start=(f, g),
-                                     block=block, iterations_per_call=c.iterations_per_call)
-                if exact or not (flags and bool(torch.stack(flags).any())):
-                    break
+                                     block=block, iterations_per_call=c.iterations_per_call,
+                                     frozen=frozen)
+                if theta is None or mapped is not None:
+                    return res, None
+                # The last block's flags are its last iterate's, which is the result.
+                return res, flags[-1] if flags else self._feasible(res.x, theta, per_dof)
+
+            res, keep = solve(self._start_fn(U0, x, targets, None, per_dof), None)
+            relaxed = theta is not None
+            if keep is not None and not bool(keep.all()):
+                start = self._start_fn(U0, x, targets, theta, per_dof, res.x, keep)
+                res = _merge(res, solve(start, theta, keep)[0], start[0], keep)
+                relaxed = False
             out = self._finish_fn(canonical_strides(res.x), canonical_strides(res.grad),
-                                  res.iterations, res.evaluations, x, targets, theta, per_dof)
+                                  res.iterations, res.evaluations, x, targets, theta, per_dof,
+                                  relaxed)
         U, cost, states, warm, iters, evals, grad_norm, per_row = out
         result = ControlResult(
             u=U[:, 0],
@@ -338,41 +382,34 @@ class GradientMPC(ControllerBase):
             return Xt.reshape(B, D, T, H).permute(0, 2, 3, 1)
         return Xt.reshape(B, T, H, D)
 
-    def _trial_controls(
-        self, P: Tensor, theta: Tensor | None, near: list[Tensor] | None = None
-    ) -> Tensor:
-        """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)``.
+    def _feasible(self, X: Tensor, theta: Tensor, per_dof: bool) -> Tensor:
+        """``(R,)`` bool: whether row ``X (R, n)`` of the relaxation (``u = a·sin v``) keeps
+        every running angle ``theta + cumsum(u)`` inside the motor range."""
+        lim = self.limits
+        B, D = theta.shape
+        U = self._controls(self._from_rows(X.unsqueeze(1), B, D, per_dof)[:, 0], None)
+        angle = theta.clamp(lim.motor_min, lim.motor_max).unsqueeze(1) + running_sum(U, 1)
+        inside = ((angle >= lim.motor_min) & (angle <= lim.motor_max)).all(1)  # (B, D)
+        return inside.reshape(-1) if per_dof else inside.all(-1)
 
-        With ``near`` (a list) and ``theta``, the increment-only map is used and a ``()``
-        bool is appended: whether any running angle ``theta + cumsum(u)`` (or ``theta``)
-        lies within ``max_increment`` of the motor range, where the exact map differs.
-        """
+    def _trial_controls(self, P: Tensor, theta: Tensor | None) -> Tensor:
+        """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)``."""
         B, T, H, D = P.shape
         V = _increments(P, 2, theta is None)
         if theta is None:
             return reparametrize_controls(V, self.limits, None)
-        if near is not None:
-            lim = self.limits
-            U = reparametrize_controls(V, lim, None)
-            start = theta.clamp(lim.motor_min, lim.motor_max).unsqueeze(1).unsqueeze(1)
-            angle = torch.cat([start.expand(B, T, 1, D), start + running_sum(U.detach(), 2)], 2)
-            a = lim.max_increment
-            near.append(((angle > lim.motor_max - a) | (angle < lim.motor_min + a)).any())
-            return U
         # The motor-range map runs along H per sequence: fold the trials into the batch.
         flat = reparametrize_controls(V.reshape(B * T, H, D), self.limits,
                                       theta.repeat_interleave(T, dim=0))
         return flat.view(B, T, H, D)
 
     def _row_values(
-        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
-        near: list[Tensor] | None = None,
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
     ) -> Tensor:
-        """Objective ``(R, T)`` of every row at ``T`` trial points ``Xt (R, T, n)``
-        (``near``: see :meth:`_trial_controls`)."""
+        """Objective ``(R, T)`` of every row at ``T`` trial points ``Xt (R, T, n)``."""
         B, D = x.shape
         P = self._from_rows(Xt, B, D, per_dof)
-        U = self._trial_controls(P, theta, near)
+        U = self._trial_controls(P, theta)
         # The trials are the sample dim M of the rollout (B, M, H, D): one rollout for all.
         objective, cost, _ = self.evaluate(x, U, targets.unsqueeze(1))
         if per_dof:
@@ -380,8 +417,7 @@ class GradientMPC(ControllerBase):
         return objective
 
     def _trial_value_and_grad(
-        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
-        near: list[Tensor] | None = None,
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
     ) -> tuple[Tensor, Tensor]:
         """Values ``(R, T)`` and gradients ``(R, T, n)`` at trial points ``Xt (R, T, n)``.
 
@@ -390,71 +426,89 @@ class GradientMPC(ControllerBase):
         iteration (eagerly, ``torch.autograd.grad`` with respect to ``Xt`` only); rows and
         trials are independent, so the gradient of the sum is every trial's own gradient.
         """
-
-        flags: list[Tensor] = []
         if not torch.compiler.is_compiling():
             # Eager: the autograd engine costs about half of torch.func's per-op wrapping.
             with torch.enable_grad():
                 leaf = Xt.detach().requires_grad_(True)
-                f = self._row_values(leaf, x, targets, theta, per_dof,
-                                     flags if near is not None else None)
+                f = self._row_values(leaf, x, targets, theta, per_dof)
                 (grad,) = torch.autograd.grad(f.sum(), leaf)
-            if near is not None:
-                near.extend(flags)
             return f.detach(), grad
 
-        def total(X: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
-            f = self._row_values(X, x, targets, theta, per_dof,
-                                 flags if near is not None else None)
-            return f.sum(), (f, *flags)  # the flag leaves through the aux outputs
+        def total(X: Tensor) -> tuple[Tensor, Tensor]:
+            f = self._row_values(X, x, targets, theta, per_dof)
+            return f.sum(), f
 
-        grad, (_, (f, *flag)) = torch.func.grad_and_value(total, has_aux=True)(Xt)
-        if near is not None:
-            near.extend(flag)
+        grad, (_, f) = torch.func.grad_and_value(total, has_aux=True)(Xt)
         return f, grad
 
+    def _start_points(
+        self, U0: Tensor, theta: Tensor | None, per_dof: bool,
+        relaxed: Tensor | None = None, keep: Tensor | None = None,
+    ) -> Tensor:
+        """Candidate starts as rows ``(R, C, n)``: the warm start ``U0 (B, H, D)``, the hold
+        start ``u = 0`` (with ``hold_start``) and, with ``relaxed`` (rows ``(R, n)`` of the
+        relaxation's solution), that solution clipped onto the motor range; in the map of
+        ``theta``. Rows in ``keep (R,)`` are feasible as they are and are mapped without the
+        warm-start margin, so that the exact map gives back their increments."""
+        lim = self.limits
+        V = [inverse_reparametrize_controls(U0, lim, theta)]
+        if self.cfg.hold_start:
+            V.append(inverse_reparametrize_controls(torch.zeros_like(U0), lim, theta))
+        if relaxed is not None and theta is not None and keep is not None:
+            B, D = theta.shape
+            P = self._from_rows(relaxed.unsqueeze(1), B, D, per_dof)[:, 0]
+            U = project_controls(self._controls(P, None), lim,
+                                 theta.clamp(lim.motor_min, lim.motor_max))
+            as_is = keep.view(B, 1, D) if per_dof else keep.view(B, 1, 1)
+            V.append(torch.where(as_is, inverse_reparametrize_controls(U, lim, theta, 0.0),
+                                 inverse_reparametrize_controls(U, lim, theta)))
+        return self._to_rows(running_sum(torch.stack(V, 1), 2), per_dof)
+
+    @staticmethod
+    def _choice(f: Tensor, keep: Tensor | None) -> Tensor:
+        """``(R, 1)`` index of each row's start among candidate values ``f (R, C)``: the
+        cheapest finite one (the first on ties, so a later candidate only where strictly
+        cheaper), the last one (the relaxed solution) where ``keep``."""
+        best = torch.where(torch.isfinite(f), f, torch.full_like(f, float("inf"))).argmin(-1)
+        if keep is not None:
+            best = torch.where(keep, torch.full_like(best, f.shape[1] - 1), best)
+        return best.unsqueeze(-1)
+
     def _parallel_start(
-        self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
+        relaxed: Tensor | None = None, keep: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Rows ``X (R, n)`` of the start with their values ``(R,)`` and gradients ``(R, n)``.
 
-        The warm start ``U0 (B, H, D)`` and, with ``hold_start``, the hold start ``u = 0``
-        are evaluated as two trial points of one call; each row keeps the cheaper
-        (the hold start only where strictly cheaper, as in :meth:`_better_start`).
+        The candidates of :meth:`_start_points` are evaluated as trial points of one call;
+        each row keeps the one :meth:`_choice` picks.
         """
-        P0 = running_sum(inverse_reparametrize_controls(U0, self.limits, theta), 1)
-        if self.cfg.hold_start:
-            zero = inverse_reparametrize_controls(torch.zeros_like(U0), self.limits, theta)
-            P = torch.stack([P0, running_sum(zero, 1)], dim=1)  # (B, 2, H, D)
-        else:
-            P = P0.unsqueeze(1)
-        Xt = self._to_rows(P, per_dof)
+        Xt = self._start_points(U0, theta, per_dof, relaxed, keep)
         f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
-        if not self.cfg.hold_start:
+        if Xt.shape[1] == 1:
             return Xt[:, 0], f[:, 0], g[:, 0]
-        hold = (f[:, 1] < f[:, 0]).unsqueeze(-1)  # (R, 1)
-        return (torch.where(hold, Xt[:, 1], Xt[:, 0]), torch.where(hold[:, 0], f[:, 1], f[:, 0]),
-                torch.where(hold, g[:, 1], g[:, 0]))
+        best = self._choice(f, keep)
+        pick = best.unsqueeze(-1).expand(-1, 1, Xt.shape[-1])
+        return (Xt.gather(1, pick).squeeze(1), f.gather(1, best).squeeze(1),
+                g.gather(1, pick).squeeze(1))
 
     def _parallel_block(
         self, X: Tensor, f: Tensor, g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, h0: Tensor,
         active: Tensor, iters: Tensor, evals: Tensor, small: Tensor, x: Tensor,
-        targets: Tensor, theta: Tensor | None, per_dof: bool, exact: bool,
+        targets: Tensor, mapped: Tensor | None, per_dof: bool, check: Tensor | None,
     ) -> tuple[Tensor, ...]:
         """``cfg.iterations_per_call`` iterations of :func:`.optim.parallel_lbfgs_iterations`
-        on the state ``(X, ..., small)`` (:data:`.optim.LBFGSState`), followed by a ``()``
-        bool: whether the increment-only map (``exact=False``, with ``theta``) evaluated a
-        running angle near the motor range (always False otherwise)."""
+        on the state ``(X, ..., small)`` (:data:`.optim.LBFGSState`) with the map of
+        ``mapped``, followed by an ``(R,)`` bool: :meth:`_feasible` of the new ``X`` at the
+        motor angles ``check`` (the relaxation's pass), all True where ``check`` is None."""
         c = self.cfg
-        near: list[Tensor] = []
 
         def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
-            return self._trial_value_and_grad(Xt, x, targets, theta, per_dof,
-                                              None if exact else near)
+            return self._trial_value_and_grad(Xt, x, targets, mapped, per_dof)
 
         def values(Xt: Tensor) -> Tensor:
             # Forward only (the solve runs under no_grad; docs/method.md §6).
-            return self._row_values(Xt, x, targets, theta, per_dof, None if exact else near)
+            return self._row_values(Xt, x, targets, mapped, per_dof)
 
         state = parallel_lbfgs_iterations(
             trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
@@ -462,9 +516,11 @@ class GradientMPC(ControllerBase):
             c.max_step if c.max_step > 0 else None,
             values=values if self._values_only(x.shape[0]) else None,
         )
-        flag = torch.stack(near).any() if near else torch.zeros((), dtype=torch.bool,
-                                                                device=X.device)
-        return (*state, flag)
+        if check is not None:
+            inside = self._feasible(state[0], check, per_dof)
+        else:
+            inside = torch.ones(X.shape[0], dtype=torch.bool, device=X.device)
+        return (*state, inside)
 
     def _values_only(self, batch: int) -> bool:
         """Whether the line search evaluates its trials forward only (``cfg.trial_gradients``;
@@ -475,28 +531,35 @@ class GradientMPC(ControllerBase):
 
     def _parallel_finish(
         self, X: Tensor, grad: Tensor, iters: Tensor, evals: Tensor, x: Tensor, targets: Tensor,
-        theta: Tensor | None, per_dof: bool,
+        theta: Tensor | None, per_dof: bool, relaxed: bool,
     ) -> tuple[Tensor, ...]:
-        """From the final rows ``X (R, n)``: ``U (B, H, D)``, per-DoF cost ``(B, D)``, states
-        ``(B, H, D)``, the shifted warm start, per-episode iterations and evaluations
-        ``(B,)``, ``grad_norm (B,)`` and per-row iterations ``(B, R/B)``."""
+        """From the final rows ``X (R, n)`` (of the relaxation where ``relaxed``, else in the
+        map of ``theta``): ``U (B, H, D)``, per-DoF cost ``(B, D)``, states ``(B, H, D)``, the
+        shifted warm start, per-episode iterations and evaluations ``(B,)``, ``grad_norm (B,)``
+        and per-row iterations ``(B, R/B)``."""
         B, D = x.shape
         P = self._from_rows(X.unsqueeze(1), B, D, per_dof)[:, 0]
-        U = project_controls(self._controls(P, theta), self.limits, theta)
+        U = project_controls(self._controls(P, None if relaxed else theta), self.limits, theta)
         _, cost, states = self.evaluate(x, U, targets)
         per_row = iters.view(B, -1)
         return (U, cost, states, shift_warm_start(U), per_row.amax(1), evals.view(B, -1).amax(1),
                 grad.reshape(B, -1).norm(dim=-1), per_row)
 
-    def _optimise(self, fun: Objective, start: Tensor) -> BatchedOptimResult:
-        """Run the configured optimiser on the rows ``start (rows, n)``."""
+    def _optimise(
+        self, fun: Objective, start: Tensor, frozen: Tensor | None = None
+    ) -> BatchedOptimResult:
+        """Run the configured optimiser on the rows ``start (rows, n)``; rows in ``frozen``
+        stay at their start (the reference ``torch_lbfgs`` moves them; :func:`_merge` puts
+        them back)."""
         c = self.cfg
         if c.optimizer == "lbfgs":
             return batched_lbfgs(fun, start, c.max_iterations, c.tolerance_grad,
                                  c.tolerance_change, c.history_size,
-                                 c.max_step if c.max_step > 0 else None, self._direction_fn)
+                                 c.max_step if c.max_step > 0 else None, self._direction_fn,
+                                 frozen=frozen)
         if c.optimizer == "adam":
-            return batched_adam(fun, start, c.max_iterations, c.learning_rate, c.tolerance_grad)
+            return batched_adam(fun, start, c.max_iterations, c.learning_rate, c.tolerance_grad,
+                                frozen=frozen)
         return torch_lbfgs(fun, start, c.max_iterations, c.tolerance_grad, c.tolerance_change,
                            c.history_size)
 
@@ -511,21 +574,17 @@ class GradientMPC(ControllerBase):
 
     @torch.no_grad()
     def _better_start(
-        self, P0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
+        relaxed: Tensor | None = None, keep: Tensor | None = None,
     ) -> Tensor:
-        """Per row, the warm start ``P0 (B, H, D)`` or the hold start (``u = 0``), whichever
-        costs less. A warm start can sit in a spurious local minimum at the increment limit
-        (module docstring, non-convexity) and would keep the solver there step after step;
-        holding the motor is the natural fallback (one extra rollout)."""
-        zero = inverse_reparametrize_controls(torch.zeros_like(P0), self.limits, theta)
-        P_hold = running_sum(zero, 1)
-        J_warm = self.evaluate(x, self._controls(P0, theta), targets)
-        J_hold = self.evaluate(x, self._controls(P_hold, theta), targets)
-        if per_dof:
-            use = (J_hold[1] < J_warm[1]).unsqueeze(1)  # (B, 1, D)
-        else:
-            use = (J_hold[0] < J_warm[0]).view(-1, 1, 1)  # (B, 1, 1)
-        return torch.where(use, P_hold, P0)
+        """Start rows ``(R, n)`` of the sequential solvers: per row the candidate of
+        :meth:`_start_points` that :meth:`_choice` picks. A warm start can sit in a spurious
+        local minimum at the increment limit (module docstring, non-convexity) and would keep
+        the solver there step after step; holding the motor is the natural fallback (one
+        extra rollout)."""
+        Xt = self._start_points(U0, theta, per_dof, relaxed, keep)
+        best = self._choice(self._row_values(Xt, x, targets, theta, per_dof), keep)
+        return Xt.gather(1, best.unsqueeze(-1).expand(-1, 1, Xt.shape[-1])).squeeze(1)
 
     def _joint_cost(self, x: Tensor, U: Tensor, targets: Tensor) -> bool:
         """Whether the cost returns one joint ``(B,)`` value (checked once, on the first call)."""

@@ -220,6 +220,7 @@ def batched_lbfgs(
     history_size: int = 10,
     max_step: float | None = None,
     direction: Callable[..., Tensor] | None = None,
+    frozen: Tensor | None = None,
 ) -> BatchedOptimResult:
     """Minimise ``B`` independent problems at once by L-BFGS with per-row state.
 
@@ -243,6 +244,7 @@ def batched_lbfgs(
             basin of a non-convex cost), or ``None``.
         direction: replacement for the two-loop recursion with its signature (e.g. a
             compiled copy), or ``None``.
+        frozen: ``(B,)`` bool, rows that stay at their start (no iteration), or ``None``.
 
     Returns:
         :class:`BatchedOptimResult`.
@@ -260,6 +262,8 @@ def batched_lbfgs(
     h0 = X.new_ones(B, n)
     two_loop = lbfgs_direction if direction is None else direction
     active = torch.isfinite(f) & (g.abs().amax(-1) > tolerance_grad)
+    if frozen is not None:
+        active = active & ~frozen
     while bool(active.any()):
         d = two_loop(g, S, Y, rho, h0)
         gtd = (g * d).sum(-1)
@@ -464,6 +468,7 @@ def parallel_lbfgs(
     block: Callable[[LBFGSState], LBFGSState] | None = None,
     iterations_per_call: int = 1,
     values: TrialValues | None = None,
+    frozen: Tensor | None = None,
 ) -> BatchedOptimResult:
     """Minimise ``B`` independent problems by L-BFGS with a parallel line search.
 
@@ -481,6 +486,7 @@ def parallel_lbfgs(
         iterations_per_call: iterations per block.
         values: values-only trials, see :func:`parallel_lbfgs_iterations` (unused with
             ``block``, which evaluates its own trials).
+        frozen: ``(B,)`` bool, rows that start stopped (they keep ``x0``), or ``None``.
 
     Returns:
         :class:`BatchedOptimResult`.
@@ -490,6 +496,8 @@ def parallel_lbfgs(
         f0, g0 = fun(X.unsqueeze(1))
         start = (f0.squeeze(1), g0.squeeze(1))
     state = lbfgs_init(X, start[0], start[1], history_size, tolerance_grad)
+    if frozen is not None:
+        state = (*state[:7], state[7] & ~frozen, *state[8:])
 
     def run(st: LBFGSState) -> LBFGSState:
         return parallel_lbfgs_iterations(fun, st, iterations_per_call, max_iterations,
@@ -511,6 +519,7 @@ def batched_adam(
     tolerance_grad: float = 1e-7,
     betas: tuple[float, float] = (0.9, 0.999),
     eps: float = 1e-8,
+    frozen: Tensor | None = None,
 ) -> BatchedOptimResult:
     """Adam (the ``torch.optim.Adam`` update) on ``B`` independent problems.
 
@@ -525,6 +534,7 @@ def batched_adam(
         learning_rate: Adam's step size.
         tolerance_grad: stopping tolerance.
         betas, eps: Adam's moment decays and denominator guard.
+        frozen: ``(B,)`` bool, rows that stay at their start, or ``None``.
 
     Returns:
         :class:`BatchedOptimResult`.
@@ -536,7 +546,7 @@ def batched_adam(
     m2 = torch.zeros_like(X)
     iters = torch.zeros(B, dtype=torch.long, device=X.device)
     f, g = fun(X)
-    active = torch.isfinite(f)
+    active = torch.isfinite(f) if frozen is None else torch.isfinite(f) & ~frozen
     for _ in range(max_iterations):
         active = active & (g.abs().amax(-1) > tolerance_grad)
         if not bool(active.any()):

@@ -307,8 +307,7 @@ def test_increment_limit_holds_and_matches_lbfgsb():
 def test_motor_range_holds_and_matches_slsqp():
     plant = LinearModel()
     limits = ControlLimits(max_increment=0.2, motor_min=-3.5, motor_max=3.5)
-    mpc = GradientMPC(plant, eager_cfg(horizon=H, max_iterations=1000), paper_cost(),
-                      limits=limits).double()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H), paper_cost(), limits=limits).double()
     x = torch.tensor([[40.0, -40.0]], dtype=F64)
     theta = torch.tensor([[3.3, -3.4]], dtype=F64)
     target = torch.tensor([[50.0, -48.0]], dtype=F64)  # beyond the motor range
@@ -659,34 +658,38 @@ def test_grad_norm_is_the_euclidean_norm_of_the_gradient_in_p(parallel):
                                atol=0)
 
 
-def test_the_near_limit_flag_covers_angles_within_max_increment():
-    """docs/method.md §6: the increment-only map is kept only while no evaluated running
-    angle comes within max_increment of the motor range, where the exact map's bounds are
-    active; an angle inside that band but not past the limit must raise the flag."""
+def test_the_relaxed_solution_is_kept_per_row_and_only_inside_the_motor_range():
+    """docs/method.md §6: a row of the relaxation (``u = a sin v``) is kept when every running
+    angle is inside the motor range, the limit itself included, and each (episode, DoF) row
+    is judged alone; a joint row needs all its DoFs inside."""
     mpc = GradientMPC(LinearModel(), eager_cfg(horizon=4), paper_cost()).double()
-    a = mpc.limits.max_increment
-    P = torch.zeros(1, 1, 4, 2, dtype=F64)  # u = 0: the angles stay at theta
-    for inside, flagged in ((0.5 * a, True), (1.5 * a, False)):
-        theta = torch.tensor([[mpc.limits.motor_max - inside, 0.0]], dtype=F64)
-        near: list[torch.Tensor] = []
-        mpc._trial_controls(P, theta, near)
-        assert bool(torch.stack(near).any()) == flagged, inside
-        near = []
-        mpc._trial_controls(P, -theta, near)
-        assert bool(torch.stack(near).any()) == flagged, inside
+    lim = mpc.limits
+    theta = torch.tensor([[lim.motor_max - 0.125, lim.motor_min + 0.125]], dtype=F64)
+    for step, inside in ((0.125, True), (0.125 + 1e-9, False), (-0.1, True)):
+        U = torch.zeros(1, 4, 2, dtype=F64)
+        U[0, 2] = torch.tensor([step, -step], dtype=F64)  # exact in binary: 3.375 + 0.125
+        P = inverse_reparametrize_controls(U, lim, None, margin=0.0).cumsum(1)
+        assert torch.equal(mpc._controls(P, None), U)
+        rows = mpc._to_rows(P.unsqueeze(1), per_dof=True)[:, 0]
+        assert mpc._feasible(rows, theta, per_dof=True).tolist() == [inside, inside]
+        U[0, 2, 1] = 0.0  # only DoF 0 moves
+        P = inverse_reparametrize_controls(U, lim, None, margin=0.0).cumsum(1)
+        rows = mpc._to_rows(P.unsqueeze(1), per_dof=True)[:, 0]
+        assert mpc._feasible(rows, theta, per_dof=True).tolist() == [inside, True]
+        joint = mpc._to_rows(P.unsqueeze(1), per_dof=False)[:, 0]
+        assert mpc._feasible(joint, theta, per_dof=False).tolist() == [inside]
 
 
-@pytest.mark.xfail(strict=True, reason="known bug (mutation audit 2026-12-24): started within "
-                   "max_increment of the motor range, the exact map's bounds switch at "
-                   "theta_j = motor_max - a (a kink in u(v)) and L-BFGS stalls there")
-def test_a_start_near_the_motor_range_reaches_the_interior_optimum():
+@pytest.mark.parametrize("parallel", [True, False])
+def test_a_start_near_the_motor_range_reaches_the_interior_optimum(parallel):
     """0.05 rad below motor_max (and above motor_min), with targets that move both motors
     away from the limits: the optimum is interior (its running angles stay inside the range),
-    so it is the closed form of the linear plant, which the default solver must reach.
-    Measured at the time of writing: 100 iterations, 660x the optimal cost (8.84 vs 0.0134);
-    the same problem from 0.2 rad away converges in 29 iterations."""
+    so it is the closed form of the linear plant, which the default solver must reach. With
+    the exact map alone (before the relaxation ran first) the parallel solve stopped at its
+    100 iterations at 660x the optimal cost (8.84 vs 0.0134); from 0.2 rad away it took 29."""
     plant = LinearModel()
-    mpc = GradientMPC(plant, eager_cfg(horizon=H), paper_cost()).double()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H, parallel_line_search=parallel),
+                      paper_cost()).double()
     theta = torch.tensor([[3.45, -3.45]], dtype=F64)
     x = torch.zeros(1, 2, dtype=F64)
     target = torch.tensor([[-3.0, 3.0]], dtype=F64)
@@ -698,3 +701,37 @@ def test_a_start_near_the_motor_range_reaches_the_interior_optimum():
     J_star = mpc.evaluate(x, U_star, mpc.expand_target(x, target))[1]
     res = mpc(x, target, theta=theta)
     torch.testing.assert_close(res.cost, J_star, rtol=1e-6, atol=1e-12)
+    assert res.extras["iterations_per_row"].max() < mpc.cfg.max_iterations
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_one_row_at_the_motor_range_and_one_inside_each_reach_their_optimum(parallel):
+    """Per-(episode, DoF) rows: DoF 0's target lies beyond motor_max (its relaxed solution
+    leaves the range, so it is solved again with the exact map, against SLSQP), DoF 1's
+    optimum is interior (kept from the relaxation, the closed form). The exact pass must
+    neither move the kept row nor lose the iterations of the first pass."""
+    plant = LinearModel()
+    mpc = GradientMPC(plant, eager_cfg(horizon=H, parallel_line_search=parallel),
+                      paper_cost()).double()
+    x = torch.tensor([[40.0, 0.0]], dtype=F64)
+    theta = torch.tensor([[3.3, -3.45]], dtype=F64)
+    target = torch.tensor([[50.0, 3.0]], dtype=F64)
+    res = mpc(x, target, theta=theta)
+    angle = theta.unsqueeze(1) + res.U.cumsum(1)
+    assert angle.max() <= mpc.limits.motor_max and angle.min() >= mpc.limits.motor_min
+    assert angle[0, :, 0].max() == pytest.approx(mpc.limits.motor_max, abs=1e-9)
+    targets = mpc.expand_target(x, target)
+    u_star = torch.tensor(_closed_form(float(plant.gain[1]), 0.0, targets[0, :, 1].numpy()))
+    torch.testing.assert_close(res.U[0, :, 1], u_star, rtol=0, atol=1e-6)
+    # SLSQP from u = 0 stopped at 758.16 / 0.3205 where this solve reaches 756.02 / 0.0165
+    # (SciPy 1.17); started from this solve's answer it must find nothing cheaper.
+    U_ref, _ = _scipy_reference(mpc, x, targets, res.U.clone(), theta, constrained=True)
+    J_ref = mpc.evaluate(x, U_ref, targets)[1]
+    assert res.cost[0, 0] <= J_ref[0, 0] * (1 + 1e-6), (res.cost, J_ref)
+    # The first pass is the solve without theta (the same starts, the same map).
+    relaxed = GradientMPC(plant, eager_cfg(horizon=H, parallel_line_search=parallel),
+                          paper_cost()).double()(x, target)
+    first = relaxed.extras["iterations_per_row"][0]
+    per_row = res.extras["iterations_per_row"][0]
+    assert per_row[0] > first[0] > 0 and per_row[1] == first[1] > 0
+    torch.testing.assert_close(res.U[0, :, 1], relaxed.U[0, :, 1], rtol=0, atol=1e-15)
