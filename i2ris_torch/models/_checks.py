@@ -3,6 +3,10 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Any
+
 import torch
 
 from ..config import SKLEARN_SEED_LIMIT
@@ -45,3 +49,15 @@ def sklearn_seed(name: str, value: object) -> int:
     if not 0 <= seed < SKLEARN_SEED_LIMIT:
         raise ValueError(f"{name} must be in [0, 2**32), got {seed}")
     return seed
+
+
+def read_metadata(js: Path, what: str) -> dict[str, Any]:
+    """An asset's ``.json`` metadata as a dict; ``ValueError`` naming the file (``what``: the
+    kind of model, for the message) when it cannot be read or is not a JSON object."""
+    try:
+        meta = json.loads(js.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{js}: cannot read {what} metadata: {err}") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{js}: {what} metadata must be a JSON object")
+    return meta

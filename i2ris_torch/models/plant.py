@@ -45,7 +45,7 @@ from torch import Tensor, nn
 from ..config import ControlLimits, GMRConfig, NoiseConfig, PlantConfig
 from ..noise import process_variance
 from ..types import DOF_NAMES, PlantStep, require_generator, require_instance, whole_number
-from ._checks import check_dtype_device, grid_points
+from ._checks import check_dtype_device, grid_points, read_metadata
 from .gmr import GaussianMixtureRegression
 
 __all__ = ["I2RISPlant", "PlantSimulation", "ASSET_DIR", "PLANT_FILE", "METADATA_FILE", "DOF_NAMES"]
@@ -61,18 +61,6 @@ _GMR_KEYS = ("weights", "means", "covariances", "data_mean", "data_std", "_extra
 def file_sha256(path: Path) -> str:
     """Hex sha256 of a file's bytes (the assets' checksums)."""
     return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def read_metadata(js: Path, what: str) -> dict[str, Any]:
-    """A plant asset's ``plant.json`` as a dict; ``ValueError`` naming the file (``what``:
-    the kind of plant, for the message)."""
-    try:
-        meta = json.loads(js.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{js}: cannot read {what} metadata: {err}") from None
-    if not isinstance(meta, dict):
-        raise ValueError(f"{js}: {what} metadata must be a JSON object")
-    return meta
 
 
 def load_state(pt: Path, what: str) -> Any:

@@ -48,7 +48,7 @@ from ..types import (
     resize_to_saved,
     whole_number,
 )
-from ._checks import check_dtype_device, grid_points, sklearn_seed
+from ._checks import check_dtype_device, grid_points, read_metadata, sklearn_seed
 
 __all__ = ["RBFModel", "CoupledRBFModel", "RBFIdentifier", "PRESETS", "shipped_asset",
            "shipped_assets"]
@@ -543,13 +543,7 @@ class RBFModel(nn.Module):
     def asset_metadata(path: str | Path | None = None) -> dict[str, Any]:
         """The ``.json`` metadata written beside a saved model (the shipped one by default)."""
         js = Path(shipped_asset() if path is None else path).with_suffix(".json")
-        if not js.is_file():
-            return {}
-        try:
-            meta = json.loads(js.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{js}: cannot read identifier metadata: {err}") from None
-        return meta if isinstance(meta, dict) else {}
+        return read_metadata(js, "identifier") if js.is_file() else {}
 
 
 

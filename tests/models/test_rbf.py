@@ -376,6 +376,15 @@ def test_load_errors(tmp_path):
         RBFModel.load(tmp_path / "bad")
 
 
+def test_asset_metadata_that_is_not_a_json_object_is_refused(tmp_path):
+    """Like the plants' ``plant.json``: a list (or a number) is named, not read as ``{}``."""
+    assert RBFModel.asset_metadata(tmp_path / "none.pt") == {}  # no metadata beside it
+    for text in ("[1, 2]", "3", "not json"):
+        (tmp_path / "ident.json").write_text(text)
+        with pytest.raises(ValueError, match=r"ident\.json: .*identifier metadata"):
+            RBFModel.asset_metadata(tmp_path / "ident.pt")
+
+
 def test_shipped_asset_reproduces_from_bench_data():
     """The asset is what train/fit_identifier.py fits on the shipped CSV (float64)."""
     from i2ris_torch.data import load_bench_data
