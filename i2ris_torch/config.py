@@ -518,7 +518,10 @@ class MPCConfig(_Validated):
     entry of an ``lbfgs`` step in the optimiser's variable (about ``u / max_increment``; 0: no
     cap): a trust region that keeps the line search from jumping into another basin of the
     identifier's non-convex cost. ``max_iterations`` = 100 lets a warm-started step converge
-    (measured: 33 iterations on average, at most 47, on a 50-step closed loop). ``per_dof``
+    (measured: 33 iterations on average, at most 47, on a 50-step closed loop); it bounds each
+    pass of a solve with the motor angle (the relaxation, then at most two exact-map solves of
+    the rows that leave the motor range, docs/method.md §6), and the reported ``iterations``
+    count all passes. ``per_dof``
     optimises every (episode, DoF) as its own problem (the DoFs are decoupled, docs/method.md §1); a
     cost returning one joint ``(B,)`` value, or ``per_dof=False`` for a model that couples
     the DoFs, makes every episode one problem. ``compile`` (default on, as for MPPI) runs the
@@ -528,7 +531,8 @@ class MPCConfig(_Validated):
     fallback if compilation fails. The first call of each shape compiles for minutes on a
     small machine; later processes load it from the compile cache (docs/method.md §11);
     ``compile=False`` for a few calls only. ``hold_start`` starts every
-    problem from the cheaper of the shifted warm start and ``u = 0`` (hold the motor), which
+    problem (each pass of it) from the cheaper of the shifted warm start and ``u = 0`` (hold
+    the motor), which
     frees a solver that the warm start keeps in a spurious minimum at the increment limit.
     ``parallel_line_search`` (``lbfgs`` only) evaluates all trial steps of the line search
     in one batched call and takes the cheapest Armijo point, so that the solve runs as a

@@ -53,10 +53,12 @@ each, and one finish graph.
 relaxation without the motor range (``u = a·sin(v)``, the increment limit only). A local
 minimum of the relaxation whose running angles stay inside the range is a local minimum of
 the constrained problem (its feasible set is a subset), and is kept. Only the problems
-whose relaxed solution leaves the range are solved again with the exact map (the bounds of
-step ``j`` follow the running angle), started from the cheapest of the warm start, the hold
-start and the relaxed solution clipped onto the range as the plant clips it. Started inside
-``max_increment`` of the range, the exact map alone crawled where the optimum leaves it:
+whose relaxed solution leaves the range (or whose value is not finite) are solved again
+with the exact map (the bounds of step ``j`` follow the running angle) twice, from the warm
+or hold start and from the relaxed solution clipped onto the range as the plant clips it, and
+keep the cheaper end point: neither start is better on every problem of this non-convex cost.
+Started inside ``max_increment`` of the range, the exact map alone crawled where the optimum
+leaves it:
 ``d theta_{j+1} / d theta_j = (1 - sin v_j) / 2`` there, so an early variable barely moves the
 later angles and the cumulative-sum preconditioner no longer fits (660x the optimal cost after
 100 iterations on a linear plant, measured before this order of passes).
@@ -97,12 +99,23 @@ from .optim import (
 __all__ = ["GradientMPC"]
 
 
+def _cheaper(a: BatchedOptimResult, b: BatchedOptimResult) -> BatchedOptimResult:
+    """Per row the end point of ``a`` or ``b``, whichever has the lower finite value (``a``
+    on ties), with the iterations and evaluations of both."""
+    use_b = torch.isfinite(b.value) & ~(a.value <= b.value)  # a NaN value of a loses
+    rows = use_b.unsqueeze(-1)
+    return BatchedOptimResult(
+        torch.where(rows, b.x, a.x), torch.where(use_b, b.value, a.value),
+        torch.where(rows, b.grad, a.grad), a.iterations + b.iterations,
+        a.evaluations + b.evaluations)
+
+
 def _merge(first: BatchedOptimResult, second: BatchedOptimResult, start: Tensor,
            keep: Tensor) -> BatchedOptimResult:
-    """The two passes of a solve with ``theta`` (module docstring, motor range) as one
-    result: rows in ``keep (R,)`` are the relaxation's solution, at ``start (R, n)`` in the
-    exact map, with the relaxation's gradient and counts; the others the exact map's, with
-    the iterations and evaluations of both passes."""
+    """The passes of a solve with ``theta`` (module docstring, motor range) as one result:
+    rows in ``keep (R,)`` are the relaxation's solution, at ``start (R, n)`` in the exact map,
+    with the relaxation's gradient and counts; the others the exact map's ``second``, with
+    the iterations and evaluations of every pass."""
     rows = keep.unsqueeze(-1)
     zero = torch.zeros_like(second.iterations)
     return BatchedOptimResult(
@@ -122,9 +135,9 @@ def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
     from call to call on the increment-only map (``theta=None``): inductor loads the
     backward's ``k >= 1 ? .. : 0`` in a masked tail loop with all 16 lanes, and the lanes
     past the data pass through the vector ``cos`` (``docs/method.md`` §11, trap 15). The
-    rolled form has no index-conditional load. With ``theta`` (the exact map, which the
-    experiments run and which measured bit-reproducible) ``diff`` is kept, so that its
-    graphs and numbers stay as they were.
+    rolled form has no index-conditional load. The exact motor-range map (``theta``
+    given: the second pass of a solve, module docstring) keeps ``diff``, which measured
+    bit-reproducible there.
     """
     if not by_roll:
         first = P[(slice(None),) * dim + (slice(0, 1),)]  # P[:, :1] or P[:, :, :1]
@@ -153,9 +166,11 @@ class GradientMPC(ControllerBase):
             before, and then sized by the first call).
 
     ``forward(x, target, generator=None, theta=None)`` returns a
-    :class:`~i2ris_torch.types.ControlResult` with ``iterations (B,)``, ``grad_norm (B,)``
-    (Euclidean norm of the gradient with respect to the optimiser's variable ``P``, which
-    is 0 at the optimum even where a limit is active) and
+    :class:`~i2ris_torch.types.ControlResult` with ``iterations (B,)`` (the largest over the
+    episode's rows, each row's count summed over the passes of a solve with ``theta``),
+    ``grad_norm (B,)`` (Euclidean norm of the gradient with respect to the optimiser's
+    variable ``P``, which is 0 at the optimum even where a limit is active; with ``theta``, of
+    each row in the map its result came from) and
     ``extras["function_evaluations"] (B,)``. The model is never changed: gradients are taken
     with ``torch.autograd.grad`` with respect to the decision variable only, so no ``.grad``
     is written to the model's parameters and no graph outlives a call. Works under an outer
@@ -251,12 +266,14 @@ class GradientMPC(ControllerBase):
             res = self._optimise(self._row_objective(x, targets, None, per_dof), X0)
             relaxed = True
             if theta is not None:
-                keep = self._feasible(res.x, theta, per_dof)
+                keep = self._feasible(res.x, theta, per_dof) & torch.isfinite(res.value)
                 if not bool(keep.all()):
-                    X0 = self._better_start(U0, x, targets, theta, per_dof, res.x, keep)
-                    res2 = self._optimise(self._row_objective(x, targets, theta, per_dof), X0,
-                                          frozen=keep)
-                    res = _merge(res, res2, X0, keep)
+                    fun = self._row_objective(x, targets, theta, per_dof)
+                    Xa = self._better_start(U0, x, targets, theta, per_dof)
+                    Xb = self._better_start(U0, x, targets, theta, per_dof, res.x, keep)
+                    res2 = _cheaper(self._optimise(fun, Xa, frozen=keep),
+                                    self._optimise(fun, Xb, frozen=keep))
+                    res = _merge(res, res2, Xb, keep)
                     relaxed = False
         with torch.no_grad():
             P = self._from_rows(res.x.unsqueeze(1), B, D, per_dof)[:, 0]
@@ -303,8 +320,8 @@ class GradientMPC(ControllerBase):
         One start graph (warm/hold start, first value and gradient), ``~iterations /
         iterations_per_call`` block graphs with one host read each, one finish graph
         (controls, projection, cost, prediction, warm start, per-episode statistics); with
-        ``theta``, a second start and blocks for the problems whose relaxed solution left
-        the motor range (module docstring).
+        ``theta``, two more starts and their blocks for the problems whose relaxed solution
+        left the motor range (module docstring).
         """
         c = self.cfg
         # torch.func.grad differentiates whatever the outer grad mode (it is a function
@@ -349,10 +366,14 @@ class GradientMPC(ControllerBase):
 
             res, keep = solve(self._start_fn(U0, x, targets, None, per_dof), None)
             relaxed = theta is not None
-            if keep is not None and not bool(keep.all()):
-                start = self._start_fn(U0, x, targets, theta, per_dof, res.x, keep)
-                res = _merge(res, solve(start, theta, keep)[0], start[0], keep)
-                relaxed = False
+            if keep is not None:
+                keep = keep & torch.isfinite(res.value)
+                if not bool(keep.all()):
+                    held = solve(self._start_fn(U0, x, targets, theta, per_dof), theta, keep)[0]
+                    start = self._start_fn(U0, x, targets, theta, per_dof, res.x, keep)
+                    clipped = solve(start, theta, keep)[0]
+                    res = _merge(res, _cheaper(held, clipped), start[0], keep)
+                    relaxed = False
             out = self._finish_fn(canonical_strides(res.x), canonical_strides(res.grad),
                                   res.iterations, res.evaluations, x, targets, theta, per_dof,
                                   relaxed)
@@ -445,34 +466,34 @@ class GradientMPC(ControllerBase):
         self, U0: Tensor, theta: Tensor | None, per_dof: bool,
         relaxed: Tensor | None = None, keep: Tensor | None = None,
     ) -> Tensor:
-        """Candidate starts as rows ``(R, C, n)``: the warm start ``U0 (B, H, D)``, the hold
-        start ``u = 0`` (with ``hold_start``) and, with ``relaxed`` (rows ``(R, n)`` of the
-        relaxation's solution), that solution clipped onto the motor range; in the map of
-        ``theta``. Rows in ``keep (R,)`` are feasible as they are and are mapped without the
-        warm-start margin, so that the exact map gives back their increments."""
+        """Candidate starts as rows ``(R, C, n)`` in the map of ``theta``: the warm start
+        ``U0 (B, H, D)`` and the hold start ``u = 0`` (with ``hold_start``); or, with
+        ``relaxed`` (rows ``(R, n)`` of the relaxation's solution) and ``keep``, only that
+        solution clipped onto the motor range. Rows in ``keep (R,)`` are feasible as they are
+        and are mapped without the warm-start margin, so that the exact map gives back their
+        increments."""
         lim = self.limits
-        V = [inverse_reparametrize_controls(U0, lim, theta)]
-        if self.cfg.hold_start:
-            V.append(inverse_reparametrize_controls(torch.zeros_like(U0), lim, theta))
         if relaxed is not None and theta is not None and keep is not None:
             B, D = theta.shape
             P = self._from_rows(relaxed.unsqueeze(1), B, D, per_dof)[:, 0]
             U = project_controls(self._controls(P, None), lim,
                                  theta.clamp(lim.motor_min, lim.motor_max))
             as_is = keep.view(B, 1, D) if per_dof else keep.view(B, 1, 1)
-            V.append(torch.where(as_is, inverse_reparametrize_controls(U, lim, theta, 0.0),
-                                 inverse_reparametrize_controls(U, lim, theta)))
+            V = [torch.where(as_is, inverse_reparametrize_controls(U, lim, theta, 0.0),
+                             inverse_reparametrize_controls(U, lim, theta))]
+        else:
+            V = [inverse_reparametrize_controls(U0, lim, theta)]
+            if self.cfg.hold_start:
+                V.append(inverse_reparametrize_controls(torch.zeros_like(U0), lim, theta))
         return self._to_rows(running_sum(torch.stack(V, 1), 2), per_dof)
 
     @staticmethod
-    def _choice(f: Tensor, keep: Tensor | None) -> Tensor:
+    def _choice(f: Tensor) -> Tensor:
         """``(R, 1)`` index of each row's start among candidate values ``f (R, C)``: the
-        cheapest finite one (the first on ties, so a later candidate only where strictly
-        cheaper), the last one (the relaxed solution) where ``keep``."""
-        best = torch.where(torch.isfinite(f), f, torch.full_like(f, float("inf"))).argmin(-1)
-        if keep is not None:
-            best = torch.where(keep, torch.full_like(best, f.shape[1] - 1), best)
-        return best.unsqueeze(-1)
+        cheapest finite one, the first on ties (so the hold start only where strictly
+        cheaper than the warm start)."""
+        return torch.where(torch.isfinite(f), f, torch.full_like(f, float("inf"))).argmin(
+            -1, keepdim=True)
 
     def _parallel_start(
         self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
@@ -487,7 +508,7 @@ class GradientMPC(ControllerBase):
         f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
         if Xt.shape[1] == 1:
             return Xt[:, 0], f[:, 0], g[:, 0]
-        best = self._choice(f, keep)
+        best = self._choice(f)
         pick = best.unsqueeze(-1).expand(-1, 1, Xt.shape[-1])
         return (Xt.gather(1, pick).squeeze(1), f.gather(1, best).squeeze(1),
                 g.gather(1, pick).squeeze(1))
@@ -580,10 +601,10 @@ class GradientMPC(ControllerBase):
         """Start rows ``(R, n)`` of the sequential solvers: per row the candidate of
         :meth:`_start_points` that :meth:`_choice` picks. A warm start can sit in a spurious
         local minimum at the increment limit (module docstring, non-convexity) and would keep
-        the solver there step after step; holding the motor is the natural fallback (one
-        extra rollout)."""
+        the solver there step after step; holding the motor is the natural fallback (the
+        candidates in one rollout)."""
         Xt = self._start_points(U0, theta, per_dof, relaxed, keep)
-        best = self._choice(self._row_values(Xt, x, targets, theta, per_dof), keep)
+        best = self._choice(self._row_values(Xt, x, targets, theta, per_dof))
         return Xt.gather(1, best.unsqueeze(-1).expand(-1, 1, Xt.shape[-1])).squeeze(1)
 
     def _joint_cost(self, x: Tensor, U: Tensor, targets: Tensor) -> bool:

@@ -735,3 +735,55 @@ def test_one_row_at_the_motor_range_and_one_inside_each_reach_their_optimum(para
     per_row = res.extras["iterations_per_row"][0]
     assert per_row[0] > first[0] > 0 and per_row[1] == first[1] > 0
     torch.testing.assert_close(res.U[0, :, 1], relaxed.U[0, :, 1], rtol=0, atol=1e-15)
+
+
+def test_the_cheaper_of_two_exact_solves_is_taken_per_row_with_both_counts():
+    """``_cheaper`` (docs/method.md §6, motor range): per row the lower finite value, the
+    first result on ties and where the second is NaN, the iterations of both."""
+    from i2ris_torch.control.mpc import _cheaper
+    from i2ris_torch.control.optim import BatchedOptimResult
+
+    def result(values, scale):
+        v = torch.tensor(values, dtype=F64)
+        return BatchedOptimResult(scale * torch.ones(4, 3, dtype=F64), v,
+                                  -scale * torch.ones(4, 3, dtype=F64),
+                                  torch.tensor([1, 2, 3, 4]), torch.tensor([10, 20, 30, 40]))
+
+    nan = float("nan")
+    a, b = result([1.0, 2.0, nan, 5.0], 1.0), result([0.5, 2.0, 3.0, nan], 2.0)
+    out = _cheaper(a, b)
+    assert out.x[:, 0].tolist() == [2.0, 1.0, 2.0, 1.0]
+    assert out.grad[:, 0].tolist() == [-2.0, -1.0, -2.0, -1.0]
+    assert out.value.tolist() == [0.5, 2.0, 3.0, 5.0]
+    assert out.iterations.tolist() == [2, 4, 6, 8] and out.evaluations.tolist() == [20, 40, 60, 80]
+
+
+def test_a_row_that_leaves_the_motor_range_ends_no_worse_than_the_exact_map_from_its_start():
+    """The shipped identifier, near motor_max on both DoFs; yaw's relaxed solution runs past
+    the range. The exact map from that solution clipped onto the range ended at 1318.6 where
+    the exact map from the warm or hold start ends at 98.8 (a review probe of 2026-12-24):
+    the solve must end no worse than that exact-map solve, which it runs as one of its two."""
+    from i2ris_torch.control.optim import parallel_lbfgs
+    from i2ris_torch.models.rbf import RBFIdentifier
+
+    ident = RBFIdentifier.pretrained().double()
+    ident.reset(1)
+    mpc = GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).double()
+    x = torch.tensor([[4.932884443663795, 11.474797298464885]], dtype=F64)
+    target = torch.tensor([[2.68810580647758, 23.75771978967513]], dtype=F64)
+    theta = torch.tensor([[3.440968240051371, 3.366320835456505]], dtype=F64)
+    targets = mpc.expand_target(x, target)
+    relaxed = GradientMPC(ident, eager_cfg(horizon=H), paper_cost()).double()(x, target)
+    angle = theta.unsqueeze(1) + relaxed.U.cumsum(1)
+    assert (angle.amax(1) > mpc.limits.motor_max).tolist() == [[False, True]]
+    c = mpc.cfg
+    with torch.no_grad():
+        X, f, g = mpc._start_fn(mpc._nominal(x), x, targets, theta, True)
+        alone = parallel_lbfgs(lambda Xt: mpc._trial_value_and_grad(Xt, x, targets, theta, True),
+                               X, c.max_iterations, c.tolerance_grad, c.tolerance_change,
+                               c.history_size, c.max_step, start=(f, g))
+    res = mpc(x, target, theta=theta)
+    assert res.cost[0, 1] <= alone.value[1] * (1 + 1e-9), (res.cost, alone.value)
+    assert res.cost[0, 1] < 200.0  # measured 97.07 (and 98.78 for the exact map alone)
+    after = theta.unsqueeze(1) + res.U.cumsum(1)
+    assert after.max() <= mpc.limits.motor_max and res.U.abs().max() <= mpc.limits.max_increment
