@@ -135,9 +135,10 @@ def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
     from call to call on the increment-only map (``theta=None``): inductor loads the
     backward's ``k >= 1 ? .. : 0`` in a masked tail loop with all 16 lanes, and the lanes
     past the data pass through the vector ``cos`` (``docs/method.md`` §11, trap 15). The
-    rolled form has no index-conditional load. The exact motor-range map (``theta``
-    given: the second pass of a solve, module docstring) keeps ``diff``, which measured
-    bit-reproducible there.
+    rolled form has no index-conditional load. With ``theta`` (the experiments' case, on
+    the relaxation and the exact map alike, module docstring) ``diff`` is kept, which
+    measured bit-reproducible there; the rolled form took 1.11x the time per iteration of
+    ``paper.yaml``'s solves on the relaxation (B = 1, H = 20, compiled: 0.126 vs 0.114 ms).
     """
     if not by_roll:
         first = P[(slice(None),) * dim + (slice(0, 1),)]  # P[:, :1] or P[:, :, :1]
@@ -242,9 +243,12 @@ class GradientMPC(ControllerBase):
             f"tolerance_grad={c.tolerance_grad}, tolerance_change={c.tolerance_change}"
         )
 
-    def _controls(self, P: Tensor, theta: Tensor | None) -> Tensor:
-        """``U (B, H, D)`` from the optimiser's variable ``P = cumsum(V)`` (module docstring)."""
-        return reparametrize_controls(_increments(P, 1, theta is None), self.limits, theta)
+    def _controls(self, P: Tensor, theta: Tensor | None, exact: bool = True) -> Tensor:
+        """``U (B, H, D)`` from the optimiser's variable ``P = cumsum(V)`` (module docstring):
+        the exact motor-range map at ``theta``, or the relaxation (``exact`` False or no
+        ``theta``)."""
+        return reparametrize_controls(_increments(P, 1, theta is None), self.limits,
+                                      theta if exact else None)
 
     def _solve(
         self, x: Tensor, target: Tensor, generator: GeneratorLike, theta: Tensor | None
@@ -262,23 +266,22 @@ class GradientMPC(ControllerBase):
             per_dof = self.cfg.per_dof and not self._joint_cost(x, U0, targets)
             # The relaxation first, then the exact map where its solution leaves the motor
             # range (module docstring, motor range).
-            X0 = self._better_start(U0, x, targets, None, per_dof)
-            res = self._optimise(self._row_objective(x, targets, None, per_dof), X0)
+            X0 = self._better_start(U0, x, targets, theta, per_dof, False)
+            res = self._optimise(self._row_objective(x, targets, theta, per_dof, False), X0)
             relaxed = True
             if theta is not None:
                 keep = self._feasible(res.x, theta, per_dof) & torch.isfinite(res.value)
                 if not bool(keep.all()):
-                    fun = self._row_objective(x, targets, theta, per_dof)
+                    fun = self._row_objective(x, targets, theta, per_dof, True)
                     Xa = self._better_start(U0, x, targets, theta, per_dof)
-                    Xb = self._better_start(U0, x, targets, theta, per_dof, res.x, keep)
+                    Xb = self._better_start(U0, x, targets, theta, per_dof, True, res.x, keep)
                     res2 = _cheaper(self._optimise(fun, Xa, frozen=keep),
                                     self._optimise(fun, Xb, frozen=keep))
                     res = _merge(res, res2, Xb, keep)
                     relaxed = False
         with torch.no_grad():
             P = self._from_rows(res.x.unsqueeze(1), B, D, per_dof)[:, 0]
-            U = project_controls(self._controls(P, None if relaxed else theta), self.limits,
-                                 theta)
+            U = project_controls(self._controls(P, theta, not relaxed), self.limits, theta)
             _, cost, states = self.evaluate(x, U, targets)
             iters, evals = res.iterations.view(B, -1), res.evaluations.view(B, -1)
             result = ControlResult(
@@ -296,15 +299,16 @@ class GradientMPC(ControllerBase):
             return result, {"U": shift_warm_start(U)}, None
 
     def _row_objective(
-        self, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool, exact: bool
     ) -> Objective:
-        """``X (R, n) -> (f (R,), grad (R, n))`` of the rows with the map of ``theta``."""
+        """``X (R, n) -> (f (R,), grad (R, n))`` of the rows, on the exact map or the
+        relaxation (:meth:`_controls`)."""
         B, D = x.shape
         shape = (B, D, self.horizon) if per_dof else (B, self.horizon, D)
 
         def fun(X: Tensor) -> tuple[Tensor, Tensor]:
             leaf = X.detach().view(shape).requires_grad_(True)
-            f = self._objective_fn(leaf, x, targets, theta, per_dof)
+            f = self._objective_fn(leaf, x, targets, theta, per_dof, exact)
             (grad,) = torch.autograd.grad(f.sum(), leaf)
             return f.detach().reshape(-1), grad.reshape(X.shape)
 
@@ -335,23 +339,23 @@ class GradientMPC(ControllerBase):
             U0 = canonical_strides(self._nominal(x).detach().clone())
             per_dof = c.per_dof and not self._joint_cost(x, U0, targets)
 
-            def solve(start: tuple[Tensor, ...], mapped: Tensor | None,
+            def solve(start: tuple[Tensor, ...], exact: bool,
                       frozen: Tensor | None = None) -> tuple[BatchedOptimResult, Tensor | None]:
-                """L-BFGS with the map of ``mapped`` from ``start = (X, f, g)``; with
-                ``theta``, also the rows whose last iterate keeps the motor range."""
+                """L-BFGS on the exact map or the relaxation from ``start = (X, f, g)``; on the
+                relaxation with ``theta``, also the rows whose last iterate keeps the motor
+                range."""
                 flags: list[Tensor] = []
 
                 def block(state: LBFGSState) -> LBFGSState:
                     # Outputs of a graph come back with arbitrary strides on size-1 dims; a
                     # graph compiled with dynamic=False would recompile for them.
                     st = tuple(canonical_strides(t) for t in state)
-                    *new, inside = self._block_fn(*st, x, targets, mapped, per_dof,
-                                                  theta if mapped is None else None)
+                    *new, inside = self._block_fn(*st, x, targets, theta, per_dof, exact)
                     flags.append(inside)
                     return tuple(new)
 
                 def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
-                    return self._trial_value_and_grad(Xt, x, targets, mapped, per_dof)
+                    return self._trial_value_and_grad(Xt, x, targets, theta, per_dof, exact)
 
                 X, f, g = start
                 res = parallel_lbfgs(trials, X, c.max_iterations, c.tolerance_grad,
@@ -359,19 +363,19 @@ class GradientMPC(ControllerBase):
                                      c.max_step if c.max_step > 0 else None, start=(f, g),
                                      block=block, iterations_per_call=c.iterations_per_call,
                                      frozen=frozen)
-                if theta is None or mapped is not None:
+                if theta is None or exact:
                     return res, None
                 # The last block's flags are its last iterate's, which is the result.
                 return res, flags[-1] if flags else self._feasible(res.x, theta, per_dof)
 
-            res, keep = solve(self._start_fn(U0, x, targets, None, per_dof), None)
+            res, keep = solve(self._start_fn(U0, x, targets, theta, per_dof, False), False)
             relaxed = theta is not None
             if keep is not None:
                 keep = keep & torch.isfinite(res.value)
                 if not bool(keep.all()):
-                    held = solve(self._start_fn(U0, x, targets, theta, per_dof), theta, keep)[0]
-                    start = self._start_fn(U0, x, targets, theta, per_dof, res.x, keep)
-                    clipped = solve(start, theta, keep)[0]
+                    held = solve(self._start_fn(U0, x, targets, theta, per_dof), True, keep)[0]
+                    start = self._start_fn(U0, x, targets, theta, per_dof, True, res.x, keep)
+                    clipped = solve(start, True, keep)[0]
                     res = _merge(res, _cheaper(held, clipped), start[0], keep)
                     relaxed = False
             out = self._finish_fn(canonical_strides(res.x), canonical_strides(res.grad),
@@ -408,16 +412,17 @@ class GradientMPC(ControllerBase):
         every running angle ``theta + cumsum(u)`` inside the motor range."""
         lim = self.limits
         B, D = theta.shape
-        U = self._controls(self._from_rows(X.unsqueeze(1), B, D, per_dof)[:, 0], None)
+        U = self._controls(self._from_rows(X.unsqueeze(1), B, D, per_dof)[:, 0], theta, False)
         angle = theta.clamp(lim.motor_min, lim.motor_max).unsqueeze(1) + running_sum(U, 1)
         inside = ((angle >= lim.motor_min) & (angle <= lim.motor_max)).all(1)  # (B, D)
         return inside.reshape(-1) if per_dof else inside.all(-1)
 
-    def _trial_controls(self, P: Tensor, theta: Tensor | None) -> Tensor:
-        """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)``."""
+    def _trial_controls(self, P: Tensor, theta: Tensor | None, exact: bool = True) -> Tensor:
+        """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)`` (the map as
+        in :meth:`_controls`)."""
         B, T, H, D = P.shape
         V = _increments(P, 2, theta is None)
-        if theta is None:
+        if theta is None or not exact:
             return reparametrize_controls(V, self.limits, None)
         # The motor-range map runs along H per sequence: fold the trials into the batch.
         flat = reparametrize_controls(V.reshape(B * T, H, D), self.limits,
@@ -425,12 +430,13 @@ class GradientMPC(ControllerBase):
         return flat.view(B, T, H, D)
 
     def _row_values(
-        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
+        exact: bool = True,
     ) -> Tensor:
         """Objective ``(R, T)`` of every row at ``T`` trial points ``Xt (R, T, n)``."""
         B, D = x.shape
         P = self._from_rows(Xt, B, D, per_dof)
-        U = self._trial_controls(P, theta)
+        U = self._trial_controls(P, theta, exact)
         # The trials are the sample dim M of the rollout (B, M, H, D): one rollout for all.
         objective, cost, _ = self.evaluate(x, U, targets.unsqueeze(1))
         if per_dof:
@@ -438,7 +444,8 @@ class GradientMPC(ControllerBase):
         return objective
 
     def _trial_value_and_grad(
-        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, Xt: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
+        exact: bool = True,
     ) -> tuple[Tensor, Tensor]:
         """Values ``(R, T)`` and gradients ``(R, T, n)`` at trial points ``Xt (R, T, n)``.
 
@@ -451,22 +458,22 @@ class GradientMPC(ControllerBase):
             # Eager: the autograd engine costs about half of torch.func's per-op wrapping.
             with torch.enable_grad():
                 leaf = Xt.detach().requires_grad_(True)
-                f = self._row_values(leaf, x, targets, theta, per_dof)
+                f = self._row_values(leaf, x, targets, theta, per_dof, exact)
                 (grad,) = torch.autograd.grad(f.sum(), leaf)
             return f.detach(), grad
 
         def total(X: Tensor) -> tuple[Tensor, Tensor]:
-            f = self._row_values(X, x, targets, theta, per_dof)
+            f = self._row_values(X, x, targets, theta, per_dof, exact)
             return f.sum(), f
 
         grad, (_, f) = torch.func.grad_and_value(total, has_aux=True)(Xt)
         return f, grad
 
     def _start_points(
-        self, U0: Tensor, theta: Tensor | None, per_dof: bool,
+        self, U0: Tensor, theta: Tensor | None, per_dof: bool, exact: bool = True,
         relaxed: Tensor | None = None, keep: Tensor | None = None,
     ) -> Tensor:
-        """Candidate starts as rows ``(R, C, n)`` in the map of ``theta``: the warm start
+        """Candidate starts as rows ``(R, C, n)`` in the map of :meth:`_controls`: the warm start
         ``U0 (B, H, D)`` and the hold start ``u = 0`` (with ``hold_start``); or, with
         ``relaxed`` (rows ``(R, n)`` of the relaxation's solution) and ``keep``, only that
         solution clipped onto the motor range. Rows in ``keep (R,)`` are feasible as they are
@@ -476,15 +483,16 @@ class GradientMPC(ControllerBase):
         if relaxed is not None and theta is not None and keep is not None:
             B, D = theta.shape
             P = self._from_rows(relaxed.unsqueeze(1), B, D, per_dof)[:, 0]
-            U = project_controls(self._controls(P, None), lim,
+            U = project_controls(self._controls(P, theta, False), lim,
                                  theta.clamp(lim.motor_min, lim.motor_max))
             as_is = keep.view(B, 1, D) if per_dof else keep.view(B, 1, 1)
             V = [torch.where(as_is, inverse_reparametrize_controls(U, lim, theta, 0.0),
                              inverse_reparametrize_controls(U, lim, theta))]
         else:
-            V = [inverse_reparametrize_controls(U0, lim, theta)]
+            at = theta if exact else None
+            V = [inverse_reparametrize_controls(U0, lim, at)]
             if self.cfg.hold_start:
-                V.append(inverse_reparametrize_controls(torch.zeros_like(U0), lim, theta))
+                V.append(inverse_reparametrize_controls(torch.zeros_like(U0), lim, at))
         return self._to_rows(running_sum(torch.stack(V, 1), 2), per_dof)
 
     @staticmethod
@@ -497,15 +505,15 @@ class GradientMPC(ControllerBase):
 
     def _parallel_start(
         self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
-        relaxed: Tensor | None = None, keep: Tensor | None = None,
+        exact: bool = True, relaxed: Tensor | None = None, keep: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Rows ``X (R, n)`` of the start with their values ``(R,)`` and gradients ``(R, n)``.
 
         The candidates of :meth:`_start_points` are evaluated as trial points of one call;
         each row keeps the one :meth:`_choice` picks.
         """
-        Xt = self._start_points(U0, theta, per_dof, relaxed, keep)
-        f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof)
+        Xt = self._start_points(U0, theta, per_dof, exact, relaxed, keep)
+        f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof, exact)
         if Xt.shape[1] == 1:
             return Xt[:, 0], f[:, 0], g[:, 0]
         best = self._choice(f)
@@ -516,20 +524,20 @@ class GradientMPC(ControllerBase):
     def _parallel_block(
         self, X: Tensor, f: Tensor, g: Tensor, S: Tensor, Y: Tensor, rho: Tensor, h0: Tensor,
         active: Tensor, iters: Tensor, evals: Tensor, small: Tensor, x: Tensor,
-        targets: Tensor, mapped: Tensor | None, per_dof: bool, check: Tensor | None,
+        targets: Tensor, theta: Tensor | None, per_dof: bool, exact: bool,
     ) -> tuple[Tensor, ...]:
         """``cfg.iterations_per_call`` iterations of :func:`.optim.parallel_lbfgs_iterations`
-        on the state ``(X, ..., small)`` (:data:`.optim.LBFGSState`) with the map of
-        ``mapped``, followed by an ``(R,)`` bool: :meth:`_feasible` of the new ``X`` at the
-        motor angles ``check`` (the relaxation's pass), all True where ``check`` is None."""
+        on the state ``(X, ..., small)`` (:data:`.optim.LBFGSState`) on the exact map or the
+        relaxation (:meth:`_controls`), followed by an ``(R,)`` bool: on the relaxation with
+        ``theta``, :meth:`_feasible` of the new ``X``; all True otherwise."""
         c = self.cfg
 
         def trials(Xt: Tensor) -> tuple[Tensor, Tensor]:
-            return self._trial_value_and_grad(Xt, x, targets, mapped, per_dof)
+            return self._trial_value_and_grad(Xt, x, targets, theta, per_dof, exact)
 
         def values(Xt: Tensor) -> Tensor:
             # Forward only (the solve runs under no_grad; docs/method.md §6).
-            return self._row_values(Xt, x, targets, mapped, per_dof)
+            return self._row_values(Xt, x, targets, theta, per_dof, exact)
 
         state = parallel_lbfgs_iterations(
             trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
@@ -537,8 +545,8 @@ class GradientMPC(ControllerBase):
             c.max_step if c.max_step > 0 else None,
             values=values if self._values_only(x.shape[0]) else None,
         )
-        if check is not None:
-            inside = self._feasible(state[0], check, per_dof)
+        if theta is not None and not exact:
+            inside = self._feasible(state[0], theta, per_dof)
         else:
             inside = torch.ones(X.shape[0], dtype=torch.bool, device=X.device)
         return (*state, inside)
@@ -560,7 +568,7 @@ class GradientMPC(ControllerBase):
         and per-row iterations ``(B, R/B)``."""
         B, D = x.shape
         P = self._from_rows(X.unsqueeze(1), B, D, per_dof)[:, 0]
-        U = project_controls(self._controls(P, None if relaxed else theta), self.limits, theta)
+        U = project_controls(self._controls(P, theta, not relaxed), self.limits, theta)
         _, cost, states = self.evaluate(x, U, targets)
         per_row = iters.view(B, -1)
         return (U, cost, states, shift_warm_start(U), per_row.amax(1), evals.view(B, -1).amax(1),
@@ -585,26 +593,27 @@ class GradientMPC(ControllerBase):
                            c.history_size)
 
     def _objective(
-        self, leaf: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool
+        self, leaf: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
+        exact: bool = True,
     ) -> Tensor:
         """Row objectives: ``(B, D)`` per-DoF costs for ``leaf (B, D, H)`` (``per_dof``), else
         ``(B,)`` per-episode objectives for ``leaf (B, H, D)``; ``leaf`` holds ``P``."""
         P = leaf.transpose(1, 2) if per_dof else leaf  # (B, H, D)
-        objective, cost, _ = self.evaluate(x, self._controls(P, theta), targets)
+        objective, cost, _ = self.evaluate(x, self._controls(P, theta, exact), targets)
         return cost if per_dof else objective
 
     @torch.no_grad()
     def _better_start(
         self, U0: Tensor, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool,
-        relaxed: Tensor | None = None, keep: Tensor | None = None,
+        exact: bool = True, relaxed: Tensor | None = None, keep: Tensor | None = None,
     ) -> Tensor:
         """Start rows ``(R, n)`` of the sequential solvers: per row the candidate of
         :meth:`_start_points` that :meth:`_choice` picks. A warm start can sit in a spurious
         local minimum at the increment limit (module docstring, non-convexity) and would keep
         the solver there step after step; holding the motor is the natural fallback (the
         candidates in one rollout)."""
-        Xt = self._start_points(U0, theta, per_dof, relaxed, keep)
-        best = self._choice(self._row_values(Xt, x, targets, theta, per_dof))
+        Xt = self._start_points(U0, theta, per_dof, exact, relaxed, keep)
+        best = self._choice(self._row_values(Xt, x, targets, theta, per_dof, exact))
         return Xt.gather(1, best.unsqueeze(-1).expand(-1, 1, Xt.shape[-1])).squeeze(1)
 
     def _joint_cost(self, x: Tensor, U: Tensor, targets: Tensor) -> bool:

@@ -728,13 +728,14 @@ def test_one_row_at_the_motor_range_and_one_inside_each_reach_their_optimum(para
     U_ref, _ = _scipy_reference(mpc, x, targets, res.U.clone(), theta, constrained=True)
     J_ref = mpc.evaluate(x, U_ref, targets)[1]
     assert res.cost[0, 0] <= J_ref[0, 0] * (1 + 1e-6), (res.cost, J_ref)
-    # The first pass is the solve without theta (the same starts, the same map).
+    # The first pass is the solve without theta: the same starts and map (its increments
+    # written with diff instead of the rolled form: the same values, gradients to an ulp).
     relaxed = GradientMPC(plant, eager_cfg(horizon=H, parallel_line_search=parallel),
                           paper_cost()).double()(x, target)
     first = relaxed.extras["iterations_per_row"][0]
     per_row = res.extras["iterations_per_row"][0]
     assert per_row[0] > first[0] > 0 and per_row[1] == first[1] > 0
-    torch.testing.assert_close(res.U[0, :, 1], relaxed.U[0, :, 1], rtol=0, atol=1e-15)
+    torch.testing.assert_close(res.U[0, :, 1], relaxed.U[0, :, 1], rtol=0, atol=1e-12)
 
 
 def test_the_cheaper_of_two_exact_solves_is_taken_per_row_with_both_counts():
