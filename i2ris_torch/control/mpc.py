@@ -368,7 +368,7 @@ class GradientMPC(ControllerBase):
                 # The last block's flags are its last iterate's, which is the result.
                 return res, flags[-1] if flags else self._feasible(res.x, theta, per_dof)
 
-            res, keep = solve(self._start_fn(U0, x, targets, theta, per_dof, False), False)
+            res, keep = solve(self._start_fn(U0, x, targets, None, per_dof), False)
             relaxed = theta is not None
             if keep is not None:
                 keep = keep & torch.isfinite(res.value)
@@ -513,7 +513,10 @@ class GradientMPC(ControllerBase):
         each row keeps the one :meth:`_choice` picks.
         """
         Xt = self._start_points(U0, theta, per_dof, exact, relaxed, keep)
-        f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof, exact)
+        # The relaxation's start is evaluated as without theta, with the rolled increments
+        # (the same values): a start graph on the relaxation with diff changed tuned.yaml's
+        # MPC rows between runs (docs/method.md §11, trap 15); its blocks keep diff.
+        f, g = self._trial_value_and_grad(Xt, x, targets, theta if exact else None, per_dof)
         if Xt.shape[1] == 1:
             return Xt[:, 0], f[:, 0], g[:, 0]
         best = self._choice(f)
