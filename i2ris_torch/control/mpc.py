@@ -135,10 +135,12 @@ def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
     from call to call on the increment-only map (``theta=None``): inductor loads the
     backward's ``k >= 1 ? .. : 0`` in a masked tail loop with all 16 lanes, and the lanes
     past the data pass through the vector ``cos`` (``docs/method.md`` §11, trap 15). The
-    rolled form has no index-conditional load. With ``theta`` (the experiments' case, on
-    the relaxation and the exact map alike, module docstring) ``diff`` is kept, which
-    measured bit-reproducible there; the rolled form took 1.11x the time per iteration of
-    ``paper.yaml``'s solves on the relaxation (B = 1, H = 20, compiled: 0.126 vs 0.114 ms).
+    rolled form has no index-conditional load. With ``theta`` (the experiments' case) the
+    iteration blocks, on the relaxation and the exact map alike (module docstring), and the
+    exact map's start keep ``diff``, which measured bit-reproducible there; the rolled form
+    took 1.11x the time per iteration of ``paper.yaml``'s solves on the relaxation (B = 1,
+    H = 20, compiled: 0.126 vs 0.114 ms). The relaxation's start is the start without
+    ``theta`` (rolled): a start on the relaxation with ``diff`` was not reproducible.
     """
     if not by_roll:
         first = P[(slice(None),) * dim + (slice(0, 1),)]  # P[:, :1] or P[:, :, :1]
