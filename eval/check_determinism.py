@@ -20,7 +20,11 @@ the distinct results bit for bit. A deterministic graph gives 1. Cases:
   angle ``theta`` (the exact map, what the experiments run) and without it (the
   increment-only map ``u = a·sin(v)``);
 * ``mpc_solve``: a whole compiled solve (start, iteration blocks, finish) from the same
-  reset state, with and without ``theta``;
+  reset state, with and without ``theta``; and with ``theta`` at the edges of the motor
+  range (every other episode 0.02 rad inside ``motor_max``, the others inside
+  ``motor_min``), where the relaxation's solution leaves the range and the exact map's two
+  further starts and their blocks run (docs/method.md §6, motor range; the table says in
+  how many calls they ran);
 * ``mppi_step``: one compiled MPPI step from the same reset state and generator seed, with
   ``--config``'s MPPI settings (the paper preset without it).
 
@@ -101,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from i2ris_torch.config import ConfigError, MPCConfig, MPPIConfig, load_config
+    from i2ris_torch.control import mpc as mpc_module
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC, _increments
     from i2ris_torch.control.mppi import MPPI
@@ -173,13 +178,32 @@ def main(argv: list[str] | None = None) -> int:
             rows.append({"case": "mpc_start", "setting": label,
                          "distinct": distinct(start, args.calls)})
         target = x + 1.0
-        for label, th in (("theta given", theta), ("theta=None", None)):
-            def solve(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
-                mpc.reset(B)  # the same warm start at every call
-                return mpc(padded(x, 1e6 * (i % 2)), padded(target, 1e6 * (i % 2)),
-                           theta=th).U
-            rows.append({"case": "mpc_solve", "setting": label,
-                         "distinct": distinct(solve, args.calls)})
+        lim = mpc.limits
+        edge = torch.where(torch.arange(B).unsqueeze(1) % 2 == 0,
+                           torch.full((B, 2), lim.motor_max - 0.02),
+                           torch.full((B, 2), lim.motor_min + 0.02))
+        passes = []
+        merge = mpc_module._merge
+
+        def counted(*a: object, **k: object) -> object:
+            passes.append(1)  # the exact map's passes ran in this call
+            return merge(*a, **k)
+
+        mpc_module._merge = counted
+        try:
+            for label, th in (("theta given", theta), ("theta=None", None),
+                              ("theta at the range's edges", edge)):
+                passes.clear()
+
+                def solve(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
+                    mpc.reset(B)  # the same warm start at every call
+                    return mpc(padded(x, 1e6 * (i % 2)), padded(target, 1e6 * (i % 2)),
+                               theta=th).U
+                rows.append({"case": "mpc_solve", "setting": label,
+                             "distinct": distinct(solve, args.calls),
+                             "exact_passes_in": len(passes)})
+        finally:
+            mpc_module._merge = merge
         if args.processes:
             child = [sys.executable, str(Path(__file__).resolve()), "--batch", str(B),
                      "--horizon", str(H), "--trial-gradients", args.trial_gradients,
@@ -207,9 +231,11 @@ def main(argv: list[str] | None = None) -> int:
                                     f"H = {mppi_cfg.horizon}",
                          "distinct": distinct(step, args.calls)})
 
-    lines = ["| case | setting | distinct results |", "|---|---|---|"]
+    lines = ["| case | setting | distinct results | exact-map passes ran in |",
+             "|---|---|---|---|"]
     lines += [f"| {r['case']} | {r['setting']} | {r['distinct']} of "
-              f"{r.get('of', f'{args.calls} calls')} |" for r in rows]
+              f"{r.get('of', f'{args.calls} calls')} | "
+              f"{'' if 'exact_passes_in' not in r else r['exact_passes_in']} |" for r in rows]
     table = "\n".join(lines)
     print(f"B = {B}, H = {H}, N = {ident.num_basis} basis functions, MPC trial_gradients "
           f"{args.trial_gradients}, float32, "

@@ -103,6 +103,11 @@ def rollout(dynamics: Callable[[Tensor, Tensor], Tensor], x: Tensor, U: Tensor, 
             )
         if k == 0 and not nxt.is_floating_point():
             raise TypeError(f"dynamics(x, u) must return floating-point states, got {nxt.dtype}")
+        if k == 0 and nxt.dtype != xk.dtype:
+            # Another dtype would pass silently into the costs and the returned controls (a
+            # float64 model under a float32 controller gave float64 u); static under compile.
+            raise TypeError(f"dynamics(x, u) must return states in x's dtype {xk.dtype}, got "
+                            f"{nxt.dtype} (convert the model, e.g. model.to({xk.dtype}))")
         states.append(nxt)
         xk = nxt
     if samples_innermost and U.ndim == 4:

@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch import nn
 
-from i2ris_torch.config import ControlLimits, MPPIConfig
+from i2ris_torch.config import ControlLimits, MPCConfig, MPPIConfig
 from i2ris_torch.control.base import (
     ControllerBase,
     finite_flags,
@@ -214,6 +214,24 @@ def test_rollout_rejects_dynamics_of_the_wrong_shape():
         rollout(lambda x, u: (x + u,), torch.zeros(2, D), torch.zeros(2, H, D))
     with pytest.raises(TypeError, match="must return floating-point states, got torch.int64"):
         rollout(lambda x, u: (x + u).long(), torch.zeros(2, D), torch.zeros(2, H, D))
+    with pytest.raises(TypeError, match="in x's dtype torch.float32, got torch.float64"):
+        rollout(lambda x, u: (x + u).double(), torch.zeros(2, D), torch.zeros(2, H, D))
+
+
+@pytest.mark.parametrize("kind", ["mppi", "mpc"])
+def test_a_float64_model_under_float32_inputs_is_refused_not_passed_on(kind):
+    """A user's model that returns float64 for float32 inputs gave float64 controls; both
+    controllers now refuse it with the dtype named."""
+    class Float64Model(torch.nn.Module):
+        def forward(self, x, u):
+            return (x + u).double()
+
+    ctrl = (MPPI(Float64Model(), MPPIConfig(num_samples=4, horizon=3,
+                                                         compile=False)) if kind == "mppi"
+            else GradientMPC(Float64Model(), MPCConfig(horizon=3, compile=False)))
+    ctrl.reset(1)
+    with pytest.raises(TypeError, match="in x's dtype torch.float32, got torch.float64"):
+        ctrl(torch.zeros(1, D), torch.ones(1, D), generator=torch.Generator().manual_seed(0))
 
 
 def test_quadratic_cost_rejects_mismatched_horizons_and_integer_inputs():
