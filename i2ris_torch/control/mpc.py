@@ -173,11 +173,15 @@ class GradientMPC(ControllerBase):
     episode's rows, each row's count summed over the passes of a solve with ``theta``),
     ``grad_norm (B,)`` (Euclidean norm of the gradient with respect to the optimiser's
     variable ``P``, which is 0 at the optimum even where a limit is active; with ``theta``, of
-    each row in the map its result came from) and
-    ``extras["function_evaluations"] (B,)``. The model is never changed: gradients are taken
-    with ``torch.autograd.grad`` with respect to the decision variable only, so no ``.grad``
-    is written to the model's parameters and no graph outlives a call. Works under an outer
-    ``torch.no_grad()`` or ``torch.inference_mode()``; returned tensors are detached.
+    each row in the map its result came from), ``extras["function_evaluations"] (B,)``,
+    ``extras["iterations_per_row"]`` and ``extras["exact_map_rows"]``, both ``(B, D)`` per
+    (episode, DoF) row or ``(B, 1)`` for a joint cost: each row's iterations and whether its
+    relaxed solution left the motor range (or was not finite), so that it was solved again
+    with the exact map (always False without ``theta``). The model is never changed:
+    gradients are taken with ``torch.autograd.grad`` with respect to the decision variable
+    only, so no ``.grad`` is written to the model's parameters and no graph outlives a call.
+    Works under an outer ``torch.no_grad()`` or ``torch.inference_mode()``; returned tensors
+    are detached.
     Where the model or the cost is NaN or inf at every point a solver tries, that problem
     keeps its start sequence (the shifted warm start, or hold) and its ``cost`` is NaN:
     nothing raises mid-run and no NaN control is returned, like MPPI's ``all_invalid``
@@ -271,8 +275,10 @@ class GradientMPC(ControllerBase):
             X0 = self._better_start(U0, x, targets, theta, per_dof, False)
             res = self._optimise(self._row_objective(x, targets, theta, per_dof, False), X0)
             relaxed = True
+            exact_rows = torch.zeros(res.value.shape, dtype=torch.bool, device=x.device)
             if theta is not None:
                 keep = self._feasible(res.x, theta, per_dof) & torch.isfinite(res.value)
+                exact_rows = ~keep
                 if not bool(keep.all()):
                     fun = self._row_objective(x, targets, theta, per_dof, True)
                     Xa = self._better_start(U0, x, targets, theta, per_dof)
@@ -296,6 +302,7 @@ class GradientMPC(ControllerBase):
                 extras={
                     "function_evaluations": evals.amax(1),
                     "iterations_per_row": iters,
+                    "exact_map_rows": exact_rows.view(iters.shape),
                 },
             )
             return result, {"U": shift_warm_start(U)}, None
@@ -372,8 +379,10 @@ class GradientMPC(ControllerBase):
 
             res, keep = solve(self._start_fn(U0, x, targets, None, per_dof), False)
             relaxed = theta is not None
+            exact_rows = torch.zeros(res.value.shape, dtype=torch.bool, device=x.device)
             if keep is not None:
                 keep = keep & torch.isfinite(res.value)
+                exact_rows = ~keep
                 if not bool(keep.all()):
                     held = solve(self._start_fn(U0, x, targets, theta, per_dof), True, keep)[0]
                     start = self._start_fn(U0, x, targets, theta, per_dof, True, res.x, keep)
@@ -391,7 +400,8 @@ class GradientMPC(ControllerBase):
             predicted=states,
             iterations=iters,
             grad_norm=grad_norm,
-            extras={"function_evaluations": evals, "iterations_per_row": per_row},
+            extras={"function_evaluations": evals, "iterations_per_row": per_row,
+                    "exact_map_rows": exact_rows.view(per_row.shape)},
         )
         return result, {"U": warm}, None
 

@@ -735,6 +735,9 @@ def test_one_row_at_the_motor_range_and_one_inside_each_reach_their_optimum(para
     first = relaxed.extras["iterations_per_row"][0]
     per_row = res.extras["iterations_per_row"][0]
     assert per_row[0] > first[0] > 0 and per_row[1] == first[1] > 0
+    # Which rows the exact map solved again: DoF 0 only; none without theta.
+    assert res.extras["exact_map_rows"].tolist() == [[True, False]]
+    assert relaxed.extras["exact_map_rows"].tolist() == [[False, False]]
     torch.testing.assert_close(res.U[0, :, 1], relaxed.U[0, :, 1], rtol=0, atol=1e-12)
 
 
