@@ -105,7 +105,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from i2ris_torch.config import ConfigError, MPCConfig, MPPIConfig, load_config
-    from i2ris_torch.control import mpc as mpc_module
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC, _increments
     from i2ris_torch.control.mppi import MPPI
@@ -182,28 +181,19 @@ def main(argv: list[str] | None = None) -> int:
         edge = torch.where(torch.arange(B).unsqueeze(1) % 2 == 0,
                            torch.full((B, 2), lim.motor_max - 0.02),
                            torch.full((B, 2), lim.motor_min + 0.02))
-        passes = []
-        merge = mpc_module._merge
+        for label, th in (("theta given", theta), ("theta=None", None),
+                          ("theta at the range's edges", edge)):
+            passes = []
 
-        def counted(*a: object, **k: object) -> object:
-            passes.append(1)  # the exact map's passes ran in this call
-            return merge(*a, **k)
-
-        mpc_module._merge = counted
-        try:
-            for label, th in (("theta given", theta), ("theta=None", None),
-                              ("theta at the range's edges", edge)):
-                passes.clear()
-
-                def solve(i: int, th: torch.Tensor | None = th) -> torch.Tensor:
-                    mpc.reset(B)  # the same warm start at every call
-                    return mpc(padded(x, 1e6 * (i % 2)), padded(target, 1e6 * (i % 2)),
-                               theta=th).U
-                rows.append({"case": "mpc_solve", "setting": label,
-                             "distinct": distinct(solve, args.calls),
-                             "exact_passes_in": len(passes)})
-        finally:
-            mpc_module._merge = merge
+            def solve(i: int, th: torch.Tensor | None = th,
+                      passes: list[bool] = passes) -> torch.Tensor:
+                mpc.reset(B)  # the same warm start at every call
+                res = mpc(padded(x, 1e6 * (i % 2)), padded(target, 1e6 * (i % 2)), theta=th)
+                passes.append(bool(res.extras["exact_map_rows"].any()))  # exact passes ran
+                return res.U
+            rows.append({"case": "mpc_solve", "setting": label,
+                         "distinct": distinct(solve, args.calls),
+                         "exact_passes_in": sum(passes)})
         if args.processes:
             child = [sys.executable, str(Path(__file__).resolve()), "--batch", str(B),
                      "--horizon", str(H), "--trial-gradients", args.trial_gradients,

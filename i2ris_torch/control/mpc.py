@@ -127,6 +127,15 @@ def _merge(first: BatchedOptimResult, second: BatchedOptimResult, start: Tensor,
     )
 
 
+def _exact_rows(keep: Tensor | None, per_row: Tensor) -> Tensor:
+    """``extras["exact_map_rows"]`` in the shape of ``per_row`` (``(B, D)`` or ``(B, 1)``):
+    the rows not in ``keep (R,)``, which the exact map solved again; none without ``theta``
+    (``keep`` None)."""
+    if keep is None:
+        return torch.zeros(per_row.shape, dtype=torch.bool, device=per_row.device)
+    return (~keep).view(per_row.shape)
+
+
 def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
     """``V = diff(P)`` along ``dim`` with ``V_0 = P_0`` (the inverse of ``cumsum``).
 
@@ -275,10 +284,9 @@ class GradientMPC(ControllerBase):
             X0 = self._better_start(U0, x, targets, theta, per_dof, False)
             res = self._optimise(self._row_objective(x, targets, theta, per_dof, False), X0)
             relaxed = True
-            exact_rows = torch.zeros(res.value.shape, dtype=torch.bool, device=x.device)
+            keep = None
             if theta is not None:
                 keep = self._feasible(res.x, theta, per_dof) & torch.isfinite(res.value)
-                exact_rows = ~keep
                 if not bool(keep.all()):
                     fun = self._row_objective(x, targets, theta, per_dof, True)
                     Xa = self._better_start(U0, x, targets, theta, per_dof)
@@ -302,7 +310,7 @@ class GradientMPC(ControllerBase):
                 extras={
                     "function_evaluations": evals.amax(1),
                     "iterations_per_row": iters,
-                    "exact_map_rows": exact_rows.view(iters.shape),
+                    "exact_map_rows": _exact_rows(keep, iters),
                 },
             )
             return result, {"U": shift_warm_start(U)}, None
@@ -379,10 +387,8 @@ class GradientMPC(ControllerBase):
 
             res, keep = solve(self._start_fn(U0, x, targets, None, per_dof), False)
             relaxed = theta is not None
-            exact_rows = torch.zeros(res.value.shape, dtype=torch.bool, device=x.device)
             if keep is not None:
                 keep = keep & torch.isfinite(res.value)
-                exact_rows = ~keep
                 if not bool(keep.all()):
                     held = solve(self._start_fn(U0, x, targets, theta, per_dof), True, keep)[0]
                     start = self._start_fn(U0, x, targets, theta, per_dof, True, res.x, keep)
@@ -401,7 +407,7 @@ class GradientMPC(ControllerBase):
             iterations=iters,
             grad_norm=grad_norm,
             extras={"function_evaluations": evals, "iterations_per_row": per_row,
-                    "exact_map_rows": exact_rows.view(per_row.shape)},
+                    "exact_map_rows": _exact_rows(keep, per_row)},
         )
         return result, {"U": warm}, None
 
