@@ -22,6 +22,7 @@ import importlib
 import inspect
 import io
 import json
+import operator
 import os
 import platform
 import sys
@@ -410,6 +411,102 @@ def _code_digest(code: types.CodeType) -> str:
     return h.hexdigest()[:16]
 
 
+#: How deep :func:`_method_pins` follows attributes from an argument or closure variable.
+_METHOD_PIN_DEPTH = 6
+#: How many objects it looks at before it gives up (the trace is then not kept on disk).
+_METHOD_PIN_OBJECTS = 20000
+#: ``nn.Module`` internals that hold no user objects (parameters, buffers and hooks).
+_MODULE_INTERNALS = frozenset({"_parameters", "_buffers", "_non_persistent_buffers_set",
+                               "_backward_pre_hooks", "_backward_hooks", "_forward_hooks",
+                               "_forward_hooks_with_kwargs", "_forward_hooks_always_called",
+                               "_forward_pre_hooks", "_forward_pre_hooks_with_kwargs",
+                               "_state_dict_hooks", "_state_dict_pre_hooks",
+                               "_load_state_dict_pre_hooks", "_load_state_dict_post_hooks",
+                               "_is_full_backward_hook", "training"})
+
+
+def _method_pins(roots: Mapping[str, Any], inlined: Any) -> tuple[list[Pin], bool]:
+    """Per-call pins on the methods of a user's classes that a trace inlined.
+
+    Dynamo's guard on which function a method name resolves to (``type(model).forward``)
+    does not serialise, and the source pins compare a module's text, which is the same when
+    a class's method is assigned at run time (``Model.forward = f2 if flag else f1``): a
+    kept trace of ``f1`` then ran for ``f2``, in the same process and in later ones. So for
+    every object reachable from the call's arguments and the traced function's closure
+    (``roots``: expression -> value; items of tuples, lists and dicts, a bound method's
+    object, a module's submodules and attributes) whose class is a user's (not torch's, the
+    package's or the standard library's), each attribute of its class and base classes that
+    is a function whose code the trace inlined (``inlined``: code objects) is pinned as
+    ``type(obj).__mro__[i].name``, checked on every call (by identity; by fingerprint when
+    the object is another one). Returns the pins and whether every reachable object was
+    looked at (at most :data:`_METHOD_PIN_OBJECTS`, :data:`_METHOD_PIN_DEPTH` deep).
+    """
+    pins: list[Pin] = []
+    visited: set[int] = set()
+    complete = [True]
+
+    def class_pins(obj: Any, expr: str) -> None:
+        for i, cls in enumerate(type(obj).__mro__):
+            if _own_module(str(getattr(cls, "__module__", ""))):
+                continue
+            for name, attr in vars(cls).items():
+                func = attr.__func__ if isinstance(attr, (staticmethod, classmethod)) else attr
+                if (not name.isidentifier() or not isinstance(func, types.FunctionType)
+                        or func.__code__ not in inlined):
+                    continue
+                at = f"type({expr}).__mro__[{i}].{name}"
+                if isinstance(attr, classmethod):
+                    at += ".__func__"  # a bound method is a new object at every access
+                fp = _fingerprint(func)
+                if fp is not None:
+                    pins.append((at, fp, True))
+
+    def visit(value: Any, expr: str, depth: int) -> None:
+        if depth > _METHOD_PIN_DEPTH or id(value) in visited:
+            return
+        if isinstance(value, (Tensor, *_PLAIN_TYPES, types.FunctionType, type,
+                              types.ModuleType, enum.Enum)):
+            return
+        if len(visited) >= _METHOD_PIN_OBJECTS:
+            complete[0] = False
+            return
+        visited.add(id(value))
+        if isinstance(value, (tuple, list)):
+            for i, item in enumerate(value):
+                visit(item, f"{expr}[{i}]", depth + 1)
+            return
+        if isinstance(value, dict):
+            for key, item in value.items():
+                if isinstance(key, (str, int)):
+                    visit(item, f"{expr}[{key!r}]", depth + 1)
+            return
+        if isinstance(value, types.MethodType):
+            visit(value.__self__, f"{expr}.__self__", depth + 1)
+            return
+        owner = str(type(value).__module__).partition(".")[0]
+        user = not _own_module(owner)
+        if user:
+            class_pins(value, expr)
+        if isinstance(value, nn.Module):
+            for name, sub in value._modules.items():
+                if sub is not None:
+                    visit(sub, f"{expr}._modules[{name!r}]", depth + 1)
+        elif not user:
+            return  # torch's, the standard library's or the package's own objects
+        if owner == "torch" or owner in sys.stdlib_module_names:
+            return  # a torch container module: its submodules only
+        attrs = getattr(value, "__dict__", None)
+        if isinstance(attrs, dict):
+            for name, item in attrs.items():
+                if (isinstance(name, str) and name.isidentifier()
+                        and name not in _MODULE_INTERNALS and name != "_modules"):
+                    visit(item, f"{expr}.{name}", depth + 1)
+
+    for expr, value in roots.items():
+        visit(value, expr, 0)
+    return list(dict.fromkeys(pins)), complete[0]
+
+
 class _Scope:
     """The ``G`` of a guard's expression: the traced function's globals, where Dynamo puts its
     module aliases (``__import_mymodel``); an alias not there (a trace loaded in another
@@ -569,9 +666,17 @@ class _Entry:
         # What the trace read that its guards do not check after a load (_filter_guards).
         self.pins = list(pins)
         self.scope = _Scope(scope)
-        # The per-call pins as one expression, and the objects it must give (set by bind()).
+        # The per-call pins as one function of the call's arguments (the closure bound as
+        # defaults: an eval with fresh dicts per call cost ~1 us), and the objects it must
+        # give (set by bind()).
         every = [e for e, _, live in self.pins if live]
-        self.live: Any = compile(f"({', '.join(every)},)", "<guards>", "eval") if every else None
+        self.live: Callable[[tuple[Any, ...]], tuple[Any, ...]] | None = None
+        if every:
+            names = [n for n in closure if n.isidentifier() and n != "args"]
+            params = "".join(f", {n}=__closure[{n!r}]" for n in names)
+            self.live = eval(  # noqa: S307 - Dynamo's guard expressions, as in _eval
+                f"lambda args{params}: ({', '.join(every)},)",
+                {"G": self.scope, "__builtins__": builtins, "__closure": closure})
         self.live_values: tuple[Any, ...] = ()
         self.live_fingerprints = [fp for _, fp, live in self.pins if live]
         manager = aot._artifacts.guard_manager
@@ -591,10 +696,10 @@ class _Entry:
         if self.live is None:
             return True
         try:  # the same objects as when traced or loaded: identity
-            now = _eval(self.live, self.scope, local)
+            now = self.live(args)
         except Exception:  # noqa: BLE001 - what the trace read is gone
             return False
-        if all(a is b for a, b in zip(now, self.live_values, strict=True)):
+        if len(now) == len(self.live_values) and all(map(operator.is_, now, self.live_values)):
             return True
         # Another object (a model built again each step): the same fingerprint (a function
         # of the same code; its closure's values are guarded on their own) is the same read.
@@ -611,8 +716,7 @@ class _Entry:
         """Take the per-call pins' objects from ``args`` (after :meth:`holding` said they
         have their traced fingerprints)."""
         if self.live is not None:
-            self.live_values = tuple(_eval(self.live, self.scope,
-                                           {**self.closure, "args": args}))
+            self.live_values = tuple(self.live(args))
 
 
 def _inductor_settings() -> str:
@@ -851,7 +955,12 @@ class Precompiled:
         if add_code is None:
             unchecked.append("inlined sources")
         unchecked.extend(f"source of {c.co_qualname}" for c, has in seen.items() if not has)
-        pins = list(dict.fromkeys(reads.pins))
+        # The methods of a user's classes that the trace inlined (_method_pins).
+        roots = {**{k: v for k, v in self._closure.items() if k.isidentifier()}, "args": args}
+        methods, complete = _method_pins(roots, seen)
+        if not complete:
+            unchecked.append("too many objects to look up their methods")
+        pins = list(dict.fromkeys(reads.pins + methods))
         entry: _Entry | None
         try:
             entry = _Entry(aot, self._closure, self.own.__globals__, pins=pins)

@@ -277,10 +277,104 @@ def test_an_ordinary_model_keeps_its_trace(cache):
     first = CompiledFunction(call, "Toy")
     torch.testing.assert_close(first(m, x), call(m, x))
     (entry,) = _pre(first).entries
-    assert entry.keep and not entry.live  # nothing checked per call
+    # Checked per call: only which function ``Ordinary.forward`` is (by identity).
+    assert entry.keep and [p[0] for p in entry.pins if p[2]] == ["type(args[0]).__mro__[0].forward"]
     second = CompiledFunction(call, "Toy")
     torch.testing.assert_close(second(m, x), call(m, x))
     assert (_pre(second).traced, _pre(second).loaded) == (0, 1)
+
+
+def scale_two(self: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    return 2.0 * x
+
+
+def scale_five(self: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    return 5.0 * x
+
+
+class Assigned(nn.Module):
+    """A model whose method is chosen at run time (``Assigned.forward = f if flag else g``)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x)
+
+    def body(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+
+class Derived(Assigned):
+    """Reaches the base class's ``body`` through ``super()``: not what ``type(m).body`` is."""
+
+    def body(self, x: torch.Tensor) -> torch.Tensor:
+        return super().body(x) + 1.0
+
+
+@pytest.mark.parametrize("model,owner,name", [
+    (Assigned, Assigned, "forward"),
+    (Assigned, Assigned, "body"),
+    (Derived, Assigned, "body"),
+])
+def test_a_method_assigned_at_run_time_is_never_taken_from_another_trace(
+        cache, monkeypatch, model, owner, name):
+    """The module's source is the same whichever function a class's method names, and torch
+    drops the guard on it from ahead-of-time traces: a kept trace of one function ran for
+    the other, in the same process and in later ones (here: a new instance, as in a new
+    process, and the kept file). The methods of a user's classes that a trace inlined are
+    pinned and checked on every call."""
+    x = torch.full((3,), 0.5)
+    m = model()
+    fn = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(fn(m, x), call(m, x), rtol=0, atol=0)
+    monkeypatch.setattr(owner, name, scale_two)
+    torch.testing.assert_close(fn(m, x), call(m, x), rtol=0, atol=0)  # the same instance
+    assert _pre(fn).traced == 2
+    monkeypatch.setattr(owner, name, scale_five)
+    fresh = CompiledFunction(call, "Toy")  # as in a new process: the kept trace is two's
+    torch.testing.assert_close(fresh(m, x), call(m, x), rtol=0, atol=0)
+    assert (_pre(fresh).traced, _pre(fresh).loaded) == (1, 0)
+    again = CompiledFunction(call, "Toy")  # now five's, loaded
+    torch.testing.assert_close(again(m, x), call(m, x), rtol=0, atol=0)
+    assert (_pre(again).traced, _pre(again).loaded) == (0, 1)
+
+
+class Thing:
+    """A user's plain object that a model holds many of."""
+
+
+class Hoarder(nn.Module):
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.things = [Thing() for _ in range(n)]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return 2.0 * x
+
+
+def test_a_model_with_too_many_objects_to_look_up_is_not_kept(cache, monkeypatch):
+    """Past the lookup's object budget a method could go unpinned: the trace is used in its
+    process only, never kept on disk; below it, kept."""
+    monkeypatch.setattr(compiled, "_METHOD_PIN_OBJECTS", 100)
+    x = torch.ones(3)
+    small = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(small(Hoarder(10), x), 2.0 * x)
+    assert _pre(small).entries[0].keep
+    big = CompiledFunction(call, "Big")
+    torch.testing.assert_close(big(Hoarder(200), x), 2.0 * x)
+    assert not _pre(big).entries[0].keep and not list(cache.glob("Big-*.bin"))
+
+
+def test_the_shipped_identifier_step_checks_nothing_per_call(cache):
+    """The package's own classes are pinned by the package's sources (every kept trace's
+    key), not per call: the shipped model's MPPI step carries no per-call check."""
+    from i2ris_torch.config import MPPIConfig
+    from i2ris_torch.control.mppi import MPPI
+    from i2ris_torch.models.rbf import RBFIdentifier
+
+    ident = RBFIdentifier.pretrained()
+    ctrl = MPPI(ident, MPPIConfig(num_samples=8, horizon=3))
+    ctrl(torch.zeros(1, 2), torch.ones(1, 2), generator=torch.Generator().manual_seed(0))
+    (entry,) = _pre(ctrl._step).entries
+    assert entry.live is None
 
 
 def test_a_user_global_without_a_fingerprint_is_never_kept(cache, monkeypatch):
