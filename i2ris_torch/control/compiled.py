@@ -309,6 +309,7 @@ def _describe(value: Any) -> str:
         parts = [type(value).__module__, type(value).__qualname__, str(value.training)]
         for name, t in [*value.named_parameters(), *value.named_buffers()]:
             parts.append(f"{name}:{_describe(t)}")
+        parts += _hooks(value)
         return "M(" + ",".join(parts) + ")"
     if isinstance(value, types.MethodType):
         return f"B({value.__func__.__qualname__},{_describe(value.__self__)})"
@@ -319,6 +320,37 @@ def _describe(value: Any) -> str:
     if isinstance(value, dict):
         return "{" + ",".join(f"{k!r}:{_describe(v)}" for k, v in sorted(value.items())) + "}"
     return repr(value)
+
+
+#: A module's hook dictionaries (torch's default ``skip_nnmodule_hook_guards`` installs no
+#: guard on them: a trace made without a hook ran without it where one had been added).
+_HOOK_DICTS = ("_forward_pre_hooks", "_forward_hooks", "_backward_pre_hooks", "_backward_hooks")
+#: The same for every module (``torch.nn.modules.module.register_module_forward_hook`` etc.).
+_GLOBAL_HOOK_DICTS = ("_global_forward_pre_hooks", "_global_forward_hooks",
+                      "_global_backward_pre_hooks", "_global_backward_hooks")
+
+
+def _hook_names(hooks: Any) -> str:
+    return "[" + ";".join(str(_fingerprint(h) or type(h).__qualname__)
+                          for h in getattr(hooks, "values", dict)()) + "]"
+
+
+def _hooks(module: nn.Module) -> list[str]:
+    """What :func:`_describe` adds for the hooks of ``module`` and its submodules, and the
+    global module hooks: nothing where there are none (the key is then as before)."""
+    from torch.nn.modules import module as module_mod
+
+    out = []
+    for name, sub in module.named_modules():
+        for attr in _HOOK_DICTS:
+            hooks = getattr(sub, attr, None)
+            if hooks:
+                out.append(f"hook:{name}.{attr}{_hook_names(hooks)}")
+    for attr in _GLOBAL_HOOK_DICTS:
+        hooks = getattr(module_mod, attr, None)
+        if hooks:
+            out.append(f"hook:*.{attr}{_hook_names(hooks)}")
+    return out
 
 
 def _sources_unchanged(sources: Any) -> bool:
@@ -462,15 +494,23 @@ def _method_pins(roots: Mapping[str, Any], inlined: Any) -> tuple[list[Pin], boo
                     pins.append((at, fp, True))
 
     def visit(value: Any, expr: str, depth: int) -> None:
-        if depth > _METHOD_PIN_DEPTH or id(value) in visited:
+        if isinstance(value, (Tensor, *_PLAIN_TYPES, type, types.ModuleType, enum.Enum)):
             return
-        if isinstance(value, (Tensor, *_PLAIN_TYPES, types.FunctionType, type,
-                              types.ModuleType, enum.Enum)):
+        if id(value) in visited:
             return
-        if len(visited) >= _METHOD_PIN_OBJECTS:
+        if depth > _METHOD_PIN_DEPTH or len(visited) >= _METHOD_PIN_OBJECTS:
             complete[0] = False
             return
         visited.add(id(value))
+        if isinstance(value, types.FunctionType):
+            # A held function's closure can hold a user's object (a helper it calls).
+            for i, cell in enumerate(value.__closure__ or ()):
+                try:
+                    item = cell.cell_contents
+                except ValueError:  # an empty cell
+                    continue
+                visit(item, f"{expr}.__closure__[{i}].cell_contents", depth + 1)
+            return
         if isinstance(value, (tuple, list)):
             for i, item in enumerate(value):
                 visit(item, f"{expr}[{i}]", depth + 1)
@@ -500,6 +540,15 @@ def _method_pins(roots: Mapping[str, Any], inlined: Any) -> tuple[list[Pin], boo
             for name, item in attrs.items():
                 if (isinstance(name, str) and name.isidentifier()
                         and name not in _MODULE_INTERNALS and name != "_modules"):
+                    visit(item, f"{expr}.{name}", depth + 1)
+        for cls in type(value).__mro__:  # attributes kept in __slots__
+            slots = vars(cls).get("__slots__", ())
+            for name in (slots,) if isinstance(slots, str) else slots:
+                if isinstance(name, str) and name.isidentifier() and name != "__dict__":
+                    try:
+                        item = getattr(value, name)
+                    except AttributeError:  # an empty slot
+                        continue
                     visit(item, f"{expr}.{name}", depth + 1)
 
     for expr, value in roots.items():
@@ -587,11 +636,15 @@ def _filter_entry(scope: Mapping[str, Any], e: Any, reads: _Reads) -> bool:
             reads.pins.append((e.name, fp, False))
         elif (fp is not None and not kept and not e.name.isidentifier()
               and fp.startswith(("code:", "enum:"))
-              and not _own_module(str(getattr(e.value, "__module__", None)
-                                      or type(e.value).__module__))):
-            # Dropped by torch: a user's enum member, function or class held by an argument
-            # or its class (``self.mode = Mode.A``, ``self.act = f``, ``ACT = torch.tanh``);
-            # not the traced function's closure itself (``fn``, fixed for the instance).
+              and str(getattr(e.value, "__module__", None) or type(e.value).__module__)
+              .partition(".")[0] != __name__.partition(".")[0]):
+            # Dropped by torch: an enum member, function or class held by an argument or its
+            # class (``self.mode = Mode.A``, ``self.act = f``, ``ACT = torch.tanh``), torch's
+            # and the standard library's too (``self.act = F.gelu``, ``self.act_cls =
+            # nn.Tanh``, ``nn.TransformerEncoderLayer(activation=...)``); not the package's
+            # own (the controllers' methods: fixed by the package's sources, in every kept
+            # trace's key), nor the traced function's closure itself (``fn``, pinned at load
+            # in Precompiled._trace).
             reads.pins.append((e.name, fp, True))
         return kept
     source = e.orig_guard.originating_source
@@ -960,7 +1013,12 @@ class Precompiled:
         methods, complete = _method_pins(roots, seen)
         if not complete:
             unchecked.append("too many objects to look up their methods")
-        pins = list(dict.fromkeys(reads.pins + methods))
+        # The traced function itself: its name is in the file's key, its code is not (two
+        # lambdas of one name, a factory's functions), and its guard does not serialise.
+        own = [(name, fp, False) for name, fp in
+               ((n, _fingerprint(v)) for n, v in self._closure.items() if n.isidentifier())
+               if fp is not None and fp.startswith("code:")]
+        pins = list(dict.fromkeys(reads.pins + own + methods))
         entry: _Entry | None
         try:
             entry = _Entry(aot, self._closure, self.own.__globals__, pins=pins)

@@ -123,6 +123,8 @@ def test_a_graph_break_falls_back_to_plain_compile_without_a_warning(cache):
     x = torch.arange(3.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        # torch's own, on its first plain compile in a process (the suite's order decides).
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
         assert torch.equal(fn(x), with_break(x))
     index, impl = fn._compiled["cpu"]
     assert index == 1 and not isinstance(impl, Precompiled) and fn.compiled
@@ -335,6 +337,110 @@ def test_a_method_assigned_at_run_time_is_never_taken_from_another_trace(
     again = CompiledFunction(call, "Toy")  # now five's, loaded
     torch.testing.assert_close(again(m, x), call(m, x), rtol=0, atol=0)
     assert (_pre(again).traced, _pre(again).loaded) == (0, 1)
+
+
+class HeldTorch(nn.Module):
+    """Holds one of torch's functions or classes (torch drops the guard on either)."""
+
+    def __init__(self, act: object, make: bool = False) -> None:
+        super().__init__()
+        self.act, self.make = act, make
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (self.act() if self.make else self.act)(x)
+
+
+@pytest.mark.parametrize("first,second,make", [
+    (nn.functional.relu, nn.functional.gelu, False),
+    (nn.Tanh, nn.Sigmoid, True),
+])
+def test_a_torch_function_or_class_held_by_a_model_is_never_taken_stale(
+        cache, first, second, make):
+    """``self.act = F.relu`` then ``F.gelu`` (or a class, ``nn.Tanh`` then ``nn.Sigmoid``):
+    the kept trace of the first ran for the second, on the same instance and in a new
+    process (plain torch.compile gets both right)."""
+    x = torch.linspace(-1.0, 1.0, 6)
+    m = HeldTorch(first, make)
+    fn = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(fn(m, x), call(m, x))
+    other = HeldTorch(second, make)
+    fresh = CompiledFunction(call, "Toy")  # as in a new process
+    torch.testing.assert_close(fresh(other, x), call(other, x))
+    assert (_pre(fresh).traced, _pre(fresh).loaded) == (1, 0)
+    m.act = second  # the same instance
+    torch.testing.assert_close(fn(m, x), call(m, x))
+
+
+def test_a_model_with_a_hook_never_loads_a_trace_made_without_it(cache):
+    """torch installs no guard on a module's hooks: a process whose model had a forward hook
+    loaded the trace of one without it, and the hook did not run."""
+    x = torch.ones(4, 2)
+    plain, hooked = Gain(), Gain()
+    hooked.register_forward_hook(lambda mod, args, out: out * 10.0)
+    first = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(first(plain, x), call(plain, x), rtol=0, atol=0)
+    fresh = CompiledFunction(call, "Toy")  # as in a new process, with the hook
+    torch.testing.assert_close(fresh(hooked, x), call(hooked, x), rtol=0, atol=0)
+    assert (_pre(fresh).traced, _pre(fresh).loaded) == (1, 0)
+    again = CompiledFunction(call, "Toy")  # without it: the first trace is still the one
+    torch.testing.assert_close(again(plain, x), call(plain, x), rtol=0, atol=0)
+    assert (_pre(again).traced, _pre(again).loaded) == (0, 1)
+
+
+def make_scaled(k: float):  # noqa: ANN201 - functions of one qualified name, other code
+    if k == 2.0:
+        def scaled(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
+            return m(x) * 2.0
+    else:
+        def scaled(m: nn.Module, x: torch.Tensor) -> torch.Tensor:
+            return m(x) + 3.0
+    return scaled
+
+
+def test_a_compiled_function_of_the_same_name_but_other_code_is_traced_again(cache):
+    """The file's key names the compiled function by module and qualified name: another
+    function of that name (a factory's, a lambda) loaded the first one's trace."""
+    m, x = Gain(), torch.ones(4, 2)
+    two, three = make_scaled(2.0), make_scaled(3.0)
+    first = CompiledFunction(two, "Toy")
+    torch.testing.assert_close(first(m, x), two(m, x), rtol=0, atol=0)
+    other = CompiledFunction(three, "Toy")
+    torch.testing.assert_close(other(m, x), three(m, x), rtol=0, atol=0)
+    assert (_pre(other).traced, _pre(other).loaded) == (1, 0)
+
+
+class Slotted:
+    """A helper kept in ``__slots__`` (no ``__dict__``)."""
+
+    __slots__ = ("k",)
+
+    def __init__(self) -> None:
+        self.k = 1.0
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.k
+
+
+class UsesHelpers(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.slotted = Slotted()
+        helper = Slotted()
+        self.act = lambda x: helper.apply(x)  # a helper held in a function's closure
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.slotted.apply(x) + self.act(x)
+
+
+def test_helpers_behind_slots_and_closures_have_their_methods_pinned(cache, monkeypatch):
+    x = torch.ones(3)
+    m = UsesHelpers()
+    first = CompiledFunction(call, "Toy")
+    torch.testing.assert_close(first(m, x), call(m, x), rtol=0, atol=0)
+    monkeypatch.setattr(Slotted, "apply", lambda self, x: x * 5.0)
+    fresh = CompiledFunction(call, "Toy")  # as in a new process
+    torch.testing.assert_close(fresh(m, x), call(m, x), rtol=0, atol=0)
+    assert (_pre(fresh).traced, _pre(fresh).loaded) == (1, 0)
 
 
 class Thing:
