@@ -841,7 +841,9 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
     except ConfigError as err:
         raise ConfigError(f"cannot parse value {raw!r}: {err.detail}", key=key) from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"cannot parse value {raw!r}: {err}", key=key) from None
+        # One line, as for a file (str(err) spans several, with a caret under the column).
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        raise ConfigError(f"cannot parse value {raw!r}: {problem}", key=key) from None
     return key.split("."), value
 
 

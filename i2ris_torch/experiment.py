@@ -683,7 +683,8 @@ def run_experiment(
     Raises:
         ConfigError: ``resume`` and the folder's ``config.yaml`` differs from ``cfg``.
         RunInterrupted: on KeyboardInterrupt, after writing every finished result.
-        ValueError: ``batch_processes`` below 1, or ``run_dir`` not a folder.
+        ValueError: ``batch_processes`` below 1, ``run_dir`` not a folder, or (without
+            ``resume``) a folder that already holds a ``results.csv``.
     """
     from .report import fig4, results_markdown
 
@@ -693,6 +694,11 @@ def run_experiment(
     if not run_dir.is_dir():
         # Before: FileNotFoundError on config.yaml, naming neither the argument nor the fix.
         raise ValueError(f"run_dir {str(run_dir)!r} is not a folder; make one with "
+                         f"i2ris_torch.results.make_run_dir(root, cfg.name)")
+    if not resume and (run_dir / "results.csv").exists():
+        # Written over, the earlier run's finished results were lost without a word.
+        raise ValueError(f"run_dir {str(run_dir)!r} already holds a run (results.csv): pass "
+                         f"resume=True to finish it, or make a new folder with "
                          f"i2ris_torch.results.make_run_dir(root, cfg.name)")
     exp = cfg.experiment
     previous = check_resume(cfg, run_dir) if resume else []

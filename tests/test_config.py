@@ -153,6 +153,14 @@ def test_yaml_syntax_error(tmp_path):
     assert "YAML syntax error" in str(err) and "line" in str(err)
 
 
+@pytest.mark.parametrize("raw", ["[1", "@x"])
+def test_an_override_that_does_not_parse_is_one_line(raw):
+    """A YAML error in an override printed YAML's several lines with a caret."""
+    err = _error(None, [f"mppi.num_samples={raw}"])
+    assert "\n" not in str(err) and err.key == "mppi.num_samples"
+    assert "cannot parse value" in str(err)
+
+
 def test_duplicate_key(tmp_path):
     err = _error(_write(tmp_path, "mppi:\n  horizon: 3\n  horizon: 4\n"))
     assert err.key == "horizon" and "duplicate" in str(err)

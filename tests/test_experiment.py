@@ -137,6 +137,21 @@ def test_determinism_same_seed_same_csv_other_seed_differs(tmp_path):
     assert [r for r in d if r["seed"] == "1"] == c
 
 
+def test_a_folder_with_a_finished_run_is_never_written_over(tmp_path):
+    """Without ``resume`` a second run into the folder replaced its results.csv and config:
+    the first run's finished results were lost without a word."""
+    over = SHORT + ["experiment.timing_episodes=0", "experiment.references=[star]",
+                    "experiment.repeats=1"]
+    cfg = load_config(ROOT / "configs" / "smoke.yaml", over)
+    run_dir = make_run_dir(tmp_path, "a")
+    run_experiment(cfg, run_dir)
+    before = (run_dir / "results.csv").read_text()
+    other = load_config(ROOT / "configs" / "smoke.yaml", over + ["experiment.seeds=[7]"])
+    with pytest.raises(ValueError, match="already holds a run"):
+        run_experiment(other, run_dir)
+    assert (run_dir / "results.csv").read_text() == before
+
+
 @pytest.mark.parametrize("threads,batched", [(2, 2), (0, 3)])
 def test_batched_runs_use_experiment_threads(tmp_path, monkeypatch, threads, batched):
     """Batched loops run on experiment.threads (0: the caller's count), timing loops on

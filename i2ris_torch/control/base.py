@@ -135,8 +135,8 @@ def per_dof_cost(cost: Tensor, shape: Sequence[int]) -> Tensor:
         return cost.unsqueeze(-1).expand(shape)
     if cost.shape != shape:
         raise ValueError(
-            f"cost must return shape {shape} (per DoF) or {shape[:-1]} (joint), "
-            f"got {tuple(cost.shape)}"
+            f"cost must return one value per leading entry of the states it was given, "
+            f"{shape[:-1]} here (joint), or one per DoF, {shape}; got {tuple(cost.shape)}"
         )
     return cost
 
@@ -424,8 +424,8 @@ class ControllerBase(nn.Module, ABC):
                 if not isinstance(value, Tensor) and (value is not None or name != "theta"):
                     raise TypeError(f"{name} must be a torch.Tensor, got "
                                     f"{type(value).__name__}")
-        if x.ndim != 2:
-            raise ValueError(f"x must have shape (B, D), got {tuple(x.shape)}")
+        if x.ndim != 2 or 0 in x.shape:
+            raise ValueError(f"x must have shape (B, D) with B, D >= 1, got {tuple(x.shape)}")
         if not x.is_floating_point():
             raise ValueError(f"x must be a floating-point tensor, got {x.dtype}")
         B, D = x.shape

@@ -216,6 +216,7 @@ class GradientMPC(ControllerBase):
         super().__init__(dynamics, QuadraticCost() if cost is None else cost, cfg.horizon, limits)
         self.cfg = cfg
         self._cost_is_joint: bool | None = None
+        self._differentiable_id: int | None = None  # id() of the dynamics last checked
         # One on/off state and one compile mode for all graphs (they fall back to eager
         # together, with one warning).
         # Stack buffers (docs/method.md §5): the B = 1 solve took 0.45x the time; a batch's
@@ -269,6 +270,7 @@ class GradientMPC(ControllerBase):
         self, x: Tensor, target: Tensor, generator: GeneratorLike, theta: Tensor | None
     ) -> Solution:
         """Minimise every episode's (or every episode and DoF's) cost; ``generator`` unused."""
+        self._check_differentiable(x)
         if self.cfg.optimizer == "lbfgs" and self.cfg.parallel_line_search:
             return self._solve_parallel(x, target, theta)
         B, D = x.shape
@@ -314,6 +316,28 @@ class GradientMPC(ControllerBase):
                 },
             )
             return result, {"U": shift_warm_start(U)}, None
+
+    def _check_differentiable(self, x: Tensor) -> None:
+        """Raise a ``TypeError`` if the dynamics' states do not depend on ``u`` through
+        autograd (a model under ``no_grad``, one that detaches or leaves torch): every
+        gradient would be 0 and the solver would return its start as the optimum. One
+        probe per dynamics object (a one-step call on ``(B, 1, D)`` and its gradient)."""
+        dyn = self.dynamics
+        if self._differentiable_id == id(dyn):
+            return
+        with torch.inference_mode(False), torch.enable_grad():
+            u = torch.zeros(x.shape[0], 1, x.shape[1], dtype=x.dtype, device=x.device,
+                            requires_grad=True)
+            out = dyn(x.detach().clone().unsqueeze(1), u)
+            grad = None
+            if isinstance(out, Tensor) and out.requires_grad:
+                (grad,) = torch.autograd.grad(out.sum(), u, allow_unused=True)
+        if grad is None:
+            raise TypeError(
+                f"GradientMPC: dynamics(x, u) of {type(dyn).__name__} returned states that do "
+                "not depend on u through autograd (a forward under torch.no_grad, .detach() "
+                "or numpy); the gradient MPC needs a differentiable model, MPPI does not")
+        self._differentiable_id = id(dyn)
 
     def _row_objective(
         self, x: Tensor, targets: Tensor, theta: Tensor | None, per_dof: bool, exact: bool

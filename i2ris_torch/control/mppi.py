@@ -206,8 +206,10 @@ def mppi_step(
 
         innermost = samples_innermost and costs_innermost
         states = rollout(dynamics, x, samples, samples_innermost=innermost)  # (B, M, H, D)
+        # A cost of another float dtype (float64 weights) would promote the weights and
+        # the mean U, and the next rollout would then fail on the model's dtype.
         sample_costs = per_dof_cost(cost(states, samples, targets[:, None]),
-                                    states.shape[:2] + states.shape[3:])
+                                    states.shape[:2] + states.shape[3:]).to(x.dtype)
         if innermost:
             # (B, M, D) values in (B, D, M) memory: the softmin's reductions over M and the
             # weights then run along contiguous samples (docs/method.md §5).
@@ -222,8 +224,10 @@ def mppi_step(
             temp = torch.full_like(ess, temperature)
 
         U_new = (weights.unsqueeze(2) * samples).sum(dim=1)  # (B, H, D)
-        # All samples of a (B, D) column non-finite: keep the centre for that DoF.
-        U_new = torch.where(valid.unsqueeze(1), U_new, centre)
+        # All samples of a (B, D) column non-finite: keep the centre for that DoF; in the
+        # first iteration the warm start, also where the feed-forward sequence was the
+        # centre (the model was not finite around it).
+        U_new = torch.where(valid.unsqueeze(1), U_new, U if j == 0 else centre)
         # Limits are convex so the mean is feasible in exact arithmetic; re-project for
         # rounding.
         U_new = project_controls(U_new, limits, theta)
@@ -241,7 +245,7 @@ def mppi_step(
     result_cost = per_dof_cost(
         cost(predicted[:, None], U_new[:, None], targets[:, None]),
         (predicted.shape[0], 1, predicted.shape[-1]),
-    )[:, 0]
+    )[:, 0].to(x.dtype)
     if sig is None:
         sig = torch.full_like(u_prev, noise_std)
     return {

@@ -65,7 +65,8 @@ def feedforward_controls(
     every DoF's own slope). Each Newton iterate is clipped to the increment limit and, with
     ``theta``, to the motor range left at that step. ``x_{k+1}`` is the model's state under
     the final ``u_k``, so a clipped step is caught up later. The three evaluations of one
-    Newton step are one ``dynamics`` call on ``(B, 3, D)``.
+    Newton step are one ``dynamics`` call on ``(B, 3, D)``. Where the model is not finite (or
+    flat) around an iterate, it stays where it was: the result is finite whenever ``U`` is.
 
     Args:
         dynamics: ``dynamics(x, u) -> x_next`` for ``(B, M, D)`` inputs.
@@ -98,10 +99,12 @@ def feedforward_controls(
             u3 = torch.stack([u - h, u, u + h], dim=1)  # (B, 3, D)
             f3 = dynamics(x3, u3)
             slope = (f3[:, 2] - f3[:, 0]) / (2.0 * h)
-            # A flat model (|slope| ~ 0) gives no usable Newton step: keep u there.
+            # A flat model (|slope| ~ 0) gives no usable Newton step: keep u there; so does a
+            # model that is not finite around u (a fit that refuses to extrapolate): its NaN
+            # would reach the samples, and a zero weight times NaN is NaN in the mean.
             flat = slope.abs() < _MIN_SLOPE
             step = (f3[:, 1] - r) / torch.where(flat, torch.ones_like(slope), slope)
-            u = torch.where(flat, u, u - step)
+            u = torch.where(flat | ~torch.isfinite(step), u, u - step)
             u = torch.minimum(torch.maximum(u, lo), hi)
         xk = dynamics(xk.unsqueeze(1), u.unsqueeze(1))[:, 0]
         if angle is not None:

@@ -84,7 +84,8 @@ class TipAngleEstimator(nn.Module):
     def step(self, u: Tensor, z: Tensor) -> Tensor:
         """Predict with the dynamics under increment ``u (B, D)``, correct with ``z (B, D)``.
 
-        NaN entries of ``z`` (dropped measurements) skip the correction for that entry.
+        NaN entries of ``z`` (dropped measurements) skip the correction for that entry, and
+        so do non-finite ones and those whose squared innovation overflows.
 
         Returns:
             ``(B, D)`` the new estimate (also stored in ``self.x``).
@@ -106,9 +107,14 @@ class TipAngleEstimator(nn.Module):
         r = self.measurement_variance(x_pred)
         p_base = self.P + cfg.process_noise_min
         innov = torch.where(ok, z - x_pred, 0.0)
+        # A finite but absurd measurement (a corrupt frame, 1e20) overflows the squared
+        # innovation, and the estimate was NaN from then on: it counts as missing.
+        square = innov.square()
+        ok = ok & torch.isfinite(square)
+        innov = torch.where(ok, innov, 0.0)
         # Model-error variance: what the innovations carry beyond their expected part.
         a = cfg.innovation_decay
-        ms_new = a * self.innovation_ms + (1.0 - a) * innov.square()
+        ms_new = a * self.innovation_ms + (1.0 - a) * torch.where(ok, square, 0.0)
         ms = torch.where(ok, ms_new, self.innovation_ms)
         q_model = (ms - (r + p_base)).clamp_min(0.0)
         q = cfg.process_noise_min + q_model

@@ -81,7 +81,9 @@ def test_validation_errors_name_the_argument_and_shape(make):
     x = torch.zeros(2, D, dtype=F64)
     cases = [
         ((torch.zeros(2, dtype=F64), torch.zeros(2, dtype=F64)), {},
-         r"x must have shape \(B, D\), got \(2,\)"),
+         r"x must have shape \(B, D\) with B, D >= 1, got \(2,\)"),
+        ((torch.zeros(0, D, dtype=F64), torch.zeros(0, D, dtype=F64)), {},
+         r"x must have shape \(B, D\) with B, D >= 1, got \(0, 2\)"),
         ((torch.zeros(2, D, dtype=torch.long), x), {}, "x must be a floating-point tensor"),
         ((x, torch.zeros(3, D, dtype=F64)), {},
          r"target must have shape \(2, 2\) or \(B, H=5, D\), got \(3, 2\)"),
@@ -248,8 +250,9 @@ def test_per_dof_cost_broadcasts_a_joint_cost():
     joint = torch.tensor([1.0, 2.0, 3.0])
     assert torch.equal(per_dof_cost(joint, (3, 2)),
                        torch.tensor([[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]))
-    with pytest.raises(ValueError, match=r"cost must return shape \(3, 2\) \(per DoF\) or "
-                                         r"\(3,\) \(joint\), got \(3, 4\)"):
+    with pytest.raises(ValueError, match=r"cost must return one value per leading entry of "
+                                         r"the states it was given, \(3,\) here \(joint\), "
+                                         r"or one per DoF, \(3, 2\); got \(3, 4\)"):
         per_dof_cost(torch.zeros(3, 4), (3, 2))
 
 

@@ -425,6 +425,23 @@ def test_joint_cost_is_broadcast_over_dofs():
     torch.testing.assert_close(joint.cost[:, 0], per_dof.cost.sum(-1), rtol=1e-9, atol=0.0)
 
 
+class NoGradLinear(nn.Module):
+    """A model whose forward leaves autograd (here under ``no_grad``)."""
+
+    @torch.no_grad()
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return x + 20.0 * u
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_a_model_that_is_not_differentiable_is_refused(parallel):
+    """Every gradient was 0, so the solver returned its start (u = 0) as the optimum, with
+    no word of why."""
+    mpc = GradientMPC(NoGradLinear(), eager_cfg(horizon=3, parallel_line_search=parallel))
+    with pytest.raises(TypeError, match="NoGradLinear.*do not depend on u through autograd"):
+        mpc(torch.zeros(1, 2), torch.tensor([[5.0, -3.0]]))
+
+
 def test_validation_errors():
     mpc = GradientMPC(LinearModel(), eager_cfg(horizon=H), paper_cost()).double()
     x = torch.zeros(2, 2, dtype=F64)

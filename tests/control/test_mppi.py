@@ -232,6 +232,56 @@ def test_nan_and_inf_sample_costs_get_zero_weight(dtype):
     assert torch.isfinite(ctrl.U).all()
 
 
+class RangeLimited(nn.Module):
+    """A user's model that is finite only for ``|u| <= 0.1`` rad (a fit that refuses to
+    extrapolate), NaN outside."""
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        y = x + 20.0 * u
+        return torch.where(u.abs() <= 0.1, y, torch.full_like(y, float("nan")))
+
+
+@pytest.mark.parametrize("feedforward", ["mixture", "sample", "nominal"])
+def test_feedforward_through_a_model_that_is_not_finite_never_gives_nan(feedforward):
+    """A far previewed target sends the feed-forward Newton step where the model is NaN: that
+    NaN reached the samples (a zero weight times NaN is NaN in the mean) and, as the centre of
+    ``nominal``, the kept fallback, so the control and every later warm start were NaN."""
+    cfg = MPPIConfig(num_samples=64, horizon=3, sampling="gaussian", noise_std=0.01,
+                     compile=False, feedforward=feedforward)
+    ctrl = MPPI(RangeLimited(), cfg, QuadraticCost())
+    ctrl.reset(1)
+    target = torch.full((1, 3, 2), 30.0)
+    r = ctrl(torch.zeros(1, 2), target, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(r.u).all() and torch.isfinite(ctrl.U).all()
+    if feedforward == "nominal":  # every sample around the inverse is NaN: warm start kept
+        assert r.extras["all_invalid"].all() and (r.U == 0).all()
+    else:
+        assert not r.extras["all_invalid"].any()
+
+
+class Float64Cost(nn.Module):
+    """A user's cost with float64 weights under a float32 controller."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("w", torch.tensor([1.0, 1.0], dtype=torch.float64))
+
+    def forward(self, states: torch.Tensor, controls: torch.Tensor,
+                targets: torch.Tensor) -> torch.Tensor:
+        return ((states - targets).square() * self.w).sum(-2)
+
+
+def test_a_cost_of_another_dtype_keeps_the_controllers_dtype():
+    """Its float64 costs promoted the weights and the mean U, and the predicted rollout
+    then blamed the (float32) model for returning float64."""
+    ctrl = MPPI(LinearModel(), MPPIConfig(num_samples=8, horizon=3, compile=False),
+                Float64Cost())
+    r = ctrl(torch.zeros(1, 2), torch.tensor([[5.0, -3.0]]),
+             generator=torch.Generator().manual_seed(0))
+    assert r.u.dtype == r.U.dtype == r.cost.dtype == r.sample_costs.dtype == torch.float32
+    assert ctrl.U.dtype == torch.float32
+
+
 # ------------------------------------------------------------------------------------------
 # Sampling, limits, warm start, targets
 # ------------------------------------------------------------------------------------------

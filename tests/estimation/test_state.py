@@ -258,3 +258,22 @@ def test_step_before_reset_is_an_error_and_state_dict_round_trips():
     u, z = torch.full((3, 2), -0.02), torch.tensor([[1.0, -2.1], [0.4, 2.9], [float("nan"), 0.2]])
     assert torch.equal(fresh.step(u, z), est.step(u, z))
     assert torch.equal(fresh.P, est.P)
+
+
+def test_an_absurd_finite_measurement_counts_as_missing():
+    """A corrupt frame of 1e20 overflowed the squared innovation in float32 and the estimate
+    was NaN from then on; it is skipped like a dropped one (the same numbers as NaN)."""
+    z, u = _data(3, B=3, S=12)
+    z = np.nan_to_num(z, nan=1.0).astype(np.float32)
+    u = u.astype(np.float32)
+    runs = []
+    for bad in (np.nan, 1e20):
+        corrupt = z.copy()
+        corrupt[0, 3, 1] = bad
+        est = TipAngleEstimator(LinearModel(GAIN), EstimatorConfig())
+        est.reset(torch.from_numpy(z[:, 0]))
+        for k in range(6):
+            est.step(torch.from_numpy(u[:, k]), torch.from_numpy(corrupt[:, k + 1]))
+        assert torch.isfinite(est.x).all() and torch.isfinite(est.P).all()
+        runs.append(est.x.clone())
+    assert torch.equal(runs[0], runs[1])
