@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import sys
 import time
@@ -167,7 +168,12 @@ def main(argv: list[str] | None = None) -> int:
             bar.close()
         if args.debug:
             traceback.print_exc()
-        print(f"error: {err}", file=sys.stderr)
+        note = ""
+        if args.resume is None and not (run_dir / "results.csv").exists():
+            # Made by this call and holding no result (the config, an empty event file).
+            shutil.rmtree(run_dir, ignore_errors=True)
+            note = " (no results: the run folder was removed)"
+        print(f"error: {err}{note}", file=sys.stderr)
         return 2
     except Exception as err:  # noqa: BLE001 - e.g. out of memory: one line, results kept
         if bar is not None:

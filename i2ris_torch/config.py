@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
 import re
 import types
 import typing
@@ -870,6 +871,20 @@ def load_config(
     Raises:
         ConfigError: one error naming the file and the full dotted key.
     """
+    if path is not None and not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"load_config: path must be a str or Path (or None), got "
+                        f"{type(path).__name__}")
+    kind = type(overrides).__name__
+    if not isinstance(overrides, (str, bytes)):
+        try:
+            overrides = list(overrides)  # a generator is read once, here
+        except TypeError:
+            overrides = [overrides]  # type: ignore[list-item]  # not iterable: refused below
+    if isinstance(overrides, (str, bytes)) or not all(isinstance(o, str) for o in overrides):
+        # A bare "key=value" string was read character by character.
+        raise TypeError("load_config: overrides must be a list of 'key=value' strings, got "
+                        f"{kind}" + (" (wrap it in a list)" if isinstance(overrides, str)
+                                     else ""))
     spath = None if path is None else str(path)
     data: dict[str, Any] = {}
     if path is not None:

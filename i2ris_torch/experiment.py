@@ -61,6 +61,7 @@ from .results import (
 from .run_worker import PREFIX as _WORKER_PREFIX
 from .sim import SimResult, simulate
 from .trajectories import resolve_references
+from .types import require_instance
 
 __all__ = [
     "BatchRunner",
@@ -688,6 +689,7 @@ def run_experiment(
     """
     from .report import fig4, results_markdown
 
+    require_instance("cfg", cfg, RunConfig, hint=" (i2ris_torch.config.load_config)")
     if batch_processes < 1:
         raise ValueError(f"batch_processes must be at least 1, got {batch_processes}")
     run_dir = Path(run_dir)
@@ -929,6 +931,7 @@ def validate_config(cfg: RunConfig, path: str | Path | None = None) -> None:
     Raises:
         ConfigError: naming ``path`` (the config file, if given) and the references key.
     """
+    require_instance("cfg", cfg, RunConfig, hint=" (i2ris_torch.config.load_config)")
     exp = cfg.experiment
     where = None if path is None else str(path)
     run_device(cfg, where)

@@ -10,8 +10,10 @@ adapts online or stays at its fitted (prior) weights is decided in one place,
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ import torch
 from torch import nn
 
 from .config import (
+    ConfigError,
     ControllerSpec,
     MPCConfig,
     MPPIConfig,
@@ -77,7 +80,8 @@ def _build_hysteresis_plant(cfg: RunConfig, kwargs: dict[str, Any]) -> Hysteresi
         if (meta.get("gmr_config") == config_to_dict(cfg.gmr) and csv.is_file()
                 and meta.get("bench_data_sha256") == hashlib.sha256(csv.read_bytes()).hexdigest()):
             return HysteresisPlant.from_directory(directory, cfg.plant, **kwargs).double()
-    return HysteresisPlant.fit(cfg.gmr, cfg.plant, _bench_data(cfg), **kwargs).double()
+    with _fit_errors("gmr", "the hysteresis plant's GMMs on the bench data"):
+        return HysteresisPlant.fit(cfg.gmr, cfg.plant, _bench_data(cfg), **kwargs).double()
 
 
 def run_dtype(cfg: RunConfig) -> torch.dtype:
@@ -98,13 +102,27 @@ def build_plant(cfg: RunConfig) -> I2RISPlant | HysteresisPlant:
     if cfg.plant.model == "gmr_hysteresis":
         return _build_hysteresis_plant(cfg, kwargs)
     if cfg.plant.bench_data != "default":
-        return I2RISPlant.fit(cfg.gmr, cfg.plant, _bench_data(cfg), **kwargs).double()
+        with _fit_errors("gmr", "the plant's GMM on plant.bench_data"):
+            return I2RISPlant.fit(cfg.gmr, cfg.plant, _bench_data(cfg), **kwargs).double()
     shipped = I2RISPlant.asset_metadata().get("gmr_config")
     if shipped == config_to_dict(cfg.gmr):
         plant = I2RISPlant.pretrained(cfg.plant, **kwargs)
     else:
-        plant = I2RISPlant.fit(cfg.gmr, cfg.plant, **kwargs)
+        with _fit_errors("gmr", "the plant's GMM on the shipped bench data"):
+            plant = I2RISPlant.fit(cfg.gmr, cfg.plant, **kwargs)
     return plant.double()
+
+
+@contextlib.contextmanager
+def _fit_errors(section: str, what: str) -> Iterator[None]:
+    """A fit that the data cannot support (too few points for the configured size) as a
+    :class:`ConfigError` naming the config section, not the fitting code's own terms."""
+    try:
+        yield
+    except ConfigError:
+        raise
+    except ValueError as err:
+        raise ConfigError(f"cannot fit {what} with these settings: {err}", key=section) from None
 
 
 @functools.lru_cache(maxsize=4)
@@ -126,7 +144,8 @@ def build_model(cfg: RunConfig) -> RBFModel:
 
     if cfg.rbf.coupled or cfg.plant.bench_data != "default":
         x, u, x_next = _bench_data(cfg).transitions()
-        return RBFModel.from_data(x, u, x_next, cfg.rbf)
+        with _fit_errors("rbf", "the identifier on the configured bench data"):
+            return RBFModel.from_data(x, u, x_next, cfg.rbf)
     wanted = config_to_dict(cfg.rbf)
     digest = _file_sha256(str(DEFAULT_BENCH_CSV))
     for path in shipped_assets():
@@ -138,7 +157,8 @@ def build_model(cfg: RunConfig) -> RBFModel:
                 and all(fitted.get(k) == wanted[k] for k in _RBF_FIT_KEYS)):
             return RBFModel.load(path, cfg.rbf.num_basis)
     x, u, x_next = load_bench_data().transitions()
-    return RBFModel.from_data(x, u, x_next, cfg.rbf)
+    with _fit_errors("rbf", "the identifier on the shipped bench data"):
+        return RBFModel.from_data(x, u, x_next, cfg.rbf)
 
 
 def _with_overrides(base: Any, overrides: dict[str, Any]) -> Any:

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from i2ris_torch.config import load_config
 from i2ris_torch.control.mpc import GradientMPC
 from i2ris_torch.estimation.kalman import kalman_update
 from i2ris_torch.estimation.state import TipAngleEstimator
+from i2ris_torch.experiment import run_experiment, validate_config
 from i2ris_torch.metrics import rmse
 from i2ris_torch.models.rbf import RBFIdentifier
 from i2ris_torch.trajectories import reference_trajectory, resolve_references
@@ -199,3 +201,25 @@ def test_scalar_arguments_take_numpy_and_0_d_values_and_refuse_bools():
     with pytest.raises(ValueError, match="^x must be finite, got nan"):
         real_number("x", float("nan"), finite=True)
     assert np.array_equal(lissajous(20, amp_pitch_deg=np.array(10.0)), lissajous(20))
+
+
+@pytest.mark.parametrize("call,message", [
+    (lambda: load_config(None, "mppi.num_samples=5"),
+     r"overrides must be a list of 'key=value' strings, got str \(wrap it in a list\)"),
+    (lambda: load_config(None, [5]),
+     "overrides must be a list of 'key=value' strings, got list"),
+    (lambda: load_config(5),
+     "path must be a str or Path"),
+    (lambda: run_experiment({}, "."),
+     "cfg must be a RunConfig"),
+    (lambda: validate_config({}),
+     "cfg must be a RunConfig"),
+    (lambda: TipAngleEstimator(None), "dynamics must be a callable"),
+], ids=["overrides-str", "overrides-int", "path-int", "run-dict", "validate-dict",
+        "estimator-none"])
+def test_config_and_run_entry_points_name_a_wrong_type(call, message):
+    """A bare string of overrides was read character by character ("override 'm' must look
+    like key=value"), a dict config failed with an AttributeError, a missing estimator model
+    only at the first step."""
+    with pytest.raises(TypeError, match=message):
+        call()

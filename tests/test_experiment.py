@@ -196,6 +196,18 @@ def test_cli_bad_config_one_line_exit_2(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+def test_cli_settings_the_data_cannot_fit_name_the_section_and_leave_no_folder(tmp_path):
+    """More basis functions than bench transitions failed in the fitting code's own terms,
+    after the run folder was made, and left it behind with only its config."""
+    out = _cli(str(ROOT / "configs" / "smoke.yaml"), "--set", "rbf.num_basis=5000",
+               "--root", str(tmp_path / "runs"), "--no-progress", "--compile-workers", "0",
+               cwd=tmp_path)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: rbf: cannot fit the identifier")
+    assert not list((tmp_path / "runs").glob("*/config.yaml"))
+
+
 def test_cli_out_collision(tmp_path):
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "x").write_text("keep")

@@ -51,6 +51,9 @@ class TipAngleEstimator(nn.Module):
     def __init__(self, dynamics: Dynamics, cfg: EstimatorConfig | None = None,
                  noise: NoiseConfig | None = None) -> None:
         super().__init__()
+        if not callable(dynamics):  # None failed only at the first step()
+            raise TypeError(f"dynamics must be a callable dynamics(x, u) (an nn.Module), got "
+                            f"{type(dynamics).__name__}")
         self.dynamics = dynamics
         self.cfg = cfg or EstimatorConfig()
         self.noise = noise or NoiseConfig()
