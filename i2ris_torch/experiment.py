@@ -722,6 +722,19 @@ def run_experiment(
     # in the run folder as they finish, so that a resumed run draws the figure too.
     paths = load_tip_paths(run_dir) if resume else {}
 
+    def csv_rows() -> list[dict[str, Any]]:
+        """results.csv's rows in the config's order: each finished batch's, and for a batch
+        not (yet) run again in a resumed run its earlier rows as they were (an interrupted
+        resume wrote the file without them, and they were lost)."""
+        out: list[dict[str, Any]] = []
+        for j in order:
+            if j in finished:
+                out += finished[j]
+            else:
+                name, seed = exp.controllers[j[0]].name, exp.seeds[j[1]]
+                out += [r for r in previous if r["controller"] == name and r["seed"] == seed]
+        return out
+
     def finish(job: tuple[int, int], sim: SimResult) -> None:
         assert runner is not None
         spec, seed = exp.controllers[job[0]], exp.seeds[job[1]]
@@ -735,7 +748,7 @@ def run_experiment(
             save_tip_paths(run_dir, paths)
         # results.csv grows as each batch finishes, its rows always in the config's order.
         result.rows = [r for j in order if j in finished for r in finished[j]]
-        write_results_csv(csv_path, result.rows)
+        write_results_csv(csv_path, csv_rows())
         if job[1] == 0:
             result.sims[spec.name] = sim
             log_episodes(logger, spec.name, sim, runner.layout, runner.reference)
@@ -845,8 +858,9 @@ def run_experiment(
             tmp.cleanup()
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
-        if result.rows:
-            write_results_csv(csv_path, result.rows)
+        rows = csv_rows()
+        if rows:
+            write_results_csv(csv_path, rows)
     result.table = results_markdown(cfg, result.rows, interrupted=result.interrupted)
     (run_dir / "results.md").write_text(result.table)
     shape = (None if runner is None

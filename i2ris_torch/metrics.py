@@ -60,6 +60,8 @@ class MeanStd:
     mean: float
     std: float
     n: int
+    #: Values left out because they were not finite (a diverged episode's inf RMSE).
+    nonfinite: int = 0
 
     def format(self, digits: int = 3) -> str:
         """``mean ± std`` with ``digits`` decimals (``n/a`` when the mean is not finite)."""
@@ -82,17 +84,19 @@ def _floats(name: str, values: object) -> np.ndarray:
 
 
 def mean_std(values: Sequence[float] | np.ndarray) -> MeanStd:
-    """Mean ± std of finite values.
+    """Mean ± std of finite values (``nonfinite`` counts the others).
 
     Raises:
         TypeError, ValueError: ``values`` is None, a string, ragged or not numbers.
     """
     arr = _floats("values", values)
-    arr = arr[np.isfinite(arr)]
+    finite = np.isfinite(arr)
+    dropped = int(arr.size - finite.sum())
+    arr = arr[finite]
     if arr.size == 0:
-        return MeanStd(float("nan"), float("nan"), 0)
+        return MeanStd(float("nan"), float("nan"), 0, dropped)
     std = float(arr.std(ddof=1)) if arr.size > 1 else 0.0
-    return MeanStd(float(arr.mean()), std, int(arr.size))
+    return MeanStd(float(arr.mean()), std, int(arr.size), dropped)
 
 
 @dataclass(frozen=True)

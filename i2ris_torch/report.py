@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from .config import RunConfig
-from .metrics import mean_std, paired_test
+from .metrics import MeanStd, mean_std, paired_test
 from .results import CSV_COLUMNS, check_rows
 from .types import DOF_NAMES
 
@@ -109,9 +109,9 @@ def results_markdown(
     summ = _summary(rows)
     for s in summ:
         lines.append(
-            f"| {s['reference']} | {s['controller']} | {s['rmse_pitch'].format(3)} | "
-            f"{s['rmse_yaw'].format(3)} | {s['ratio_pitch'].format(2)} | "
-            f"{s['ratio_yaw'].format(2)} | {s['ms_per_step'].format(3)} | "
+            f"| {s['reference']} | {s['controller']} | {_tracking(s['rmse_pitch'], 3)} | "
+            f"{_tracking(s['rmse_yaw'], 3)} | {_tracking(s['ratio_pitch'], 2)} | "
+            f"{_tracking(s['ratio_yaw'], 2)} | {s['ms_per_step'].format(3)} | "
             f"{s['batched_us_per_episode_step'].mean:.1f} |"
         )
     ctrl_types = {c.name: c.type for c in exp.controllers}
@@ -158,8 +158,10 @@ def results_markdown(
         sel = [s for s in summ if s["controller"] == ctrl]
         # np.max, not max(): a NaN ratio is reported as the worst, whatever the row order
         # (Python's max returns NaN or skips it depending on where it stands).
-        wp = float(np.max([s["ratio_pitch"].mean for s in sel]))
-        wy = float(np.max([s["ratio_yaw"].mean for s in sel]))
+        # An episode whose ratio is not finite (it diverged) is the worst there is.
+        wp, wy = (math.inf if any(s[k].nonfinite for s in sel)
+                  else float(np.max([s[k].mean for s in sel]))
+                  for k in ("ratio_pitch", "ratio_yaw"))
         ess_values = np.array([s["ess_mean"].mean for s in sel], dtype=float)
         # MPC has no ESS: all NaN (np.nanmean would warn "Mean of empty slice").
         ess = np.nanmean(ess_values) if np.isfinite(ess_values).any() else float("nan")
@@ -170,6 +172,15 @@ def results_markdown(
             f"| {ctrl} | {wp:.3f} | {wy:.3f} | {ess_txt} | {int(dropped)} | {int(skipped)} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _tracking(value: MeanStd, digits: int) -> str:
+    """A tracking cell: ``mean ± std`` over the finite episodes, and how many were not
+    finite (left out of the mean, they went unreported before)."""
+    text = value.format(digits)
+    if value.nonfinite:
+        text += f" ({value.nonfinite} of {value.n + value.nonfinite} not finite)"
+    return text
 
 
 _COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:cyan")

@@ -351,7 +351,8 @@ def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
     Raises:
         ConfigError: no ``config.yaml`` there, or it differs from ``cfg`` (names the first
             differing key).
-        ValueError: ``run_dir`` is not a folder, or its ``results.csv`` is unreadable.
+        ValueError: ``run_dir`` is not a folder, or its ``results.csv`` is unreadable or
+            holds one episode twice with different values.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -367,7 +368,18 @@ def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
             "(or start a new run folder)", key=key, path=str(saved_path),
         )
     csv_path = run_dir / "results.csv"
-    return read_results_csv(csv_path) if csv_path.is_file() else []
+    rows = read_results_csv(csv_path) if csv_path.is_file() else []
+    seen: dict[tuple[Any, ...], int] = {}
+    for i, row in enumerate(rows):
+        episode = (row["controller"], row["reference"], row["repeat"], row["seed"])
+        first = seen.setdefault(episode, i)
+        if first != i and rows[first] != row:
+            # The later one won silently and went into the table.
+            raise ValueError(
+                f"{csv_path}: line {i + 2} repeats the episode of line {first + 2} "
+                f"({episode[0]}, {episode[1]}, repeat {episode[2]}, seed {episode[3]}) with "
+                f"other values; remove the wrong one to resume")
+    return rows
 
 
 def complete_rows(

@@ -574,6 +574,52 @@ def test_resume_runs_only_unfinished_controllers_and_matches_a_full_run(dropout_
     assert (resumed / "config.yaml").read_text() == (full.run_dir / "config.yaml").read_text()
 
 
+def test_an_interrupted_resume_keeps_the_rows_it_had_not_run_again(tmp_path, monkeypatch):
+    """A run stopped during its timing runs has every episode but no ms_per_step, so a resume
+    runs its first seed's batches again; stopped again after the first of them, it wrote
+    results.csv without the other batch's earlier rows: finished episodes were lost."""
+    from i2ris_torch import experiment
+    from i2ris_torch.experiment import RunInterrupted
+
+    cfg = load_config(SMOKE, FAST + ["experiment.timing_episodes=1"])
+    run_dir = make_run_dir(tmp_path, "t")
+    run_experiment(cfg, run_dir)
+    path = run_dir / "results.csv"
+    rows = _csv_rows(path)
+    with path.open("w", newline="") as fh:  # as left by a Ctrl-C during the timing runs
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows([{**r, "ms_per_step": "nan"} for r in rows])
+    real = experiment.BatchRunner.run
+    calls = []
+
+    def stop_at_the_second(self, *args, **kwargs):  # noqa: ANN001, ANN202
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(experiment.BatchRunner, "run", stop_at_the_second)
+    with pytest.raises(RunInterrupted):
+        run_experiment(cfg, run_dir, resume=True)
+    after = _csv_rows(path)
+    assert [r["controller"] for r in after] == [r["controller"] for r in rows]
+    assert _without_timing(after) == _without_timing(rows)
+
+
+def test_resume_refuses_one_episode_twice_with_other_values(dropout_run, tmp_path):
+    """The later of two rows of one episode won silently and went into the table."""
+    cfg, full = dropout_run
+    run_dir = tmp_path / "dup"
+    shutil.copytree(full.run_dir, run_dir)
+    lines = (run_dir / "results.csv").read_text().splitlines()
+    cells = lines[1].split(",")
+    cells[4] = "99"  # rmse_pitch of the first episode, again, with another value
+    (run_dir / "results.csv").write_text("\n".join([*lines, ",".join(cells)]) + "\n")
+    with pytest.raises(ValueError, match=r"results.csv: line 10 repeats the episode of line 2"):
+        run_experiment(cfg, run_dir, resume=True)
+
+
 def test_resume_of_a_finished_run_reruns_nothing(dropout_run, tmp_path, capsys):
     cfg, full = dropout_run
     done = tmp_path / "done"

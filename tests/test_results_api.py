@@ -81,6 +81,20 @@ def test_valid_rows_still_report():
     assert run_hparams(cfg)["mppi.num_samples"] == cfg.mppi.num_samples
 
 
+def test_a_diverged_episode_is_reported_not_left_out():
+    """An episode whose RMSE and ratio are inf was left out of the mean without a word, and
+    the worst ratio was that of the others."""
+    cfg = load_config(SMOKE)
+    rows = [_row(ratio_pitch=3.0), _row(repeat=1, rmse_pitch=float("inf"),
+                                        ratio_pitch=float("inf"))]
+    md = results_markdown(cfg, rows)
+    assert "| star | MPPI | 1.000 ± 0.000 (1 of 2 not finite) | 1.000 ± 0.000 | " \
+           "3.00 ± 0.00 (1 of 2 not finite) |" in md
+    assert "| MPPI | inf | 1.000 |" in md
+    (summary,) = summary_rows(rows)
+    assert (summary["n"], summary["ratio_pitch"].n, summary["ratio_pitch"].nonfinite) == (2, 1, 1)
+
+
 def test_write_results_csv_refuses_a_folder(tmp_path):
     with pytest.raises(ValueError, match=f"^{tmp_path}: is a folder"):
         write_results_csv(tmp_path, [_row()])
