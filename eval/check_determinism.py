@@ -104,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --processes {args.processes}: must be >= 0 (0: off)", file=sys.stderr)
         return 2
 
-    from i2ris_torch.config import ConfigError, MPCConfig, MPPIConfig, load_config
+    from i2ris_torch.config import HORIZON_LIMIT, ConfigError, MPCConfig, MPPIConfig, load_config
+
+    if args.horizon > HORIZON_LIMIT:  # the controllers' own limit, named as the argument
+        print(f"error: --horizon {args.horizon}: must be <= {HORIZON_LIMIT}", file=sys.stderr)
+        return 2
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC, _increments
     from i2ris_torch.control.mppi import MPPI

@@ -201,7 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     except RunInterrupted as err:
         if bar is not None:
             bar.close()
-        print(f"interrupted: partial evaluation in {err.run_dir}", file=sys.stderr)
+        # A later --evaluate starts a new evaluation folder; this one is finished by run.py.
+        print(f"interrupted: partial evaluation in {err.run_dir}; finish it with "
+              f"python eval/run.py --resume {err.run_dir}", file=sys.stderr)
         return 130
     except KeyboardInterrupt:
         if bar is not None:

@@ -30,8 +30,10 @@ study (``load_if_exists``); the study stores its base config, search space, cont
 objectives, and refuses to resume with different ones.
 
 Trial budget: ``n_trials`` counts trials in total over every worker and every run of the
-study (COMPLETE, PRUNED, FAIL and RUNNING). A worker checks the count and starts its trial
-under a lock file in the study folder, so local workers stop at exactly ``n_trials``; workers
+study (COMPLETE, PRUNED, FAIL and RUNNING), except the trials an interrupt stopped (FAIL with
+``error: interrupted``): rerunning the command after a Ctrl-C runs them again. A worker
+checks the count and starts its trial under a lock file in the study folder, so local
+workers stop at exactly ``n_trials``; workers
 on other machines do not share that lock and can overshoot by at most one trial each when
 they start at the same moment (the same bound as Optuna's ``MaxTrialsCallback``).
 
@@ -337,6 +339,8 @@ def load_space(
                           path=spath)
     settings = _setting_types()
     entries: list[SpaceEntry] = []
+    from .experiment import validate_config
+
     for key, value in raw.items():
         key = str(key)
 
@@ -367,7 +371,9 @@ def load_space(
         for what, v in zip(("low", "high") if entry.kind != "categorical" else
                            ("choice",) * len(entry.choices), _entry_values(entry), strict=True):
             try:
-                load_config(config, [*overrides, _override(key, v)])
+                # The run-level checks too (noise.process_coeff = 0 has no noise floor for
+                # the ratios): a choice that passed the schema alone failed every trial.
+                validate_config(load_config(config, [*overrides, _override(key, v)]), config)
             except ConfigError as err:
                 if err.key == key:
                     fail(f"{what} {v!r} is out of range: {err.detail}")
@@ -560,7 +566,14 @@ def prepare_study(
         raise TuningError(f"--out {study_dir}: exists and is not a folder")
     url = storage if storage is not None else f"sqlite:///{study_dir.resolve() / 'study.db'}"
     marker = study_dir / "tuning.yaml"
-    if study_dir.is_dir() and any(study_dir.iterdir()):
+    # What a run stopped before it wrote tuning.yaml leaves (Ctrl-C while the database was
+    # being made): the same command takes the folder up again.
+    bare = {"study.db", "study.db-journal", "study.db-wal", "study.db-shm", ".trial.lock"}
+    if study_dir.is_dir() and any(study_dir.iterdir()) and not (
+            storage is None and not marker.exists()
+            and {p.name for p in study_dir.iterdir()
+                 if not (p.name.startswith("tuning.yaml.") and p.name.endswith(".tmp"))}
+            <= bare):
         if not marker.is_file():
             raise TuningError(f"--out {study_dir}: folder exists and is not a study folder; "
                               f"choose a new one")
@@ -588,10 +601,13 @@ def prepare_study(
     study_dir.mkdir(parents=True, exist_ok=True)
     study = _create_or_load(setup)
     _check_fingerprint(study, setup)
-    marker.write_text(yaml.safe_dump({
+    text = yaml.safe_dump({
         "study": name, "storage": _redact(url), "config": cpath, "overrides": list(overrides),
         "space": str(space), "controller": spec.name, "multi_objective": multi_objective,
-    }, sort_keys=False))
+    }, sort_keys=False)
+    tmp = marker.with_name(f"{marker.name}.{os.getpid()}.tmp")  # never half a marker
+    tmp.write_text(text)
+    os.replace(tmp, marker)
     return setup
 
 
@@ -943,14 +959,17 @@ class _TrialLock:
 
 
 def _count(study: optuna.Study) -> tuple[int, int]:
-    """(finished trials, trials counted against the budget: finished and running)."""
+    """(finished trials, trials counted against the budget: finished and running, but not
+    those an interrupt stopped, which "run the same command to resume" must run again)."""
     from optuna.trial import TrialState
 
     trials = study.get_trials(deepcopy=False)
     finished = sum(t.state in (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
                    for t in trials)
+    stopped = sum(t.state == TrialState.FAIL and t.user_attrs.get("error") == "interrupted"
+                  for t in trials)
     running = sum(t.state == TrialState.RUNNING for t in trials)
-    return finished, finished + running
+    return finished, finished - stopped + running
 
 
 def _best_value(study: optuna.Study) -> float | None:

@@ -108,6 +108,9 @@ def test_shipped_spaces_validate():
     ("mpc.horizon: {low: 5, high: 20}", "mpc.horizon", "tunes nothing"),
     ("experiment.repeats: {low: 1, high: 3}", "experiment.repeats", "not tuned"),
     ("name: {choices: [a, b]}", "name", "is not a setting; it cannot be tuned"),
+    # Valid for the schema, not for an evaluation run: every trial drawing it failed.
+    ("noise.process_coeff: {choices: [0.0, 0.02]}", "noise.process_coeff",
+     "choice 0.0 is out of range: must be > 0 for an evaluation run"),
     ("mppi.horizon: {low: 5, high: 20}\nmppi.horizon: {low: 5, high: 9}", "mppi.horizon",
      "duplicate key"),
 ])
@@ -195,6 +198,21 @@ def _setup(out: Path, **kwargs) -> tuning.StudySetup:
     args = {"overrides": FAST, "controller": "MPPI", "out": out, "n_trials": 3, "seed": 7}
     args.update(kwargs)
     return tuning.prepare_study(SMOKE, args.pop("space", SPACE), **args)
+
+
+def test_a_folder_left_before_its_marker_is_taken_up_again(tmp_path):
+    """A Ctrl-C while the study's database was being made left a folder with only study.db,
+    which the same command then refused as "not a study folder"."""
+    out = tmp_path / "study"
+    _setup(out)
+    (out / "tuning.yaml").unlink()
+    (out / "tuning.yaml.123.tmp").write_text("half")
+    setup = _setup(out)
+    assert (out / "tuning.yaml").is_file() and setup.study_dir == str(out)
+    (out / "stray.txt").write_text("a user's file")
+    (out / "tuning.yaml").unlink()
+    with pytest.raises(tuning.TuningError, match="not a study folder"):
+        _setup(out)
 
 
 def test_seeded_study_repeats_and_writes_outputs(tmp_path):
@@ -462,6 +480,23 @@ def test_ctrl_c_while_the_heartbeat_thread_starts_leaves_no_thread(tmp_path, mon
     assert [s for _, s, _ in st] == ["FAIL"]
     user = tuning._load(setup, fresh=True).trials[0].user_attrs
     assert user["error"] == "interrupted"
+
+
+def test_a_trial_an_interrupt_stopped_does_not_use_up_the_budget(tmp_path):
+    """It counted as a failed trial, so "run the same command to resume" after a Ctrl-C ran
+    nothing when the budget was reached; a trial that failed on its own still counts."""
+    from optuna.trial import TrialState
+
+    setup = _setup(tmp_path / "b", n_trials=2)
+    study = tuning._load(setup, fresh=True)
+    stopped = study.ask()
+    stopped.set_user_attr("error", "interrupted")
+    study.tell(stopped, state=TrialState.FAIL)
+    assert tuning._count(study) == (1, 0)
+    failed = study.ask()
+    failed.set_user_attr("error", "ValueError: a ratio is not finite")
+    study.tell(failed, state=TrialState.FAIL)
+    assert tuning._count(study) == (2, 1)
 
 
 @pytest.mark.skipif(os.name != "posix", reason="SIGINT to a subprocess")
