@@ -19,6 +19,7 @@ import json
 import platform
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -38,7 +39,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default="configs/tuned.yaml")
+    # The repository's config wherever the script is run from (a relative default failed
+    # outside the repository's root).
+    parser.add_argument("--config",
+                        default=str(Path(__file__).resolve().parents[1] / "configs" / "tuned.yaml"))
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 25, 256, 1024])
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)

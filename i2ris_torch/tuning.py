@@ -540,6 +540,9 @@ def prepare_study(
                                 ("--prune-startup", prune_startup, 0)):
         if value is not None and value < lowest:
             raise TuningError(f"{name} must be >= {lowest}, got {value}")
+    # Optuna's heartbeat thread failed with an OverflowError traceback past a day's worth.
+    if heartbeat is not None and heartbeat > 86400:
+        raise TuningError(f"--heartbeat must be <= 86400 seconds (a day), got {heartbeat}")
     if timeout is not None and not timeout > 0:
         raise TuningError(f"--timeout must be > 0 seconds, got {timeout}")
     if study_name is not None:
@@ -598,7 +601,11 @@ def prepare_study(
     _STORAGES.pop((url, heartbeat), None)
     if storage is not None:
         _open_storage(setup)  # a bad URL fails before the folder is made
-    study_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        study_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise TuningError(f"--out {study_dir}: cannot make the folder "
+                          f"({err.strerror or type(err).__name__})") from None
     study = _create_or_load(setup)
     _check_fingerprint(study, setup)
     text = yaml.safe_dump({

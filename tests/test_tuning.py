@@ -180,6 +180,7 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):
         ([SMOKE, "--space", SPACE, "--controller", "MPPX"], "did you mean 'MPPI'"),
         ([SMOKE, "--space", SPACE, "--set", "mppi.horizn=3"], "did you mean 'mppi.horizon'"),
         ([SMOKE, "--space", str(tmp_path / "none.yaml")], "search space file not found"),
+        ([SMOKE, "--space", SPACE, "--heartbeat", "10000000000"], "--heartbeat must be <="),
     ]
     for argv, words in cases:
         rc = main([*argv, "--out", str(tmp_path / "study"), "--no-progress"])
