@@ -47,6 +47,8 @@ def rmse(error: Tensor, dim: int = -2) -> Tensor:
     if not -error.ndim <= dim < error.ndim:
         raise ValueError(f"dim must be in [{-error.ndim}, {error.ndim - 1}] for error of "
                          f"shape {tuple(error.shape)}, got {dim}")
+    if not error.is_floating_point():  # an integer square overflowed into a silent NaN
+        error = error.double()
     finite = torch.isfinite(error)
     sq = torch.where(finite, error, torch.zeros_like(error)).square()
     count = finite.sum(dim)
@@ -134,7 +136,9 @@ def paired_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray
         diff = float(x[0] - y[0]) if n == 1 else float("nan")
         return PairedTest(n, diff, float("nan"), float("nan"))
     d = x - y
-    if np.allclose(d, 0.0):
+    # Equal up to rounding at the data's own scale (an absolute tolerance called a real
+    # difference of 1e-9 in small units "none", and gave p = 1).
+    if np.all(np.abs(d) <= 1e-12 * np.maximum(np.abs(x), np.abs(y))):
         return PairedTest(n, 0.0, 1.0, 1.0)
     t_p = float(stats.ttest_rel(x, y).pvalue)
     try:

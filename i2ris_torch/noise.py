@@ -13,6 +13,8 @@ The law is written once here; ``c`` and ``r`` come from :class:`~i2ris_torch.con
 
 from __future__ import annotations
 
+import math
+
 from torch import Tensor
 
 from .config import NoiseConfig
@@ -61,10 +63,11 @@ def noise_floor(noise_variance: Tensor, dim: int = -2) -> Tensor:
 
     Raises:
         TypeError: ``noise_variance`` is not a tensor.
-        ValueError: a variance is negative (its square root would be a silent NaN).
+        ValueError: a variance is negative or NaN (its square root would be a silent NaN).
     """
     require_tensor("noise_variance", noise_variance)
-    if bool((noise_variance < 0).any()):
-        raise ValueError(f"noise_variance must be >= 0 (variances), got a minimum of "
-                         f"{float(noise_variance.min()):.3g}")
+    if bool((noise_variance < 0).any()) or bool(noise_variance.isnan().any()):
+        low = float(noise_variance.nan_to_num(nan=math.inf).min())
+        raise ValueError("noise_variance must be >= 0 (variances), got "
+                         + ("NaN" if low >= 0 else f"a minimum of {low:.3g}"))
     return noise_variance.mean(dim=dim).sqrt()

@@ -113,3 +113,16 @@ def test_paired_test_drops_pairs_with_a_missing_value():
     assert t.mean_difference == pytest.approx((a[keep] - b[keep]).mean())
     assert t.t_pvalue == pytest.approx(stats.ttest_rel(a[keep], b[keep]).pvalue)
     assert t.w_pvalue == pytest.approx(stats.wilcoxon(a[keep], b[keep]).pvalue)
+
+
+def test_degenerate_inputs_give_numbers_or_name_the_problem():
+    """An integer error's square overflowed into NaN; a real difference of 1e-9 in small
+    units was called none (p = 1); a NaN variance gave a NaN floor without a word."""
+    assert rmse(torch.full((1, 4, 1), 50000, dtype=torch.int32)).item() == 50000.0
+    small = paired_test(np.arange(1, 6) * 1e-9, np.zeros(5))
+    large = paired_test(np.arange(1, 6) * 1.0, np.zeros(5))
+    assert small.mean_difference == pytest.approx(3e-9, rel=1e-9)
+    assert small.t_pvalue == pytest.approx(large.t_pvalue, rel=1e-9)
+    assert paired_test([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]).t_pvalue == 1.0  # equal: no test
+    with pytest.raises(ValueError, match="noise_variance must be >= 0 .*got NaN"):
+        noise_floor(torch.tensor([[[float("nan")], [1.0]]]))

@@ -93,7 +93,11 @@ def adaptive_temperature(
     Returns:
         ``weights (B, M, D)``, ``ess (B, D)``, ``temperature (B, D)``, ``valid (B, D)``.
     """
-    delta, finite, valid = _cost_spread(costs)
+    delta, _, valid = _cost_spread(costs)
+    # Finite spreads only: two finite costs further apart than the dtype's range give an
+    # inf J - min J (no weight, as a non-finite cost), which as the spread made every
+    # weight NaN (inf / inf) and the control NaN.
+    finite = torch.isfinite(delta)
     spread = torch.where(finite, delta, torch.zeros_like(delta)).amax(dim=1, keepdim=True)
     tiny = torch.finfo(costs.dtype).tiny ** 0.5  # keeps spread * 1e-6 a normal number
     spread = spread.clamp_min(tiny)  # (B, 1, D); all-equal costs: any lambda is uniform

@@ -81,11 +81,15 @@ def kalman_update(
     R: Tensor | float,
     Q: Tensor | float | None = None,
     mask: Tensor | None = None,
+    *,
+    store_dtype: torch.dtype | None = None,
 ) -> tuple[Tensor, Tensor, KalmanDiagnostics]:
     """One batched predict + scalar-measurement update (see the module docstring).
 
     All arithmetic runs in ``P.dtype`` (keep ``P`` in float64 for long runs in float32 models);
-    the returned state has ``w.dtype``, the returned covariance ``P.dtype``.
+    the returned state has ``w.dtype``, the returned covariance ``P.dtype``. An update whose
+    new state or covariance would not be finite (in ``store_dtype``, default ``w.dtype``,
+    where the caller keeps the state) is skipped like a missing measurement.
 
     Args:
         w: ``(..., N)`` state mean before the predict.
@@ -172,10 +176,23 @@ def kalman_update(
     P_new = AP - v.unsqueeze(-1) * K.unsqueeze(-2)
     P_new = 0.5 * (P_new + P_new.transpose(-1, -2))
 
+    # A finite but absurd measurement (a corrupt 3e38 frame) can overflow the new weights or
+    # covariance, in this dtype or in the weights' own, and they never recovered: such an
+    # update is skipped like a missing one (the predict kept).
+    w_out = w_new.to(w.dtype)
+    stored = w_new.to(store_dtype) if store_dtype is not None else w_out
+    ok = ((stored.abs() < math.inf).all(-1)
+          & (P_new.to(P.dtype).abs() < math.inf).all(-1).all(-1))
+    valid = valid & ok
+    w_out = torch.where(ok.unsqueeze(-1), w_out, w)
+    P_new = torch.where(ok[..., None, None], P_new, P_pred)
+    K = torch.where(ok.unsqueeze(-1), K, 0.0)
+    innovation = torch.where(ok, innovation, 0.0)
+
     diag = KalmanDiagnostics(
         innovation=innovation,
         innovation_variance=torch.where(valid, S, S_safe),
         gain_norm=torch.linalg.vector_norm(K, dim=-1),
         skipped=~valid,
     )
-    return w_new.to(w.dtype), P_new, diag
+    return w_out, P_new, diag

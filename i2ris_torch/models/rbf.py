@@ -982,7 +982,8 @@ class RBFIdentifier(nn.Module):
             R = r_form / (u_safe * u_safe) if inc_units else r_form
 
         q = float(self._setting("process_noise"))  # type: ignore[arg-type]
-        w_new, P_new, info = kalman_update(w, self.covariance, H, z, R, q, mask)
+        w_new, P_new, info = kalman_update(w, self.covariance, H, z, R, q, mask,
+                                           store_dtype=self.weights.dtype)
         self.weights.copy_(w_new)
         self.covariance.copy_(P_new)
         return KalmanStep(

@@ -232,6 +232,16 @@ def test_nan_and_inf_sample_costs_get_zero_weight(dtype):
     assert torch.isfinite(ctrl.U).all()
 
 
+def test_adaptive_temperature_with_finite_costs_further_apart_than_the_dtype():
+    """Two finite costs 4e38 apart overflow J - min J to inf in float32; as the spread that
+    made every weight NaN (inf / inf), the control NaN and ``all_invalid`` False."""
+    costs = torch.tensor([[[-2e38], [0.0], [1.0], [2e38]]])  # (B=1, M=4, D=1)
+    weights, ess, temp, valid = adaptive_temperature(costs, 0.5, 30)
+    assert torch.isfinite(weights).all() and torch.isfinite(temp).all() and valid.all()
+    torch.testing.assert_close(weights.sum(1), torch.ones(1, 1))
+    assert weights[0, 3, 0] == 0  # out of range of the best: no weight, as a non-finite cost
+
+
 class RangeLimited(nn.Module):
     """A user's model that is finite only for ``|u| <= 0.1`` rad (a fit that refuses to
     extrapolate), NaN outside."""

@@ -786,3 +786,22 @@ def test_prediction_error_uses_the_weights_before_the_update(toy_model):
     torch.testing.assert_close(step.prediction_error, xn - before, rtol=1e-12, atol=1e-12)
     after = x + _naive_f_hat(m.model, x, u, m.weights) * u
     assert ((after - before).abs() > 1e-6).all()  # the update moved every prediction
+
+
+@pytest.mark.parametrize("dtype,x_next,u", [
+    (torch.float32, 3e38, 0.01),   # finite in float32; the new weights are not
+    (torch.float64, 1e305, 1e-5),  # finite in float64; the ratio form's (x' - x)/u is not
+])
+def test_an_update_that_would_overflow_the_weights_is_skipped(dtype, x_next, u):
+    """With the paper's constant measurement noise one absurd but finite frame made the
+    weights inf (the stored float32 copy, or the update itself), and every later prediction
+    stayed inf or NaN; it is skipped like a missing measurement, the other DoF updated."""
+    ident = RBFIdentifier.pretrained(kalman=KalmanConfig(preset="paper", measurement="ratio"),
+                                     dtype=dtype)
+    ident.reset(1)
+    x = torch.tensor([[5.0, 3.0]], dtype=dtype)
+    uu = torch.tensor([[u, 0.01]], dtype=dtype)
+    step = ident.update(x, uu, torch.tensor([[x_next, 3.1]], dtype=dtype))
+    assert step.skipped.tolist() == [[True, False]]
+    assert torch.isfinite(ident.weights).all() and torch.isfinite(ident.covariance).all()
+    assert torch.isfinite(ident(x, uu)).all()
