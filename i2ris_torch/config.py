@@ -19,7 +19,7 @@ import os
 import re
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -874,17 +874,17 @@ def load_config(
     if path is not None and not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"load_config: path must be a str or Path (or None), got "
                         f"{type(path).__name__}")
-    kind = type(overrides).__name__
-    if not isinstance(overrides, (str, bytes)):
-        try:
-            overrides = list(overrides)  # a generator is read once, here
-        except TypeError:
-            overrides = [overrides]  # type: ignore[list-item]  # not iterable: refused below
-    if isinstance(overrides, (str, bytes)) or not all(isinstance(o, str) for o in overrides):
+    if isinstance(overrides, (str, bytes)) or not isinstance(overrides, Iterable):
         # A bare "key=value" string was read character by character.
+        hint = " (wrap it in a list)" if isinstance(overrides, str) else ""
         raise TypeError("load_config: overrides must be a list of 'key=value' strings, got "
-                        f"{kind}" + (" (wrap it in a list)" if isinstance(overrides, str)
-                                     else ""))
+                        f"{type(overrides).__name__}{hint}")
+    kind = type(overrides).__name__
+    overrides = list(overrides)  # a generator is read once, here
+    bad = [type(o).__name__ for o in overrides if not isinstance(o, str)]
+    if bad:
+        raise TypeError("load_config: overrides must be a list of 'key=value' strings, got "
+                        f"{kind} holding {bad[0]}")
     spath = None if path is None else str(path)
     data: dict[str, Any] = {}
     if path is not None:

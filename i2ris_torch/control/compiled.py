@@ -379,11 +379,20 @@ _CONSTANT_GUARDS = ("CONSTANT_MATCH", "EQUALS_MATCH")
 _PIN_MAGIC = b"i2ris_torch pins 1\n"
 
 
+#: The package's top-level name.
+_PACKAGE = __name__.partition(".")[0]
+
+
 def _own_module(name: str) -> bool:
     """Whether a module is torch's, the package's or the standard library's: its globals are
     settings and constants, not a user's state."""
     root = name.partition(".")[0]
-    return root in ("torch", __name__.partition(".")[0]) or root in sys.stdlib_module_names
+    return root in ("torch", _PACKAGE) or root in sys.stdlib_module_names
+
+
+def _owner_root(value: Any) -> str:
+    """The top-level package of the module that defines ``value`` (or its type)."""
+    return str(getattr(value, "__module__", None) or type(value).__module__).partition(".")[0]
 
 
 def _modules_on_path(base: Any, source: Any) -> list[types.ModuleType]:
@@ -475,7 +484,7 @@ def _method_pins(roots: Mapping[str, Any], inlined: Any) -> tuple[list[Pin], boo
     """
     pins: list[Pin] = []
     visited: set[int] = set()
-    complete = [True]
+    complete = True
 
     def class_pins(obj: Any, expr: str) -> None:
         for i, cls in enumerate(type(obj).__mro__):
@@ -494,12 +503,13 @@ def _method_pins(roots: Mapping[str, Any], inlined: Any) -> tuple[list[Pin], boo
                     pins.append((at, fp, True))
 
     def visit(value: Any, expr: str, depth: int) -> None:
+        nonlocal complete
         if isinstance(value, (Tensor, *_PLAIN_TYPES, type, types.ModuleType, enum.Enum)):
             return
         if id(value) in visited:
             return
         if depth > _METHOD_PIN_DEPTH or len(visited) >= _METHOD_PIN_OBJECTS:
-            complete[0] = False
+            complete = False
             return
         visited.add(id(value))
         if isinstance(value, types.FunctionType):
@@ -523,7 +533,7 @@ def _method_pins(roots: Mapping[str, Any], inlined: Any) -> tuple[list[Pin], boo
         if isinstance(value, types.MethodType):
             visit(value.__self__, f"{expr}.__self__", depth + 1)
             return
-        owner = str(type(value).__module__).partition(".")[0]
+        owner = _owner_root(type(value))
         user = not _own_module(owner)
         if user:
             class_pins(value, expr)
@@ -553,7 +563,7 @@ def _method_pins(roots: Mapping[str, Any], inlined: Any) -> tuple[list[Pin], boo
 
     for expr, value in roots.items():
         visit(value, expr, 0)
-    return list(dict.fromkeys(pins)), complete[0]
+    return list(dict.fromkeys(pins)), complete
 
 
 class _Scope:
@@ -636,8 +646,7 @@ def _filter_entry(scope: Mapping[str, Any], e: Any, reads: _Reads) -> bool:
             reads.pins.append((e.name, fp, False))
         elif (fp is not None and not kept and not e.name.isidentifier()
               and fp.startswith(("code:", "enum:"))
-              and str(getattr(e.value, "__module__", None) or type(e.value).__module__)
-              .partition(".")[0] != __name__.partition(".")[0]):
+              and _owner_root(e.value) != _PACKAGE):
             # Dropped by torch: an enum member, function or class held by an argument or its
             # class (``self.mode = Mode.A``, ``self.act = f``, ``ACT = torch.tanh``), torch's
             # and the standard library's too (``self.act = F.gelu``, ``self.act_cls =

@@ -181,8 +181,7 @@ def kalman_update(
     # update is skipped like a missing one (the predict kept).
     w_out = w_new.to(w.dtype)
     stored = w_new.to(store_dtype) if store_dtype is not None else w_out
-    ok = ((stored.abs() < math.inf).all(-1)
-          & (P_new.to(P.dtype).abs() < math.inf).all(-1).all(-1))
+    ok = (stored.abs() < math.inf).all(-1) & (P_new.abs() < math.inf).all(-1).all(-1)
     valid = valid & ok
     w_out = torch.where(ok.unsqueeze(-1), w_out, w)
     P_new = torch.where(ok[..., None, None], P_new, P_pred)
