@@ -3,7 +3,8 @@
     python eval/bench_mppi.py [--device cpu|cuda] [--quick] [--threads 1,default]
                               [--models identifier,user_mlp] [--exact-tanh]
                               [--matvec-ab | --layout-ab | --narrow-ab | --short-ab |
-                               --memplan-ab | --stack-ab | --tail-ab | --direct-ab]
+                               --memplan-ab | --stack-ab | --tail-ab | --direct-ab |
+                               --noise-ab]
                               [--theta]
                               [--out eval/results/bench_mppi.json]
 
@@ -50,6 +51,9 @@ where it runs samples-innermost, docs/method.md §5).
 ``--direct-ab`` does the same for the step's direct calls (``control/direct_call.py``: after
 its first call, the kept trace's graph called straight into inductor's code instead of
 through AOTAutograd's runtime wrapper and Dynamo's profiler records; the same outputs).
+``--noise-ab`` does the same for the step's noise (``MPPIConfig.noise_source``: ``counter``,
+the default, computes it in the step's graph from a key per episode,
+``control/counter_noise.py``; ``torch`` draws it with ``torch.randn`` before the step).
 ``--layout-ab`` does the same for the samples-innermost states and costs
 after the rollout (``mppi_step``'s ``costs_innermost``, docs/method.md §5; only cases with
 ``M >= 64`` and the identifier use that layout, the others compile the same step twice).
@@ -155,6 +159,7 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
                stack_buffers: bool | None = None,
                tail_vectorisation: bool | None = None,
                direct_calls: bool | None = None,
+               counter_noise: bool = True,
                **layout: bool) -> tuple[Callable[[], Any], float, bool]:
     """Our MPPI step on the row's model as a zero-argument call, after a first call (whose
     compile time is returned) and whether it runs compiled. ``theta``: pass motor angles
@@ -168,7 +173,9 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
     inductor's masked loop tails in the step (``None``: the library's choice, off where the
     step runs row-major); ``direct_calls`` whether the step's kept trace is called straight
     into inductor's code after its first call (``Precompiled.direct``; ``None``: the
-    library's default, on)."""
+    library's default, on); ``counter_noise``: the noise computed in the step from a key
+    (``MPPIConfig.noise_source: counter``, the default) or drawn by ``torch.randn``
+    (``torch``)."""
     from i2ris_torch.config import ControlLimits, MPPIConfig
     from i2ris_torch.control.compiled import CompiledFunction, Precompiled
     from i2ris_torch.control.cost import QuadraticCost
@@ -176,7 +183,8 @@ def _ours_step(model: str, batch: int, samples: int, horizon: int, device: torch
 
     cfg = MPPIConfig(num_samples=samples, horizon=horizon, temperature=LAMBDA,
                      noise_std=SIGMA, sampling="gaussian", compile=compile_, compile_mode=mode,
-                     fast_tanh=fast_tanh, inline_matvec=inline_matvec)
+                     fast_tanh=fast_tanh, inline_matvec=inline_matvec,
+                     noise_source="counter" if counter_noise else "torch")
     ctrl = MPPI(_dynamics(model, batch, device), cfg, QuadraticCost(Q, R, QH),
                 limits=ControlLimits(max_increment=MAX_INC)).to(device)
     if (layout or inline_narrow is not None or inline_short is not None
@@ -313,7 +321,8 @@ AB_KINDS = {"matvec": ("inline_matvec", "inline_matvec"),
             "memplan": ("memory planning", "memory_planning"),
             "stack": ("stack buffers", "stack_buffers"),
             "tail": ("tail vectorisation", "tail_vectorisation"),
-            "direct": ("direct calls", "direct_calls")}
+            "direct": ("direct calls", "direct_calls"),
+            "noise": ("counter noise", "counter_noise")}
 #: ``_ours_step`` keywords held fixed on both sides of an A/B: the narrow products alone, as
 #: measured before the short products existed.
 AB_FIXED: dict[str, dict[str, bool]] = {"narrow": {"inline_short": False}}
@@ -338,7 +347,9 @@ def _ab(kind: str, n_threads: int, cases: list[tuple[int, ...]], device: torch.d
     (``stack_buffers`` of its ``CompiledFunction``, on and off whatever the size; pooled buffers
     as the library chooses on both sides); ``tail``: inductor's masked loop tails in the step
     (``tail_vectorisation`` of its ``CompiledFunction``, on and off whatever the layout);
-    ``direct``: the direct calls of the step's kept trace (``Precompiled.direct``)."""
+    ``direct``: the direct calls of the step's kept trace (``Precompiled.direct``);
+    ``noise``: the step's noise, computed in its graph from a key
+    (``MPPIConfig.noise_source: counter``) or drawn by ``torch.randn`` before it (``torch``)."""
     keyword = AB_KINDS[kind][1]
     rows = []
     rounds = 3 if args.quick else 12
@@ -454,6 +465,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="A/B of inductor's tail vectorisation in the step (module docstring)")
     parser.add_argument("--direct-ab", action="store_true",
                         help="A/B of the step's direct calls (control/direct_call.py)")
+    parser.add_argument("--noise-ab", action="store_true",
+                        help="A/B of the noise computed in the step from a key "
+                             "(MPPIConfig.noise_source: counter) against torch.randn (torch)")
     parser.add_argument("--layout-ab", action="store_true",
                         help="instead of the table: the compiled step with the samples-innermost "
                              "states and costs on and off and pytorch_mppi, interleaved")

@@ -498,6 +498,7 @@ class MPPIConfig(_Validated):
     iterations: int = _num(1, ge=1)
     noise_smoothing: float = _num(0.0, ge=0.0, lt=1.0)
     samples_innermost: Literal["auto", "always", "never"] = "auto"
+    noise_source: Literal["counter", "torch"] = "counter"
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -64,6 +64,7 @@ from .base import (
 )
 from .compiled import CompiledFunction, canonical_strides
 from .cost import QuadraticCost
+from .counter_noise import counter_normal, draw_keys
 from .search import adapt_sigma, ar1_noise, feedforward_controls
 from .weights import adaptive_temperature, softmin_weights
 
@@ -111,6 +112,7 @@ def mppi_step(
     noise_smoothing: float = 0.0,
     samples_innermost: bool = False,
     costs_innermost: bool = True,
+    noise_samples: int = 0,
 ) -> dict[str, Tensor]:
     """One MPPI step as a pure function of tensors (what ``torch.compile`` compiles).
 
@@ -120,7 +122,10 @@ def mppi_step(
         x: ``(B, D)`` current state.
         targets: ``(B, H, D)`` desired ``x_1 .. x_H``, or ``(B, D)`` held over the horizon.
         eps: ``(B, M, H, D)`` standard normal noise; ``(B, I, M, H, D)`` with
-            ``mppi_iterations = I > 1`` (fresh noise for every iteration).
+            ``mppi_iterations = I > 1`` (fresh noise for every iteration). With
+            ``noise_samples = M > 0`` instead the ``(B, 2)`` int64 keys of
+            :func:`~.counter_noise.draw_keys`, from which the step computes that noise itself
+            (:func:`~.counter_noise.counter_normal`, ``MPPIConfig.noise_source: counter``).
         U: ``(B, H, D)`` warm-started nominal sequence.
         u_prev: ``(B, D)`` previously applied control.
         theta: ``(B, D)`` motor angles or ``None``.
@@ -143,6 +148,8 @@ def mppi_step(
             ``D = 2`` (docs/method.md §5; ``False``: the layout before, for A/B runs of
             ``eval/bench_mppi.py --layout-ab``). The same values; sums over ``M`` may round
             differently.
+        noise_samples: ``0``: ``eps`` is the noise; ``M > 0``: ``eps`` holds the keys of
+            the noise of ``M`` samples.
 
     Returns:
         dict with ``u (B, D)`` (contiguous copy of ``U[:, 0]``), ``U (B, H, D)`` (new
@@ -158,6 +165,12 @@ def mppi_step(
         are permuted views of ``M``-contiguous memory.
     """
     inputs_finite = finite_flags(x, targets, theta, limits)
+    if noise_samples:
+        # In the graph: the hash and Box-Muller fuse with the sampling below, and the noise
+        # is never written out as its own (B, M, H, D) tensor (docs/method.md §5).
+        per_episode = (noise_samples,) + U.shape[1:]
+        eps = counter_normal(eps, per_episode if mppi_iterations == 1 else
+                             (mppi_iterations,) + per_episode, x.dtype)
     horizon = eps.shape[-2]
     if targets.ndim == 2:
         targets = targets.unsqueeze(1).expand(-1, horizon, -1)
@@ -376,6 +389,7 @@ class MPPI(ControllerBase):
             feedforward_blend=cfg.feedforward_blend,
             mppi_iterations=cfg.iterations,
             noise_smoothing=cfg.noise_smoothing,
+            noise_samples=cfg.num_samples if cfg.noise_source == "counter" else 0,
         )
         layout = uses_samples_innermost(cfg, dynamics, threads=1)
         self._step = CompiledFunction(mppi_step, "MPPI",
@@ -427,7 +441,10 @@ class MPPI(ControllerBase):
         # with the rest so that per-episode generators still reproduce per-episode runs.
         iters = self.cfg.iterations
         shape = (B, self.num_samples, self.horizon, D)
-        eps = standard_normal(shape if iters == 1 else (B, iters) + shape[1:], generator, x)
+        if self.cfg.noise_source == "counter":
+            eps = draw_keys(generator, B, x.device)  # the step computes the noise from these
+        else:
+            eps = standard_normal(shape if iters == 1 else (B, iters) + shape[1:], generator, x)
         sigma = None
         if self.cfg.noise_adaptation > 0.0:
             sigma = self.sigma

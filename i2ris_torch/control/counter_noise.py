@@ -1,0 +1,135 @@
+"""Counter-based ``N(0, 1)`` noise for the MPPI step (``docs/method.md`` §5, noise draw).
+
+``torch.randn`` on CPU draws every number from one Mersenne Twister, one after the other; at
+``(B, M, H) = (1, 4096, 20)`` with a small model that serial draw was a sixth of the whole
+step. Here the ``torch.Generator`` draws only a key of two 32-bit words per episode and step
+(:func:`draw_keys`); the noise is a pure function of the key and of each number's index
+(:func:`counter_normal`): a keyed integer hash of the index, turned into normals by
+Box-Muller. Being a pure function of tensors it compiles into the step's graph (vectorised,
+fused with the sampling, on any device), the eager step computes the same integers, and an
+episode's noise depends only on its own key, so ``B`` per-episode generators still
+reproduce ``B`` single runs.
+
+The hash is two rounds of a 32-bit xorshift-multiply mixer, ``x ^= x >> 16; x *= a;
+x ^= x >> 15; x *= b; x ^= x >> 15`` with ``a = 0x21F0AAAD``, ``b = 0x735A2D97`` (a
+constant pair of C. Wellons' *hash prospector* search, both below ``2^31``), keyed as
+``h = mix(mix(c ^ k0) ^ k1)`` for the index ``c`` and the key ``(k0, k1)``. Every value is
+held in ``int64`` below ``2^32`` and every product is below ``2^63``: no signed overflow on
+any backend, so the integers are the same eagerly, in inductor's C++ and in Triton. Within
+one call ``c -> h`` is a bijection (the numbers of one step never repeat a 32-bit word);
+across keys the words are uncorrelated (tested: moments, the Kolmogorov-Smirnov distance,
+correlations between neighbours, pairs and keys in ``tests/control/test_counter_noise.py``).
+
+Box-Muller: float32 takes 24 bits of each of two words, ``u1 in (0, 1]``, ``u2 in [0, 1)``,
+``z = sqrt(-2 log u1) (cos, sin)(2 pi u2)``, so ``|z| <= sqrt(48 log 2) = 5.77`` (as aten's own
+float32 normal); float64 takes 53 bits from two words each (``|z| <= 8.57``); other floating
+dtypes are drawn in float32 and rounded. The cosines fill the first half of an episode's
+block of numbers and the sines the second: the two are independent normals.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .base import GeneratorLike, check_generator_like
+
+__all__ = ["counter_normal", "draw_keys", "hash_words", "MAX_COUNT"]
+
+_MASK32 = 0xFFFFFFFF
+_MIX_A = 0x21F0AAAD
+_MIX_B = 0x735A2D97
+
+#: Most numbers per episode and call: the index ``c`` is one 32-bit word.
+MAX_COUNT = 1 << 31
+
+
+def _mix(x: Tensor) -> Tensor:
+    """One round of the 32-bit mixer on ``int64`` values in ``[0, 2^32)`` (products < 2^63)."""
+    x = x ^ (x >> 16)
+    x = (x * _MIX_A) & _MASK32
+    x = x ^ (x >> 15)
+    x = (x * _MIX_B) & _MASK32
+    return x ^ (x >> 15)
+
+
+def hash_words(keys: Tensor, count: int) -> Tensor:
+    """``(B, count)`` int64 words in ``[0, 2^32)``: ``mix(mix(c ^ k0) ^ k1)`` for the index
+    ``c = 0 .. count - 1`` and each row's key ``keys (B, 2)`` (int64 in ``[0, 2^32)``)."""
+    c = torch.arange(count, dtype=torch.int64, device=keys.device)
+    return _mix(_mix(c ^ keys[:, :1]) ^ keys[:, 1:])
+
+
+def draw_keys(generator: GeneratorLike, batch: int, device: torch.device) -> Tensor:
+    """``(batch, 2)`` int64 keys in ``[0, 2^32)`` on ``device``: one call of the generator
+    for the batch, or one per episode for ``batch`` generators (then episode ``b``'s key, and
+    so its noise, comes from generator ``b`` alone); the global generator for ``None``."""
+    if generator is None:
+        return torch.randint(0, 1 << 32, (batch, 2), dtype=torch.int64, device=device)
+    if isinstance(generator, torch.Generator):
+        keys = torch.randint(0, 1 << 32, (batch, 2), generator=generator,
+                             dtype=torch.int64, device=generator.device)
+        return keys if keys.device == device else keys.to(device)
+    check_generator_like("generator", generator)
+    if len(generator) != batch:
+        raise ValueError(
+            f"generator must be one torch.Generator or B={batch} generators, "
+            f"got {len(generator)}"
+        )
+    return torch.cat([
+        torch.randint(0, 1 << 32, (1, 2), generator=g, dtype=torch.int64, device=g.device)
+        .to(device) for g in generator
+    ])
+
+
+def _uniform24(words: Tensor, open_at_zero: bool) -> Tensor:
+    """float32 uniforms from the top 24 bits: ``(0, 1]`` or ``[0, 1)``."""
+    top = (words >> 8).to(torch.float32)
+    return (top + 1.0 if open_at_zero else top) * (2.0 ** -24)
+
+
+def _uniform53(hi: Tensor, lo: Tensor, open_at_zero: bool) -> Tensor:
+    """float64 uniforms from 27 + 26 bits of two words (an exact integer below 2^53)."""
+    top = ((hi >> 5) << 26) | (lo >> 6)
+    return (top.to(torch.float64) + (1.0 if open_at_zero else 0.0)) * (2.0 ** -53)
+
+
+def counter_normal(keys: Tensor, shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
+    """``(B, *shape)`` standard normal numbers of ``dtype``, a pure function of the keys.
+
+    Args:
+        keys: ``(B, 2)`` int64 in ``[0, 2^32)`` (:func:`draw_keys`).
+        shape: the numbers of one episode, e.g. ``(M, H, D)``; fewer than ``2^31`` in all.
+        dtype: a floating dtype (float64 is drawn with 53-bit uniforms).
+
+    Returns:
+        ``(B, *shape)`` on ``keys``' device.
+    """
+    if keys.ndim != 2 or keys.shape[1] != 2 or keys.dtype != torch.int64:
+        raise ValueError(f"keys must be (B, 2) int64, got {tuple(keys.shape)} {keys.dtype}")
+    if not dtype.is_floating_point:
+        raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+    n = math.prod(shape)
+    pairs = (n + 1) // 2
+    wide = dtype == torch.float64
+    if 2 * pairs * (2 if wide else 1) > MAX_COUNT:
+        raise ValueError(f"counter_normal draws fewer than 2^31 numbers per episode and call, "
+                         f"got shape {tuple(shape)}")
+    B = keys.shape[0]
+    if wide:
+        w = hash_words(keys, 4 * pairs).view(B, 4, pairs)
+        u1 = _uniform53(w[:, 0], w[:, 1], True)
+        u2 = _uniform53(w[:, 2], w[:, 3], False)
+    else:
+        w = hash_words(keys, 2 * pairs).view(B, 2, pairs)
+        u1 = _uniform24(w[:, 0], True)
+        u2 = _uniform24(w[:, 1], False)
+    r = torch.sqrt(-2.0 * torch.log(u1))
+    theta = (2.0 * math.pi) * u2
+    z = torch.cat([r * torch.cos(theta), r * torch.sin(theta)], dim=1)  # (B, 2 * pairs)
+    if 2 * pairs != n:
+        z = z[:, :n]
+    z = z.reshape((B, *shape))
+    return z if z.dtype == dtype else z.to(dtype)
