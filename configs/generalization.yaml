@@ -36,6 +36,10 @@ cost:
   terminal_weight: 17.0
 
 mppi:
+  # torch.randn's noise, with which this config's documented results were measured. The
+  # library default `counter` (docs/method.md §5) computes the noise in the step: the same
+  # distribution and statistically the same results, a faster step (README "Benchmarks").
+  noise_source: torch
   num_samples: 1024
   horizon: 10
   noise_std: 0.01

@@ -32,6 +32,10 @@ cost:                         # the paper's weights
   terminal_weight: 17.0
 
 mppi:
+  # torch.randn's noise, with which this config's documented results were measured. The
+  # library default `counter` (docs/method.md §5) computes the noise in the step: the same
+  # distribution and statistically the same results, a faster step (README "Benchmarks").
+  noise_source: torch
   num_samples: 1024           # M <= 1024; ~1 ms per step compiled on one CPU thread
   horizon: 10                 # preview of 10 points is enough; 20 adds sampled tail noise
   noise_std: 0.01             # 0.005 under-explores (1.23x), 0.02 and up are coarser

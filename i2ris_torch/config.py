@@ -471,6 +471,16 @@ class MPPIConfig(_Validated):
     (below, the extra transpose costs more than it saves: 5 µs at M = 20) and torch runs on
     one thread (with two, the layout's kernels ran 2.3-2.9x slower at B = 1; checked at
     every call). Values agree to rounding across layouts; the random numbers are the same.
+
+    ``noise_source``: where the step's ``N(0, 1)`` noise comes from (docs/method.md §5).
+    ``counter`` (default): the generator draws a key of two 32-bit words per episode and
+    step, and the step computes the noise from it in its compiled graph (a keyed integer
+    hash of each number's index and Box-Muller, ``control/counter_noise.py``); measured
+    (``eval/bench_mppi.py --noise-ab``, (1, 4096, 20), one thread) 1.13x faster for a
+    ``tanh`` MLP and 1.29x for the identifier than ``torch``, which draws it with
+    ``torch.randn`` before the step (one Mersenne Twister number after the other). Both give
+    standard normal noise, but different numbers for the same seed; the shipped experiment
+    configs keep ``torch``, with which their documented results were measured.
     """
 
     num_samples: int = _num(20, ge=1)

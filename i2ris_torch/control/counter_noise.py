@@ -34,15 +34,16 @@ import math
 import torch
 from torch import Tensor
 
-from .base import GeneratorLike, check_generator_like
+from .base import GeneratorLike, check_generator_like, standard_normal
 
-__all__ = ["counter_normal", "draw_keys", "hash_words", "MAX_COUNT"]
+__all__ = ["counter_normal", "draw_keys", "hash_words", "mppi_noise", "MAX_COUNT"]
 
 _MASK32 = 0xFFFFFFFF
 _MIX_A = 0x21F0AAAD
 _MIX_B = 0x735A2D97
 
-#: Most numbers per episode and call: the index ``c`` is one 32-bit word.
+#: Numbers per episode and call must stay below this: the index ``c`` is one 32-bit word
+#: (float64 hashes two words per number).
 MAX_COUNT = 1 << 31
 
 
@@ -112,11 +113,11 @@ def counter_normal(keys: Tensor, shape: tuple[int, ...], dtype: torch.dtype) -> 
     if not dtype.is_floating_point:
         raise ValueError(f"dtype must be a floating dtype, got {dtype}")
     n = math.prod(shape)
-    pairs = (n + 1) // 2
-    wide = dtype == torch.float64
-    if 2 * pairs * (2 if wide else 1) > MAX_COUNT:
+    if n >= MAX_COUNT:  # float64 hashes 2n words, whose indices must stay below 2^32
         raise ValueError(f"counter_normal draws fewer than 2^31 numbers per episode and call, "
                          f"got shape {tuple(shape)}")
+    pairs = (n + 1) // 2
+    wide = dtype == torch.float64
     B = keys.shape[0]
     if wide:
         w = hash_words(keys, 4 * pairs).view(B, 4, pairs)
@@ -133,3 +134,21 @@ def counter_normal(keys: Tensor, shape: tuple[int, ...], dtype: torch.dtype) -> 
         z = z[:, :n]
     z = z.reshape((B, *shape))
     return z if z.dtype == dtype else z.to(dtype)
+
+
+def mppi_noise(shape: tuple[int, ...], generator: GeneratorLike, like: Tensor,
+               source: str = "counter") -> Tensor:
+    """The ``N(0, 1)`` noise of ``shape = (B, ...)`` that an MPPI step with
+    ``MPPIConfig.noise_source = source`` consumes from ``generator`` (one or ``B``), in
+    ``like``'s dtype and on its device: to reproduce or inspect a step's samples.
+
+    ``counter``: :func:`counter_normal` of :func:`draw_keys` (the step computes it inside its
+    graph; eagerly here, equal to rounding); ``torch``: ``torch.randn``
+    (:func:`~.base.standard_normal`).
+    """
+    if source == "torch":
+        return standard_normal(shape, generator, like)
+    if source != "counter":
+        raise ValueError(f"source must be 'counter' or 'torch', got {source!r}")
+    return counter_normal(draw_keys(generator, shape[0], like.device), tuple(shape[1:]),
+                          like.dtype)

@@ -4,9 +4,12 @@ Key symbols: ``B`` episodes, ``M`` samples, ``H`` horizon, ``D`` DoFs.
 
 One control step, for every episode and DoF at once (no Python loop over samples/episodes):
 
-1. draw ``eps ~ N(0, I)`` of shape ``(B, M, H, D)`` in one call with the passed generator,
-   outside any compiled graph (generators do not compile; drawing outside also makes the
-   compiled and the eager step consume the same numbers);
+1. ``eps ~ N(0, I)`` of shape ``(B, M, H, D)`` from the passed generator: by default
+   (``MPPIConfig.noise_source: counter``) the generator draws a key per episode and the step
+   computes the noise from it inside its graph (:mod:`.counter_noise`: a keyed integer hash
+   and Box-Muller, vectorised and fused with the sampling); with ``torch`` it is drawn by
+   ``torch.randn`` in one call outside any compiled graph (generators do not compile; the
+   compiled and the eager step then consume the same numbers);
 2. sample ``M`` sequences: the paper's random walk from the previously applied control
    ``u_0 = u_prev + sigma eps_0``, ``u_k = u_{k-1} + sigma eps_k``, or Gaussian around the
    warm-started nominal ``U + sigma eps``; optionally sample 0 is the nominal itself;

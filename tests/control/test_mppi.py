@@ -19,6 +19,7 @@ from torch import nn
 
 from i2ris_torch.config import ControlLimits, MPPIConfig
 from i2ris_torch.control.cost import QuadraticCost
+from i2ris_torch.control.counter_noise import counter_normal, draw_keys, mppi_noise
 from i2ris_torch.control.mppi import MPPI, adaptive_temperature, softmin_weights
 from i2ris_torch.control.stack_buffers import STACK_OPTION
 from tests.helpers import LinearModel
@@ -311,8 +312,7 @@ def test_sampling_modes_follow_spec(sampling, include_nominal):
     ctrl.U, ctrl.u_prev = U0.clone(), u_prev.clone()
     x, target = _inputs(B, "cpu", torch.float64)
     r = ctrl(x, target, generator=torch.Generator().manual_seed(4))
-    eps = torch.randn((B, M, H, D), generator=torch.Generator().manual_seed(4),
-                      dtype=torch.float64)
+    eps = mppi_noise((B, M, H, D), torch.Generator().manual_seed(4), x)
     if sampling == "random_walk":  # u_0 = u_prev + s eps_0, u_k = u_{k-1} + s eps_k
         expected = u_prev[:, None, None] + sigma * eps.cumsum(2)
     else:  # u = U + s eps around the warm-started nominal
@@ -422,17 +422,23 @@ def test_first_action_matches_lqr_optimum(seed):
         assert rel < 0.05, (d, res.u[0, d].item(), u_star[0], rel)
 
 
-def test_matches_pytorch_mppi_on_the_same_noise():
+@pytest.mark.parametrize("source", ["counter", "torch"])
+def test_matches_pytorch_mppi_on_the_same_noise(source):
     """Independent implementation (pytorch_mppi): same linear plant, cost, temperature and
-    noise; zero nominal, so its perturbation-cost term vanishes and the two updates agree."""
+    noise (the counter-based noise of the default ``noise_source``, or ``torch.randn``'s);
+    zero nominal, so its perturbation-cost term vanishes and the two updates agree."""
     mppi_lib = pytest.importorskip("pytorch_mppi")
     M, sigma, lam, b, xd = 256, 0.3, 0.5, 0.7, 1.5
     q, r, qh = 0.2, 0.6, 17.0
-    eps = torch.randn((1, M, H, 1), generator=torch.Generator().manual_seed(11),
-                      dtype=torch.float64)
+    gen = torch.Generator().manual_seed(11)
+    if source == "counter":
+        eps = counter_normal(draw_keys(gen, 1, torch.device("cpu")), (M, H, 1), torch.float64)
+    else:
+        eps = torch.randn((1, M, H, 1), generator=gen, dtype=torch.float64)
     ours = MPPI(LinearModel(gain=(b,)), MPPIConfig(num_samples=M, horizon=H, noise_std=sigma,
                                              temperature=lam, sampling="gaussian",
-                                             compile=False), QuadraticCost(q, r, qh))
+                                             compile=False, noise_source=source),
+                QuadraticCost(q, r, qh))
     res = ours(torch.zeros(1, 1, dtype=torch.float64),
                torch.full((1, 1), xd, dtype=torch.float64),
                generator=torch.Generator().manual_seed(11))
@@ -511,19 +517,22 @@ def test_generator_on_other_device_and_dtype_follow_inputs(device):
     assert r.u.device.type == device.type and r.u.dtype == torch.float64
     assert ctrl.U.dtype == torch.float64 and ctrl.U.device.type == device.type
     # The noise is the CPU generator's, copied over: Gaussian samples around U = 0.
-    eps = torch.randn((2, 64, H, D), generator=torch.Generator().manual_seed(0),
-                      dtype=torch.float64)
+    eps = mppi_noise((2, 64, H, D), torch.Generator().manual_seed(0), x)
     expected = (0.02 * eps).clamp(-ctrl.limits.max_increment, ctrl.limits.max_increment)
-    torch.testing.assert_close(r.extras["samples"].cpu(), expected, rtol=0, atol=0)
+    torch.testing.assert_close(r.extras["samples"], expected, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("layout", ["never", "always"])
-def test_compiled_equals_eager(layout):
+@pytest.mark.parametrize(("layout", "source"),
+                         [("never", "counter"), ("always", "counter"), ("never", "torch")])
+def test_compiled_equals_eager(layout, source):
     """The one compiled test (compile is slow): same noise, same numbers (docs/method.md §5),
     in the row-major layout and in the samples-innermost one (samples, states and costs with
-    ``M`` contiguous)."""
+    ``M`` contiguous). ``torch.randn``'s noise is the same input to both steps; the counter
+    noise is computed by each (inductor's vector ``log``/``cos`` in the graph, aten's
+    eagerly), within 1e-7 of each other here, and the model's cost amplifies that to
+    ~3e-5 relative: its costs are compared to 1e-4 there."""
     cfg = dict(num_samples=32, horizon=4, sampling="random_walk", adaptive_temperature=True,
-               noise_std=0.02, samples_innermost=layout)
+               noise_std=0.02, samples_innermost=layout, noise_source=source)
     x, target = _inputs(2, "cpu", torch.float32)
     theta = torch.tensor([[0.1, 3.45], [-3.45, 0.0]])
     compiled = MPPI(RBFForm(2), MPPIConfig(compile=True, **cfg), QuadraticCost())
@@ -542,7 +551,9 @@ def test_compiled_equals_eager(layout):
     for name in ("u", "U", "cost", "predicted", "sample_costs", "weights", "ess",
                  "temperature"):
         a, b = getattr(rc, name), getattr(re, name)
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5, msg=name)
+        rtol = 1e-4 if source == "counter" and name in ("cost", "sample_costs") else 1e-5
+        torch.testing.assert_close(a, b, rtol=rtol, atol=1e-5, msg=name)
+    torch.testing.assert_close(rc.extras["samples"], re.extras["samples"], rtol=0, atol=1e-7)
     torch.testing.assert_close(compiled.U, eager.U, rtol=1e-5, atol=1e-6)
     if layout == "always":
         assert rc.weights.stride(1) == 1 and rc.sample_costs.stride(1) == 1
@@ -699,8 +710,7 @@ def test_state_dict_round_trip_and_dtype_move():
     r = b(x.double(), x.double() + 1, generator=torch.Generator().manual_seed(0))
     assert r.u.dtype == torch.float64
     # Gaussian sampling around the converted warm start: sample = U + sigma eps, clipped.
-    eps = torch.randn((2, 64, H, D), generator=torch.Generator().manual_seed(0),
-                      dtype=torch.float64)
+    eps = mppi_noise((2, 64, H, D), torch.Generator().manual_seed(0), x.double())
     expected = (U32.double()[:, None] + 0.02 * eps).clamp(-0.2, 0.2)
     torch.testing.assert_close(r.extras["samples"], expected, rtol=0, atol=1e-15)
 

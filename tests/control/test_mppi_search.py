@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from i2ris_torch.config import ControlLimits, MPPIConfig
 from i2ris_torch.control.base import per_dof_cost, project_controls, rollout, shift_warm_start
 from i2ris_torch.control.cost import QuadraticCost
+from i2ris_torch.control.counter_noise import mppi_noise
 from i2ris_torch.control.mppi import (
     MPPI,
     adaptive_temperature,
@@ -172,7 +173,7 @@ def test_feedforward_sample_and_nominal_modes():
     x = torch.zeros(B, D)
     ff = feedforward_controls(model, x, _preview(B), torch.zeros(B, H, D), None,
                               ControlLimits(), 2)
-    eps = torch.randn((B, 64, H, D), generator=torch.Generator().manual_seed(0))
+    eps = mppi_noise((B, 64, H, D), torch.Generator().manual_seed(0), x)
     # "sample": the last sample is the feed-forward sequence, sample 0 stays the nominal.
     c = MPPI(model, _cfg(feedforward="sample"), QuadraticCost())
     res = c(x, _preview(B), generator=torch.Generator().manual_seed(0))
@@ -262,7 +263,7 @@ def test_smoothed_samples_deviate_by_ar1_noise():
     c = MPPI(model, _cfg(noise_smoothing=0.9, noise_std=0.001), QuadraticCost())
     x = torch.zeros(2, D)
     res = c(x, _preview(2, speed=0.01), generator=torch.Generator().manual_seed(0))
-    eps = torch.randn((2, 64, H, D), generator=torch.Generator().manual_seed(0))
+    eps = mppi_noise((2, 64, H, D), torch.Generator().manual_seed(0), x)
     torch.testing.assert_close(res.extras["samples"][:, 1:], 0.001 * ar1_noise(eps, 0.9)[:, 1:])
 
 
@@ -303,9 +304,15 @@ def test_sigma_converges_to_the_weighted_std_of_a_flat_problem():
     c = MPPI(LinearModel(GAIN), cfg, Flat())
     x = torch.zeros(1, D)
     g = torch.Generator().manual_seed(0)
+    # With alpha = 1 sigma is each step's estimate from the last: the std of M H samples
+    # has a relative standard error of 1 / sqrt(2 M H) = 0.45% (M = 4096, H = 6), so each
+    # step's ratio is checked to 5 of them, rather than the drift compounded over 5 steps.
+    se = (2 * M * H) ** -0.5
+    c.reset(1)
     for _ in range(5):
+        before = c.sigma.clone()
         c(x, _preview(1), generator=g)
-        torch.testing.assert_close(c.sigma, torch.full((1, D), 0.01), rtol=0.01, atol=0)
+        torch.testing.assert_close(c.sigma / before, torch.ones(1, D), rtol=5 * se, atol=0)
 
 
 def test_sigma_clipped_and_reset():
@@ -317,11 +324,16 @@ def test_sigma_clipped_and_reset():
                   QuadraticCost())
     x = torch.zeros(2, D)
     g = torch.Generator().manual_seed(0)
-    for _ in range(4):
+    clipped = torch.zeros(2, D, dtype=torch.bool)
+    for _ in range(5):
         grow(x, _preview(2, speed=5.0), generator=g)
         shrink(x, _preview(2, speed=5.0), generator=g)
-    assert torch.all(grow.sigma == 0.03)
-    assert torch.all(shrink.sigma >= 0.015) and torch.all(shrink.sigma < 0.02)
+        # The clip binds (every entry reaches it within five steps; seeds 0-3 checked) and
+        # holds.
+        assert torch.all(grow.sigma <= 0.03) and torch.all(shrink.sigma >= 0.015)
+        clipped |= grow.sigma == 0.03
+    assert torch.all(clipped)
+    assert torch.all(shrink.sigma < 0.02)
     grow.reset(2)
     assert torch.equal(grow.sigma, torch.full((2, D), 0.02))
     with pytest.raises(ValueError, match="noise_std_min"):
