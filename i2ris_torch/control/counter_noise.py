@@ -6,7 +6,7 @@ step. Here the ``torch.Generator`` draws only a key of two 32-bit words per epis
 (:func:`draw_keys`); the noise is a pure function of the key and of each number's index
 (:func:`counter_normal`): a keyed integer hash of the index, turned into normals by
 Box-Muller. Being a pure function of tensors it compiles into the step's graph (vectorised,
-fused with the sampling, on any device), the eager step computes the same integers, and an
+in the step's own compiled code, on any device), the eager step computes the same integers, and an
 episode's noise depends only on its own key, so ``B`` per-episode generators still
 reproduce ``B`` single runs.
 

@@ -7,7 +7,7 @@ One control step, for every episode and DoF at once (no Python loop over samples
 1. ``eps ~ N(0, I)`` of shape ``(B, M, H, D)`` from the passed generator: by default
    (``MPPIConfig.noise_source: counter``) the generator draws a key per episode and the step
    computes the noise from it inside its graph (:mod:`.counter_noise`: a keyed integer hash
-   and Box-Muller, vectorised and fused with the sampling); with ``torch`` it is drawn by
+   and Box-Muller, vectorised in the step's compiled code); with ``torch`` it is drawn by
    ``torch.randn`` in one call outside any compiled graph (generators do not compile; the
    compiled and the eager step then consume the same numbers);
 2. sample ``M`` sequences: the paper's random walk from the previously applied control
@@ -169,8 +169,8 @@ def mppi_step(
     """
     inputs_finite = finite_flags(x, targets, theta, limits)
     if noise_samples:
-        # In the graph: the hash and Box-Muller fuse with the sampling below, and the noise
-        # is never written out as its own (B, M, H, D) tensor (docs/method.md §5).
+        # In the graph: the hash and Box-Muller run vectorised in the step's own compiled
+        # code, with no separate draw call (docs/method.md §5).
         per_episode = (noise_samples,) + U.shape[1:]
         eps = counter_normal(eps, per_episode if mppi_iterations == 1 else
                              (mppi_iterations,) + per_episode, x.dtype)
