@@ -19,6 +19,11 @@ any backend, so the integers are the same eagerly, in inductor's C++ and in Trit
 one call ``c -> h`` is a bijection (the numbers of one step never repeat a 32-bit word);
 across keys the words are uncorrelated (tested: moments, the Kolmogorov-Smirnov distance,
 correlations between neighbours, pairs and keys in ``tests/control/test_counter_noise.py``).
+The keying has one structure: keys ``(k0 ^ d, k1)`` and ``(k0, k1)`` give the same words at
+indices ``c ^ d`` (a permutation; the same when it maps the index range onto itself, ``d``
+below the count). This is not a block cipher. Keys are drawn at random from the generator, so
+two of them share ``k1`` with probability 2^-32 and then also overlap with probability about
+count / 2^32.
 
 Box-Muller: float32 takes 24 bits of each of two words, ``u1 in (0, 1]``, ``u2 in [0, 1)``,
 ``z = sqrt(-2 log u1) (cos, sin)(2 pi u2)``, so ``|z| <= sqrt(48 log 2) = 5.77`` (as aten's own

@@ -2,8 +2,9 @@
 
 The integer hash against an independent pure-Python ``uint32`` implementation, the normals'
 distribution against scipy's (moments, Kolmogorov-Smirnov distance), independence between
-neighbours, the cosine and sine halves and keys one bit apart, eager against compiled, the
-generators' contract (one per batch or one per episode), and the errors.
+neighbours, the cosine and sine halves and keys, eager against compiled, the
+generators' contract (one per batch or one per episode), the one structure of the keying, and
+the errors.
 """
 
 from __future__ import annotations
@@ -79,10 +80,14 @@ def test_normals_have_the_standard_normal_distribution(dtype):
     assert np.abs(z).max() <= tail
 
 
-def test_neighbours_halves_and_nearby_keys_are_uncorrelated():
+def test_neighbours_halves_and_other_keys_are_uncorrelated():
     n = 1 << 18
     limit = 5.0 / math.sqrt(n)  # 5 standard errors of a correlation of n pairs
-    z = counter_normal(_keys((5, 6), (4, 6), (5, 7)), (n,), torch.float32).double()
+    # Two steps' keys as the step draws them, and a key with the same k0 and k1 one bit off
+    # (a change in k0 alone only permutes the words: see the module docstring).
+    drawn = draw_keys(torch.Generator().manual_seed(21), 2, CPU)
+    keys = torch.cat([drawn, drawn[:1] ^ torch.tensor([[0, 1]])])
+    z = counter_normal(keys, (n,), torch.float32).double()
     a = z[0]
     for lag in (1, 2, 40):
         assert abs(torch.corrcoef(torch.stack([a[:-lag], a[lag:]]))[0, 1]) < limit, lag
@@ -90,8 +95,17 @@ def test_neighbours_halves_and_nearby_keys_are_uncorrelated():
     assert abs(torch.corrcoef(torch.stack([a[:half], a[half:]]))[0, 1]) < limit
     assert abs(torch.corrcoef(torch.stack([a[:half].square(), a[half:].square()]))[0, 1]) \
         < limit
-    for other in (z[1], z[2]):  # a key one bit apart in either word
+    for other in (z[1], z[2]):
         assert abs(torch.corrcoef(torch.stack([a, other]))[0, 1]) < limit
+        assert abs(torch.corrcoef(torch.stack([a.square(), other.square()]))[0, 1]) < limit
+
+
+def test_a_key_differing_in_k0_alone_permutes_the_words():
+    """The XOR keying's one structure, documented: ``k0 ^ d`` with the same ``k1`` gives the
+    words of ``k0`` at indices ``c ^ d``. Keys are drawn at random, so two keys share ``k1``
+    with probability 2^-32 and then overlap only for ``d`` below the count."""
+    a, b = hash_words(_keys((5, 6), (5 ^ 3, 6)), 64)
+    assert torch.equal(b, a[torch.arange(64) ^ 3])
 
 
 def test_float64_uses_more_than_float32_resolution():
