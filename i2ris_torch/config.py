@@ -480,7 +480,10 @@ class MPPIConfig(_Validated):
     ``tanh`` MLP and 1.29x for the identifier than ``torch``, which draws it with
     ``torch.randn`` before the step (one Mersenne Twister number after the other). Both give
     standard normal noise, but different numbers for the same seed; the shipped experiment
-    configs keep ``torch``, with which their documented results were measured.
+    configs keep ``torch``, with which their documented results were measured. Eagerly
+    (``compile=False``) ``counter`` is the slower one: its hash runs as separate kernels
+    (2.6 ms against 0.42 ms for ``torch.randn`` at (1, 4096, 20), docs/method.md §5), so
+    an eager controller should set ``torch``.
     """
 
     num_samples: int = _num(20, ge=1)

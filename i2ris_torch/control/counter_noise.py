@@ -19,11 +19,17 @@ any backend, so the integers are the same eagerly, in inductor's C++ and in Trit
 one call ``c -> h`` is a bijection (the numbers of one step never repeat a 32-bit word);
 across keys the words are uncorrelated (tested: moments, the Kolmogorov-Smirnov distance,
 correlations between neighbours, pairs and keys in ``tests/control/test_counter_noise.py``).
-The keying has one structure: keys ``(k0 ^ d, k1)`` and ``(k0, k1)`` give the same words at
-indices ``c ^ d`` (a permutation; the same when it maps the index range onto itself, ``d``
-below the count). This is not a block cipher. Keys are drawn at random from the generator, so
-two of them share ``k1`` with probability 2^-32 and then also overlap with probability about
-count / 2^32.
+The keying has one structure: key ``(k0 ^ d, k1)`` gives at index ``c`` the word that key
+``(k0, k1)`` gives at ``c ^ d``, so two such steps share every word whose index ``c ^ d``
+falls inside the count (all of them, permuted, for a power-of-two count and ``d`` below it).
+This is not a block cipher. Keys are drawn at random from the generator, so two of them share
+``k1`` with probability 2^-32, and then they also share words only for ``d`` below the count,
+probability about count / 2^32.
+
+Eagerly (``compile=False``, or a step that fell back to eager) the hash is some thirty
+separate ``int64`` kernels: at ``(1, 4096, 20, 2)`` 2.6 ms against 0.42 ms for
+``torch.randn`` (75 against 3.6 µs at ``(1, 20, 20, 2)``), so an eager step is faster with
+``MPPIConfig.noise_source: torch``.
 
 Box-Muller: float32 takes 24 bits of each of two words, ``u1 in (0, 1]``, ``u2 in [0, 1)``,
 ``z = sqrt(-2 log u1) (cos, sin)(2 pi u2)``, so ``|z| <= sqrt(48 log 2) = 5.77`` (as aten's own
