@@ -351,8 +351,10 @@ def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
     Raises:
         ConfigError: no ``config.yaml`` there, or it differs from ``cfg`` (names the first
             differing key).
-        ValueError: ``run_dir`` is not a folder, or its ``results.csv`` is unreadable or
-            holds one episode twice with different values.
+        ValueError: ``run_dir`` is not a folder, or its ``results.csv`` is unreadable,
+            holds one episode twice with different values, or holds an episode that is not
+            one of ``cfg``'s (a controller, reference, seed or repeat it does not run: the
+            resumed run would write the file without it).
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -369,9 +371,18 @@ def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
         )
     csv_path = run_dir / "results.csv"
     rows = read_results_csv(csv_path) if csv_path.is_file() else []
+    exp = cfg.experiment
+    names = {spec.name for spec in exp.controllers}
     seen: dict[tuple[Any, ...], int] = {}
     for i, row in enumerate(rows):
         episode = (row["controller"], row["reference"], row["repeat"], row["seed"])
+        if (row["controller"] not in names or row["reference"] not in exp.references
+                or row["seed"] not in exp.seeds or not 0 <= row["repeat"] < exp.repeats):
+            # csv_rows() writes only the config's episodes: this finished row was dropped.
+            raise ValueError(
+                f"{csv_path}: line {i + 2} holds an episode that the config does not run "
+                f"({episode[0]}, {episode[1]}, repeat {episode[2]}, seed {episode[3]}); "
+                f"resuming would drop it: move it out, or start a new run folder")
         first = seen.setdefault(episode, i)
         if first != i and rows[first] != row:
             # The later one won silently and went into the table.

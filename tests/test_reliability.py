@@ -620,6 +620,27 @@ def test_resume_refuses_one_episode_twice_with_other_values(dropout_run, tmp_pat
         run_experiment(cfg, run_dir, resume=True)
 
 
+@pytest.mark.parametrize(("column", "value"), [(0, "MPPI-other"), (1, "star_2"), (2, "7"),
+                                               (3, "12345")])
+def test_resume_refuses_an_episode_the_config_does_not_run(dropout_run, tmp_path, column,
+                                                            value):
+    """A row of another controller, reference, repeat or seed was dropped from the rewritten
+    results.csv without a word: a finished result lost."""
+    cfg, full = dropout_run
+    run_dir = tmp_path / "foreign"
+    shutil.copytree(full.run_dir, run_dir)
+    lines = (run_dir / "results.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    assert header[:4] == ["controller", "reference", "repeat", "seed"]
+    cells = lines[1].split(",")
+    cells[column] = value
+    (run_dir / "results.csv").write_text("\n".join([*lines, ",".join(cells)]) + "\n")
+    before = (run_dir / "results.csv").read_bytes()
+    with pytest.raises(ValueError, match=r"line 10 holds an episode that the config does not"):
+        run_experiment(cfg, run_dir, resume=True)
+    assert (run_dir / "results.csv").read_bytes() == before
+
+
 def test_resume_of_a_finished_run_reruns_nothing(dropout_run, tmp_path, capsys):
     cfg, full = dropout_run
     done = tmp_path / "done"

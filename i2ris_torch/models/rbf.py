@@ -28,6 +28,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -105,6 +106,24 @@ def _refresh_after_load(module: RBFModel, _incompatible_keys: Any) -> None:
     module._refresh()
 
 
+def _check_before_load(module: nn.Module, state_dict: Mapping[str, Any], prefix: str,
+                       *_args: Any) -> None:
+    """``load_state_dict`` pre hook (module level so that the module stays picklable): the
+    buffers that the fused feature constants divide by must be finite and positive, and the
+    others finite, before anything is copied (zero widths made every feature, and so every
+    prediction and Kalman update, non-finite without a word)."""
+    for key in ("input_mean", "input_std", "centers", "widths", "prior_weights",
+                "model_error_var", "residual_var"):
+        t = state_dict.get(prefix + key)
+        if not isinstance(t, Tensor) or not t.dtype.is_floating_point:
+            continue  # a missing or mistyped entry: load_state_dict's own error
+        if not torch.isfinite(t).all():
+            raise ValueError(f"load_state_dict: {prefix + key} has non-finite values")
+        if key in ("input_std", "widths") and not (t > 0).all():
+            raise ValueError(f"load_state_dict: {prefix + key} must be positive (a zero width "
+                             f"or scale makes the features infinite)")
+
+
 def shipped_asset() -> Path:
     """Path of the shipped identifier asset (``i2ris_torch/assets/identifier.pt``)."""
     return Path(str(resources.files("i2ris_torch") / "assets" / f"{_ASSET}.pt"))
@@ -178,6 +197,7 @@ class RBFModel(nn.Module):
         for name in ("_x_scale", "_x_shift", "_u_scale", "_u_shift"):
             self.register_buffer(name + "_n", torch.zeros(N, 1, D, 1), persistent=False)
         self._refresh()
+        self.register_load_state_dict_pre_hook(_check_before_load)
         self.register_load_state_dict_post_hook(_refresh_after_load)
 
     @property
@@ -589,6 +609,7 @@ class CoupledRBFModel(RBFModel):
         self.register_buffer("_scale", torch.ones(D, N, k), persistent=False)
         self.register_buffer("_shift", torch.zeros(D, N, k), persistent=False)
         self._refresh()
+        self.register_load_state_dict_pre_hook(_check_before_load)
         self.register_load_state_dict_post_hook(_refresh_after_load)
 
     def extra_repr(self) -> str:

@@ -686,6 +686,27 @@ def test_fit_centers_on_data_without_spread_is_an_error(cls):
 
 
 @pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
+@pytest.mark.parametrize(("key", "value", "match"), [
+    ("widths", 0.0, r"^load_state_dict: widths must be positive"),
+    ("input_std", -1.0, r"^load_state_dict: input_std must be positive"),
+    ("centers", float("nan"), r"^load_state_dict: centers has non-finite values$"),
+    ("prior_weights", float("inf"), r"^load_state_dict: prior_weights has non-finite"),
+])
+def test_load_state_dict_refuses_buffers_that_make_features_non_finite(cls, key, value, match):
+    """A zero width loaded through load_state_dict (the asset loader checked it, this path
+    did not) made every feature infinite and every prediction NaN; nothing is copied."""
+    model = cls(2, 4)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    state = {k: v.clone() for k, v in before.items()}
+    state[key].view(-1)[0] = value
+    with pytest.raises(ValueError, match=match):
+        model.load_state_dict(state)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    model.load_state_dict(before)  # a valid state still loads
+
+
+@pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
 @pytest.mark.parametrize("args,error,match", [
     ((2, 2.7), TypeError, r"^num_basis must be an integer, got 2\.7$"),
     ((2.5, 3), TypeError, r"^num_dofs must be an integer, got 2\.5$"),
