@@ -482,7 +482,7 @@ class MPPIConfig(_Validated):
     standard normal noise, but different numbers for the same seed; the shipped experiment
     configs keep ``torch``, with which their documented results were measured. Eagerly
     (``compile=False``) ``counter`` is the slower one: its hash runs as separate kernels
-    (2.6 ms against 0.42 ms for ``torch.randn`` at (1, 4096, 20), docs/method.md §5), so
+    (1.6-2.5 ms against 0.42 ms for ``torch.randn`` at (1, 4096, 20), docs/method.md §5), so
     an eager controller should set ``torch``.
     """
 

@@ -27,8 +27,8 @@ This is not a block cipher. Keys are drawn at random from the generator, so two 
 probability about count / 2^32.
 
 Eagerly (``compile=False``, or a step that fell back to eager) the hash is some thirty
-separate ``int64`` kernels: at ``(1, 4096, 20, 2)`` 2.6 ms against 0.42 ms for
-``torch.randn`` (75 against 3.6 µs at ``(1, 20, 20, 2)``), so an eager step is faster with
+separate ``int64`` kernels: at ``(1, 4096, 20, 2)`` 1.6-2.5 ms against 0.42 ms for
+``torch.randn`` (70 against 3.6 µs at ``(1, 20, 20, 2)``), so an eager step is faster with
 ``MPPIConfig.noise_source: torch``.
 
 Box-Muller: float32 takes 24 bits of each of two words, ``u1 in (0, 1]``, ``u2 in [0, 1)``,
@@ -58,20 +58,26 @@ _MIX_B = 0x735A2D97
 MAX_COUNT = 1 << 31
 
 
-def _mix(x: Tensor) -> Tensor:
-    """One round of the 32-bit mixer on ``int64`` values in ``[0, 2^32)`` (products < 2^63)."""
-    x = x ^ (x >> 16)
-    x = (x * _MIX_A) & _MASK32
-    x = x ^ (x >> 15)
-    x = (x * _MIX_B) & _MASK32
-    return x ^ (x >> 15)
+def _mix_(x: Tensor) -> Tensor:
+    """One round of the 32-bit mixer on ``int64`` values in ``[0, 2^32)`` (products < 2^63),
+    in place on ``x``, a fresh tensor of the caller's. In place, the eager noise reuses its
+    buffers (1.5x faster at ``(1, 4096, 20, 2)``, 2.5 against 3.9 ms, interleaved); a
+    compiled graph generates the same kernels either way."""
+    x ^= x >> 16
+    x.mul_(_MIX_A).bitwise_and_(_MASK32)
+    x ^= x >> 15
+    x.mul_(_MIX_B).bitwise_and_(_MASK32)
+    x ^= x >> 15
+    return x
 
 
 def hash_words(keys: Tensor, count: int) -> Tensor:
     """``(B, count)`` int64 words in ``[0, 2^32)``: ``mix(mix(c ^ k0) ^ k1)`` for the index
     ``c = 0 .. count - 1`` and each row's key ``keys (B, 2)`` (int64 in ``[0, 2^32)``)."""
     c = torch.arange(count, dtype=torch.int64, device=keys.device)
-    return _mix(_mix(c ^ keys[:, :1]) ^ keys[:, 1:])
+    x = _mix_(c ^ keys[:, :1])
+    x ^= keys[:, 1:]
+    return _mix_(x)
 
 
 def draw_keys(generator: GeneratorLike, batch: int, device: torch.device) -> Tensor:
@@ -98,14 +104,18 @@ def draw_keys(generator: GeneratorLike, batch: int, device: torch.device) -> Ten
 
 def _uniform24(words: Tensor, open_at_zero: bool) -> Tensor:
     """float32 uniforms from the top 24 bits: ``(0, 1]`` or ``[0, 1)``."""
-    top = (words >> 8).to(torch.float32)
-    return (top + 1.0 if open_at_zero else top) * (2.0 ** -24)
+    top = (words >> 8).to(torch.float32)  # a new tensor: the ops below work in place
+    if open_at_zero:
+        top.add_(1.0)
+    return top.mul_(2.0 ** -24)
 
 
 def _uniform53(hi: Tensor, lo: Tensor, open_at_zero: bool) -> Tensor:
     """float64 uniforms from 27 + 26 bits of two words (an exact integer below 2^53)."""
-    top = ((hi >> 5) << 26) | (lo >> 6)
-    return (top.to(torch.float64) + (1.0 if open_at_zero else 0.0)) * (2.0 ** -53)
+    top = (((hi >> 5) << 26) | (lo >> 6)).to(torch.float64)
+    if open_at_zero:
+        top.add_(1.0)
+    return top.mul_(2.0 ** -53)
 
 
 def counter_normal(keys: Tensor, shape: tuple[int, ...], dtype: torch.dtype) -> Tensor:
@@ -138,8 +148,8 @@ def counter_normal(keys: Tensor, shape: tuple[int, ...], dtype: torch.dtype) -> 
         w = hash_words(keys, 2 * pairs).view(B, 2, pairs)
         u1 = _uniform24(w[:, 0], True)
         u2 = _uniform24(w[:, 1], False)
-    r = torch.sqrt(-2.0 * torch.log(u1))
-    theta = (2.0 * math.pi) * u2
+    r = torch.log(u1).mul_(-2.0).sqrt_()
+    theta = u2.mul_(2.0 * math.pi)
     z = torch.cat([r * torch.cos(theta), r * torch.sin(theta)], dim=1)  # (B, 2 * pairs)
     if 2 * pairs != n:
         z = z[:, :n]
