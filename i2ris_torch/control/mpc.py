@@ -194,7 +194,10 @@ class GradientMPC(ControllerBase):
     Where the model or the cost is NaN or inf at every point a solver tries, that problem
     keeps its start sequence (the shifted warm start, or hold) and its ``cost`` is NaN:
     nothing raises mid-run and no NaN control is returned, like MPPI's ``all_invalid``
-    fallback; check ``torch.isfinite(result.cost)`` where a model may diverge.
+    fallback; check ``torch.isfinite(result.cost)`` where a model may diverge. Where the
+    cost is finite but its gradient is not (a model with an infinite derivative at the
+    start, e.g. ``sqrt(|u|)`` at ``u = 0``), no solver step is defined: the problem also
+    keeps its start, with 0 iterations and a NaN ``grad_norm``, the flag to check there.
     With ``cfg.compile`` the start, iteration-block and finish graphs of the parallel line
     search (or, with ``parallel_line_search=False``, the objective-and-gradient evaluation
     and the L-BFGS direction) run through :class:`~.compiled.CompiledFunction` (plain

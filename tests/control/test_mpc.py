@@ -612,6 +612,25 @@ def test_a_model_that_is_nan_everywhere_keeps_the_start_and_reports_a_nan_cost(o
     assert torch.isfinite(mpc.U).all()
 
 
+class _SqrtModel(nn.Module):
+    """Finite everywhere, with an infinite derivative at ``u = 0``."""
+
+    def forward(self, x, u):
+        return x + 5.0 * u.abs().sqrt()
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "torch_lbfgs", "adam"])
+def test_a_gradient_that_is_not_finite_at_the_start_keeps_it_and_flags_grad_norm(optimizer):
+    """The documented contract: no step is defined, so the start is kept (finite controls,
+    finite cost), 0 iterations, and grad_norm is NaN: the flag."""
+    mpc = GradientMPC(_SqrtModel(), eager_cfg(horizon=5, max_iterations=5, optimizer=optimizer))
+    res = mpc(torch.zeros(2, 2), torch.ones(2, 2))
+    assert torch.equal(res.u, torch.zeros(2, 2))
+    assert torch.isfinite(res.cost).all() and torch.isfinite(mpc.U).all()
+    assert torch.equal(res.iterations, torch.zeros(2, dtype=res.iterations.dtype))
+    assert torch.isnan(res.grad_norm).all()
+
+
 def test_a_saved_mpc_loads_into_a_fresh_controller():
     """The warm start takes the saved batch size (before: a size-mismatch error unless
     reset(B) came first), and the loaded controller continues as the saved one."""
