@@ -234,7 +234,10 @@ def run_hparams(cfg: RunConfig) -> dict[str, Any]:
 
 
 def final_metrics(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
-    """``hparam/<controller>/ratio_<dof>`` and ``.../ms_per_step`` means over all episodes.
+    """``hparam/<controller>/ratio_<dof>`` and ``.../ms_per_step`` means over all episodes,
+    and ``hparam/<controller>/nonfinite_ratios``: how many of its ratio values are not finite
+    (a diverged episode), which the means leave out, as the tables say "(k of n not finite)";
+    a mean is NaN where no value is finite.
 
     Raises:
         TypeError, ValueError: ``rows`` is not a sequence of rows holding ``controller``,
@@ -247,7 +250,11 @@ def final_metrics(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     out: dict[str, float] = {}
     for ctrl in sorted({r["controller"] for r in rows}):
         sel = [r for r in rows if r["controller"] == ctrl]
+        nonfinite = 0
         for dof in DOF_NAMES:
-            out[f"hparam/{ctrl}/ratio_{dof}"] = mean_std([r[f"ratio_{dof}"] for r in sel]).mean
+            stats = mean_std([r[f"ratio_{dof}"] for r in sel])
+            out[f"hparam/{ctrl}/ratio_{dof}"] = stats.mean
+            nonfinite += stats.nonfinite
+        out[f"hparam/{ctrl}/nonfinite_ratios"] = float(nonfinite)
         out[f"hparam/{ctrl}/ms_per_step"] = mean_std([r["ms_per_step"] for r in sel]).mean
     return out

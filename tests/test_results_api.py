@@ -93,6 +93,10 @@ def test_a_diverged_episode_is_reported_not_left_out():
     assert "| MPPI | inf | 1.000 |" in md
     (summary,) = summary_rows(rows)
     assert (summary["n"], summary["ratio_pitch"].n, summary["ratio_pitch"].nonfinite) == (2, 1, 1)
+    # TensorBoard's hparams: the mean of the finite ones, and the count of the others.
+    metrics = final_metrics(rows)
+    assert metrics["hparam/MPPI/ratio_pitch"] == 3.0
+    assert metrics["hparam/MPPI/nonfinite_ratios"] == 1.0
 
 
 def test_write_results_csv_refuses_a_folder(tmp_path):
