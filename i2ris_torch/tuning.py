@@ -584,7 +584,14 @@ def prepare_study(
             saved = yaml.safe_load(marker.read_text()) or {}
         except (OSError, yaml.YAMLError) as err:
             raise TuningError(f"{marker}: cannot read ({err})") from None
-        if saved.get("study") != name or saved.get("storage") != _redact(url):
+        # The default storage is the folder's own study.db, named by its absolute path: a
+        # study folder copied or moved elsewhere holds its database all the same (it was
+        # refused as another study's storage).
+        own_db = (storage is None and (study_dir / "study.db").is_file()
+                  and str(saved.get("storage", "")).startswith("sqlite:///")
+                  and str(saved.get("storage", "")).endswith("/study.db"))
+        if saved.get("study") != name or (saved.get("storage") != _redact(url)
+                                          and not own_db):
             raise TuningError(
                 f"--out {study_dir}: holds study {saved.get('study')!r} of storage "
                 f"{saved.get('storage')!r}, not {name!r} of {_redact(url)!r}; choose another "

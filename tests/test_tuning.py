@@ -8,6 +8,7 @@ import csv
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -214,6 +215,27 @@ def test_a_folder_left_before_its_marker_is_taken_up_again(tmp_path):
     (out / "tuning.yaml").unlink()
     with pytest.raises(tuning.TuningError, match="not a study folder"):
         _setup(out)
+
+
+def test_a_copied_study_folder_is_taken_up_where_it_is(tmp_path):
+    """The marker names the default storage by its absolute path: a copied folder was
+    refused as holding another storage, though its study.db came along."""
+    out = tmp_path / "study"
+    tuning.run_study(_setup(out, n_trials=1), plots=False)
+    copy = tmp_path / "moved" / "study"
+    shutil.copytree(out, copy)
+    setup = _setup(copy, n_trials=2)
+    assert setup.storage == f"sqlite:///{(copy / 'study.db').resolve()}"
+    tuning.run_study(setup, plots=False)
+    before, after = _csv(out / "study.csv"), _csv(copy / "study.csv")
+    assert len(before) == 1 and len(after) == 2  # the copied trial counts in the budget
+    assert after[0] == before[0]
+    # A copy without its study.db still names the original's: refused, not started afresh.
+    bare = tmp_path / "bare" / "study"
+    shutil.copytree(out, bare)
+    (bare / "study.db").unlink()
+    with pytest.raises(tuning.TuningError, match="holds study"):
+        _setup(bare)
 
 
 def test_seeded_study_repeats_and_writes_outputs(tmp_path):
