@@ -371,12 +371,15 @@ def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
         )
     csv_path = run_dir / "results.csv"
     rows = read_results_csv(csv_path) if csv_path.is_file() else []
+    from .trajectories import reference_key
+
     exp = cfg.experiment
     names = {spec.name for spec in exp.controllers}
+    references = {reference_key(name) for name in exp.references}  # a .csv one by its stem
     seen: dict[tuple[Any, ...], int] = {}
     for i, row in enumerate(rows):
         episode = (row["controller"], row["reference"], row["repeat"], row["seed"])
-        if (row["controller"] not in names or row["reference"] not in exp.references
+        if (row["controller"] not in names or row["reference"] not in references
                 or row["seed"] not in exp.seeds or not 0 <= row["repeat"] < exp.repeats):
             # csv_rows() writes only the config's episodes: this finished row was dropped.
             raise ValueError(

@@ -44,6 +44,7 @@ import numpy as np
 from .types import real_number, require_path, whole_number
 
 __all__ = [
+    "reference_key",
     "REFERENCE_NAMES",
     "SUITE_NAMES",
     "GENERALIZATION_SUITE",
@@ -634,6 +635,12 @@ def load_reference(path: str | Path) -> np.ndarray:
     return _finish(_check_points(rows, str(p)), str(p))
 
 
+def reference_key(name: str) -> str:
+    """The name a run reports a requested reference under (its rows' ``reference``): the file
+    stem of a ``.csv`` path, else the name itself."""
+    return Path(name).stem if name.endswith(".csv") else name
+
+
 def resolve_references(
     names: Sequence[str], num_points: int, custom: Mapping[str, Any] | None = None
 ) -> dict[str, np.ndarray]:
@@ -664,7 +671,7 @@ def resolve_references(
         if not isinstance(name, str):
             raise TypeError(f"reference names must be strings, got {name!r} "
                             f"({type(name).__name__})")
-        key = Path(name).stem if name.endswith(".csv") else name
+        key = reference_key(name)
         if key in out:
             raise ValueError(f"reference {key!r} is named twice (as {name!r}); a run reports "
                              "each reference once")

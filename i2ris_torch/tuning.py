@@ -64,6 +64,7 @@ import multiprocessing
 import os
 import signal
 import socket
+import sqlite3
 import tempfile
 import threading
 import time
@@ -587,9 +588,8 @@ def prepare_study(
         # The default storage is the folder's own study.db, named by its absolute path: a
         # study folder copied or moved elsewhere holds its database all the same (it was
         # refused as another study's storage).
-        own_db = (storage is None and (study_dir / "study.db").is_file()
-                  and str(saved.get("storage", "")).startswith("sqlite:///")
-                  and str(saved.get("storage", "")).endswith("/study.db"))
+        own_db = (storage is None and saved.get("default_storage") is True
+                  and _holds_study(study_dir / "study.db", name))
         if saved.get("study") != name or (saved.get("storage") != _redact(url)
                                           and not own_db):
             raise TuningError(
@@ -616,13 +616,30 @@ def prepare_study(
     study = _create_or_load(setup)
     _check_fingerprint(study, setup)
     text = yaml.safe_dump({
-        "study": name, "storage": _redact(url), "config": cpath, "overrides": list(overrides),
+        "study": name, "storage": _redact(url), "default_storage": storage is None,
+        "config": cpath, "overrides": list(overrides),
         "space": str(space), "controller": spec.name, "multi_objective": multi_objective,
     }, sort_keys=False)
     tmp = marker.with_name(f"{marker.name}.{os.getpid()}.tmp")  # never half a marker
     tmp.write_text(text)
     os.replace(tmp, marker)
     return setup
+
+
+def _holds_study(db: Path, name: str) -> bool:
+    """Whether the SQLite file ``db`` is an Optuna database holding study ``name`` (read
+    only; any error, a missing or foreign file among them, is False)."""
+    if not db.is_file():
+        return False
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        try:
+            row = con.execute("SELECT 1 FROM studies WHERE study_name = ?", (name,)).fetchone()
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return False
+    return row is not None
 
 
 # One storage (SQLAlchemy engine and connection pool) per URL and process.

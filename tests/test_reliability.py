@@ -43,6 +43,7 @@ from i2ris_torch.results import (
     check_resume,
     make_run_dir,
     read_results_csv,
+    write_results_csv,
 )
 from i2ris_torch.sim import simulate
 from i2ris_torch.trajectories import reference_trajectory
@@ -639,6 +640,23 @@ def test_resume_refuses_an_episode_the_config_does_not_run(dropout_run, tmp_path
     with pytest.raises(ValueError, match=r"line 10 holds an episode that the config does not"):
         run_experiment(cfg, run_dir, resume=True)
     assert (run_dir / "results.csv").read_bytes() == before
+
+
+def test_resume_of_a_run_with_a_csv_reference(tmp_path):
+    """Its rows name the reference by the file's stem, the config by its path: every resume
+    of such a run was refused as holding episodes the config does not run."""
+    csv_path = tmp_path / "line.csv"
+    csv_path.write_text("pitch,yaw\n" + "".join(f"{i},{i / 2}\n" for i in range(8)))
+    cfg = load_config(SMOKE, FAST + [f"experiment.references=[star, {csv_path}]",
+                                     "experiment.seeds=[0, 1]"])
+    res = run_experiment(cfg, make_run_dir(tmp_path / "runs", cfg.name))
+    rows = _csv_rows(res.run_dir / "results.csv")
+    assert {r["reference"] for r in rows} == {"star", "line"}
+    # Interrupted after seed 0: the resume runs seed 1 only and keeps seed 0's rows.
+    kept = [r for r in read_results_csv(res.run_dir / "results.csv") if r["seed"] == 0]
+    write_results_csv(res.run_dir / "results.csv", kept)
+    again = run_experiment(cfg, res.run_dir, resume=True)
+    assert _without_timing(_csv_rows(again.run_dir / "results.csv")) == _without_timing(rows)
 
 
 def test_resume_of_a_finished_run_reruns_nothing(dropout_run, tmp_path, capsys):

@@ -230,6 +230,15 @@ def test_a_copied_study_folder_is_taken_up_where_it_is(tmp_path):
     before, after = _csv(out / "study.csv"), _csv(copy / "study.csv")
     assert len(before) == 1 and len(after) == 2  # the copied trial counts in the budget
     assert after[0] == before[0]
+    # A study on another storage whose folder holds a stray study.db is not taken for it
+    # (it was, and started afresh in the stray file).
+    ext, shared = tmp_path / "ext", tmp_path / "shared"
+    shared.mkdir()
+    tuning.run_study(_setup(ext, n_trials=1, storage=f"sqlite:///{shared / 'study.db'}"),
+                     plots=False)
+    shutil.copy(out / "study.db", ext / "study.db")  # even a real study database
+    with pytest.raises(tuning.TuningError, match="holds study"):
+        _setup(ext)
     # A copy without its study.db still names the original's: refused, not started afresh.
     bare = tmp_path / "bare" / "study"
     shutil.copytree(out, bare)

@@ -197,7 +197,8 @@ class GradientMPC(ControllerBase):
     fallback; check ``torch.isfinite(result.cost)`` where a model may diverge. Where the
     cost is finite but its gradient is not (a model with an infinite derivative at the
     start, e.g. ``sqrt(|u|)`` at ``u = 0``), no solver step is defined: the problem also
-    keeps its start, with 0 iterations and a NaN ``grad_norm``, the flag to check there.
+    keeps its start, with a NaN ``grad_norm``, the flag to check there (and 0 iterations,
+    except with ``torch_lbfgs``, which counts one iteration number for the whole batch).
     With ``cfg.compile`` the start, iteration-block and finish graphs of the parallel line
     search (or, with ``parallel_line_search=False``, the objective-and-gradient evaluation
     and the L-BFGS direction) run through :class:`~.compiled.CompiledFunction` (plain

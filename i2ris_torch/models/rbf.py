@@ -110,8 +110,9 @@ def _check_before_load(module: nn.Module, state_dict: Mapping[str, Any], prefix:
                        *_args: Any) -> None:
     """``load_state_dict`` pre hook (module level so that the module stays picklable): the
     buffers that the fused feature constants divide by must be finite and positive, and the
-    others finite, before anything is copied (zero widths made every feature, and so every
-    prediction and Kalman update, non-finite without a word)."""
+    others finite, before any of them is copied (zero widths made every feature, and so every
+    prediction and Kalman update, non-finite without a word). An :class:`RBFIdentifier` runs
+    the same check before it loads its own weights."""
     for key in ("input_mean", "input_std", "centers", "widths", "prior_weights",
                 "model_error_var", "residual_var"):
         t = state_dict.get(prefix + key)
@@ -841,6 +842,10 @@ class RBFIdentifier(nn.Module):
         return out
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:  # noqa: ANN001
+        # torch loads a parent before its children: the model's buffers are checked here, so
+        # that a state the model refuses leaves the weights and covariance as they were too.
+        if isinstance(self.model, RBFModel):
+            _check_before_load(self.model, state_dict, prefix + "model.")
         resize_to_saved(self, state_dict, prefix, ("weights", "covariance"))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 

@@ -706,6 +706,21 @@ def test_load_state_dict_refuses_buffers_that_make_features_non_finite(cls, key,
     model.load_state_dict(before)  # a valid state still loads
 
 
+def test_an_identifier_refusing_its_model_state_keeps_its_weights():
+    """torch loads the identifier before its model: the model's check ran after the
+    identifier's weights had been replaced by the refused state's."""
+    ident = RBFIdentifier(RBFModel(2, 4), KalmanConfig())
+    ident.reset(2)
+    before = {k: v.clone() for k, v in ident.state_dict().items()}
+    state = {k: v.clone() for k, v in before.items()}
+    state["weights"] = state["weights"] + 1.0
+    state["model.widths"].view(-1)[0] = 0.0
+    with pytest.raises(ValueError, match=r"^load_state_dict: model\.widths must be positive"):
+        ident.load_state_dict(state)
+    for k, v in ident.state_dict().items():
+        assert torch.equal(v, before[k]), k
+
+
 @pytest.mark.parametrize("cls", [RBFModel, CoupledRBFModel])
 @pytest.mark.parametrize("args,error,match", [
     ((2, 2.7), TypeError, r"^num_basis must be an integer, got 2\.7$"),
