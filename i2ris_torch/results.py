@@ -27,6 +27,7 @@ from .config import (
     load_config,
 )
 from .sim import SimResult
+from .trajectories import reference_key
 from .types import DOF_NAMES, require_path
 
 __all__ = [
@@ -371,8 +372,6 @@ def check_resume(cfg: RunConfig, run_dir: str | Path) -> list[dict[str, Any]]:
         )
     csv_path = run_dir / "results.csv"
     rows = read_results_csv(csv_path) if csv_path.is_file() else []
-    from .trajectories import reference_key
-
     exp = cfg.experiment
     names = {spec.name for spec in exp.controllers}
     references = {reference_key(name) for name in exp.references}  # a .csv one by its stem

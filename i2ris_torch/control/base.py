@@ -37,6 +37,7 @@ __all__ = [
     "running_sum",
     "shift_warm_start",
     "standard_normal",
+    "draw_per_episode",
 ]
 
 #: One generator for the batch, one per episode, or the global generator (``None``).
@@ -218,21 +219,32 @@ def standard_normal(shape: tuple[int, ...], generator: GeneratorLike, like: Tens
     ``like`` draws there and the noise is copied over. Drawn eagerly, outside any compiled
     graph: generators do not compile, and compiled and eager steps then see the same noise.
     """
+    return draw_per_episode(
+        generator, shape[0], like.device,
+        lambda g, device, n: torch.randn((n, *shape[1:]), generator=g, device=device,
+                                         dtype=like.dtype))
+
+
+def draw_per_episode(generator: GeneratorLike, batch: int, device: torch.device,
+                     draw: Callable[[torch.Generator | None, torch.device, int], Tensor]
+                     ) -> Tensor:
+    """``(batch, ...)`` random numbers on ``device`` from ``draw(g, g_device, n) -> (n, ...)``:
+    one call for the batch with one generator (on the generator's device, copied over) or
+    the global one (``None``), or one call per episode with ``batch`` generators (episode
+    ``b``'s numbers then come from generator ``b`` alone). What :func:`standard_normal` and
+    the counter noise's keys share."""
     if generator is None:
-        return torch.randn(shape, device=like.device, dtype=like.dtype)
+        return draw(None, device, batch)
     if isinstance(generator, torch.Generator):
-        eps = torch.randn(shape, generator=generator, device=generator.device, dtype=like.dtype)
-        return eps if eps.device == like.device else eps.to(like.device)  # a no-op .to: ~1 µs
+        out = draw(generator, generator.device, batch)
+        return out if out.device == device else out.to(device)  # a no-op .to: ~1 µs
     check_generator_like("generator", generator)
-    if len(generator) != shape[0]:
+    if len(generator) != batch:
         raise ValueError(
-            f"generator must be one torch.Generator or B={shape[0]} generators, "
+            f"generator must be one torch.Generator or B={batch} generators, "
             f"got {len(generator)}"
         )
-    return torch.stack([
-        torch.randn(shape[1:], generator=g, device=g.device, dtype=like.dtype)
-        for g in generator
-    ]).to(like.device)
+    return torch.cat([draw(g, g.device, 1).to(device) for g in generator])
 
 
 def finite_flags(x: Tensor, target: Tensor, theta: Tensor | None = None,

@@ -45,7 +45,7 @@ import math
 import torch
 from torch import Tensor
 
-from .base import GeneratorLike, check_generator_like, standard_normal
+from .base import GeneratorLike, draw_per_episode, standard_normal
 
 __all__ = ["counter_normal", "draw_keys", "hash_words", "mppi_noise", "MAX_COUNT"]
 
@@ -83,23 +83,12 @@ def hash_words(keys: Tensor, count: int) -> Tensor:
 def draw_keys(generator: GeneratorLike, batch: int, device: torch.device) -> Tensor:
     """``(batch, 2)`` int64 keys in ``[0, 2^32)`` on ``device``: one call of the generator
     for the batch, or one per episode for ``batch`` generators (then episode ``b``'s key, and
-    so its noise, comes from generator ``b`` alone); the global generator for ``None``."""
-    if generator is None:
-        return torch.randint(0, 1 << 32, (batch, 2), dtype=torch.int64, device=device)
-    if isinstance(generator, torch.Generator):
-        keys = torch.randint(0, 1 << 32, (batch, 2), generator=generator,
-                             dtype=torch.int64, device=generator.device)
-        return keys if keys.device == device else keys.to(device)
-    check_generator_like("generator", generator)
-    if len(generator) != batch:
-        raise ValueError(
-            f"generator must be one torch.Generator or B={batch} generators, "
-            f"got {len(generator)}"
-        )
-    return torch.cat([
-        torch.randint(0, 1 << 32, (1, 2), generator=g, dtype=torch.int64, device=g.device)
-        .to(device) for g in generator
-    ])
+    so its noise, comes from generator ``b`` alone); the global generator for ``None``
+    (:func:`~.base.draw_per_episode`)."""
+    return draw_per_episode(
+        generator, batch, device,
+        lambda g, dev, n: torch.randint(0, 1 << 32, (n, 2), generator=g, dtype=torch.int64,
+                                        device=dev))
 
 
 def _uniform24(words: Tensor, open_at_zero: bool) -> Tensor:

@@ -106,23 +106,29 @@ def _refresh_after_load(module: RBFModel, _incompatible_keys: Any) -> None:
     module._refresh()
 
 
+def _value_problem(key: str, t: Tensor) -> str | None:
+    """What is wrong with the values of fitted buffer ``key`` (None: nothing): every buffer
+    must be finite, and the two that the fused feature constants divide by (``_refresh``)
+    positive; NaN/inf or zero widths made every prediction and Kalman update non-finite."""
+    if not torch.isfinite(t).all():
+        return "has non-finite values"
+    if key in ("input_std", "widths") and not (t > 0).all():
+        return "must be positive"
+    return None
+
+
 def _check_before_load(module: nn.Module, state_dict: Mapping[str, Any], prefix: str,
                        *_args: Any) -> None:
     """``load_state_dict`` pre hook (module level so that the module stays picklable): the
-    buffers that the fused feature constants divide by must be finite and positive, and the
-    others finite, before any of them is copied (zero widths made every feature, and so every
-    prediction and Kalman update, non-finite without a word). An :class:`RBFIdentifier` runs
-    the same check before it loads its own weights."""
-    for key in ("input_mean", "input_std", "centers", "widths", "prior_weights",
-                "model_error_var", "residual_var"):
+    fitted buffers' values (:func:`_value_problem`) before any of them is copied. An
+    :class:`RBFIdentifier` runs the same check before it loads its own weights."""
+    for key in RBFModel._ASSET_BUFFERS:
         t = state_dict.get(prefix + key)
         if not isinstance(t, Tensor) or not t.dtype.is_floating_point:
             continue  # a missing or mistyped entry: load_state_dict's own error
-        if not torch.isfinite(t).all():
-            raise ValueError(f"load_state_dict: {prefix + key} has non-finite values")
-        if key in ("input_std", "widths") and not (t > 0).all():
-            raise ValueError(f"load_state_dict: {prefix + key} must be positive (a zero width "
-                             f"or scale makes the features infinite)")
+        problem = _value_problem(key, t)
+        if problem is not None:
+            raise ValueError(f"load_state_dict: {prefix + key} {problem}")
 
 
 def shipped_asset() -> Path:
@@ -503,12 +509,9 @@ class RBFModel(nn.Module):
                 raise ValueError(f"{pt}: identifier asset buffer {key!r} has shape "
                                  f"{tuple(t.shape)}, expected {shape} ({cls._LAYOUT}D={D}, "
                                  f"N={N})")
-            if not torch.isfinite(t).all():
-                raise ValueError(f"{pt}: identifier asset buffer {key!r} has non-finite values")
-        # Zero widths or scales would make the folded feature constants (_refresh) infinite.
-        for key in ("input_std", "widths"):
-            if not (tensors[key] > 0).all():
-                raise ValueError(f"{pt}: identifier asset buffer {key!r} must be positive")
+            problem = _value_problem(key, t)
+            if problem is not None:
+                raise ValueError(f"{pt}: identifier asset buffer {key!r} {problem}")
 
     @classmethod
     def load(
