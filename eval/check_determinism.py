@@ -4,6 +4,8 @@
                                      [--config configs/tuned.yaml]
                                      [--trial-gradients auto] [--processes 0]
                                      [--out eval/results/determinism.json]
+    python eval/check_determinism.py --config configs/realistic.yaml --experiment 6
+                                     [--experiment-steps 1]
 
 Calls each compiled function ``--calls`` times on the same inputs, with a few allocations
 of varying size in between (so that inductor's buffers land at other addresses), and counts
@@ -13,7 +15,7 @@ the distinct results bit for bit. A deterministic graph gives 1. Cases:
   the sine map of the gradient MPC in its smallest form, compiled with inductor's defaults
   and with ``cpp.enable_loop_tail_vec`` off;
 * ``pattern, rolled``: the same with ``diff`` written as ``P - where(k > 0, roll(P), 0)``
-  (``control/mpc.py``, what the MPC uses without ``theta``);
+  (``control/mpc.py``, what the MPC uses);
 * ``mpc_start``: the gradient MPC's compiled start graph (value and gradient of the warm and
   hold starts) on the identifier of ``--config`` (its ``rbf`` section, e.g. 15 basis
   functions for ``tuned.yaml``; the shipped 10-basis identifier without it), with the motor
@@ -34,6 +36,14 @@ process an over-read of a stack buffer can meet the same bytes at every call, so
 1 over calls does not rule out results that change from process to process (seen with
 ``--batch 1 --trial-gradients accepted``, docs/method.md §11, trap 15).
 
+``--experiment K`` (with ``--config``) runs none of the cases above. It runs the experiment's
+own batched closed loop instead, each controller of the config for its first
+``--experiment-steps`` steps on the config's first seed (the inputs, batch size and graphs of
+``eval/run.py``), once in each of ``K`` fresh processes, and counts the distinct controls per
+controller and the episodes whose controls differed. Synthetic inputs can miss an over-read
+that the experiment meets: ``realistic.yaml``'s batch of 85 once gave its last episode a
+different first MPC control in nearly every process while the cases above gave 1.
+
 Every input lies in a buffer followed by zeros at even calls and by 1e6 at odd ones (what
 an over-read of the input meets). Over-reads of inductor's own buffers meet whatever lies
 next to them, so a count above 1 proves the nondeterminism and a count of 1 only bounds it.
@@ -52,8 +62,12 @@ import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import torch
+
+if TYPE_CHECKING:
+    from i2ris_torch.config import RunConfig
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "determinism.json"
 
@@ -82,6 +96,85 @@ def distinct(fn: Callable[[int], torch.Tensor], calls: int) -> int:
     return len(seen)
 
 
+class _Stop(Exception):
+    """Raised by the step callback to end the closed loop after the steps asked for."""
+
+
+def experiment_hashes(cfg: RunConfig, index: int, steps: int) -> dict[str, str]:
+    """Per episode ``"reference/repeat"``: a hash of the controls controller ``index`` of
+    ``cfg`` gave in the first ``steps`` steps of the experiment's batched loop (first seed)."""
+    from i2ris_torch.experiment import BatchRunner
+
+    runner = BatchRunner(cfg)
+    controls: list[torch.Tensor] = []
+    hook = runner.loop_parts(index).controller.register_forward_hook(
+        lambda _module, _args, out: controls.append(out.u.detach().clone()))
+
+    def on_step(k: int) -> None:
+        if k + 1 >= steps:
+            raise _Stop
+
+    try:
+        runner.run(index, cfg.experiment.seeds[0], on_step)
+    except _Stop:
+        pass
+    finally:
+        hook.remove()
+    if len(controls) < steps:
+        raise RuntimeError(f"--experiment: the loop ended after {len(controls)} of {steps} "
+                           "steps")
+    U = torch.stack(controls[:steps], 1)  # (B, steps, D)
+    return {f"{ref}/{rep}": hashlib.sha1(U[b].numpy().tobytes()).hexdigest()[:16]
+            for b, (ref, rep) in enumerate(runner.layout)}
+
+
+def write_experiment(cfg: RunConfig, args: argparse.Namespace, path: Path) -> int:
+    """``--experiment K``: each controller's first steps in ``K`` fresh processes; table and
+    JSON (module docstring)."""
+    rows: list[dict[str, Any]] = []
+    for index, spec in enumerate(cfg.experiment.controllers):
+        child = [sys.executable, str(Path(__file__).resolve()), "--config", args.config,
+                 "--experiment-steps", str(args.experiment_steps),
+                 "--child-experiment", str(index)]
+        runs = []
+        for _ in range(args.experiment):
+            done = subprocess.run(child, capture_output=True, text=True, check=False)
+            if done.returncode != 0:
+                last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+                raise RuntimeError(f"--experiment: a child run of {spec.name} failed: {last}")
+            runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        episodes = list(runs[0])
+        differ = [e for e in episodes if len({r[e] for r in runs}) > 1]
+        whole = {hashlib.sha1(json.dumps(r, sort_keys=True).encode()).hexdigest() for r in runs}
+        rows.append({"controller": spec.name, "type": spec.type, "episodes": len(episodes),
+                     "distinct": len(whole), "of": f"{args.experiment} processes",
+                     "episodes_that_differ": differ,
+                     "most_distinct_in_one_episode": max(
+                         (len({r[e] for r in runs}) for e in episodes), default=1)})
+    lines = ["| controller | episodes | distinct results | episodes that differ |",
+             "|---|---|---|---|"]
+    for r in rows:
+        named = ", ".join(r["episodes_that_differ"][:5])
+        lines.append(f"| {r['controller']} | {r['episodes']} | {r['distinct']} of {r['of']} | "
+                     f"{len(r['episodes_that_differ'])}{': ' + named if named else ''} |")
+    table = "\n".join(lines)
+    print(f"{cfg.name}: the first {args.experiment_steps} closed-loop step(s) of every "
+          f"controller, seed {cfg.experiment.seeds[0]}, one fresh process per run, "
+          f"torch.set_num_threads(1), torch {torch.__version__}\n")
+    print(table)
+    out = {"benchmark": "determinism_experiment", "torch": torch.__version__,
+           "python": platform.python_version(),
+           "device_name": platform.processor() or platform.machine(),
+           "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": 1,
+           "settings": {"config": args.config, "processes": args.experiment,
+                        "steps": args.experiment_steps, "seed": cfg.experiment.seeds[0]},
+           "rows": rows, "table_markdown": table}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {path}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=200)
@@ -93,15 +186,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--processes", type=int, default=0,
                         help="fresh processes for the first solve with theta (0: off)")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
+    parser.add_argument("--experiment", type=int, default=0,
+                        help="fresh processes for the experiment's first steps (needs --config)")
+    parser.add_argument("--experiment-steps", type=int, default=1,
+                        help="closed-loop steps per process with --experiment")
     parser.add_argument("--child-solve", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--child-experiment", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     # Bad arguments: one line and exit 2, as the other eval scripts (and argparse) do.
-    for name in ("calls", "batch", "horizon"):
+    for name in ("calls", "batch", "horizon", "experiment_steps"):
         if getattr(args, name) < 1:
-            print(f"error: --{name} {getattr(args, name)}: must be >= 1", file=sys.stderr)
+            flag = name.replace("_", "-")
+            print(f"error: --{flag} {getattr(args, name)}: must be >= 1", file=sys.stderr)
             return 2
-    if args.processes < 0:
-        print(f"error: --processes {args.processes}: must be >= 0 (0: off)", file=sys.stderr)
+    for name in ("processes", "experiment"):
+        if getattr(args, name) < 0:
+            print(f"error: --{name} {getattr(args, name)}: must be >= 0 (0: off)",
+                  file=sys.stderr)
+            return 2
+    if (args.experiment or args.child_experiment is not None) and args.config is None:
+        print("error: --experiment needs --config (the experiment to run)", file=sys.stderr)
         return 2
 
     from i2ris_torch.config import HORIZON_LIMIT, ConfigError, MPCConfig, MPPIConfig, load_config
@@ -129,17 +233,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     torch.set_num_threads(1)
+    if args.child_experiment is not None:
+        assert cfg is not None
+        print(json.dumps(experiment_hashes(cfg, args.child_experiment, args.experiment_steps)))
+        return 0
+    if args.experiment:
+        assert cfg is not None and path is not None
+        return write_experiment(cfg, args, path)
     B, H = args.batch, args.horizon
     g = torch.Generator().manual_seed(0)
     P = (0.05 * torch.randn(B, 1, H, 2, generator=g)).cumsum(2)
     W = torch.randn(B, 1, H, 2, generator=g)
 
     def objective(P: torch.Tensor, rolled: bool = False) -> torch.Tensor:
-        V = (_increments(P, 2, True) if rolled
+        V = (_increments(P, 2) if rolled
              else torch.diff(P, dim=2, prepend=torch.zeros_like(P[:, :, :1])))
         return (torch.sin(V) * W).sum()
 
-    rows = []
+    rows: list[dict[str, Any]] = []
     patterns = () if args.child_solve else (("pattern", False, True), ("pattern", False, False),
                                             ("pattern, rolled", True, True))
     for name, rolled, tail in patterns:
@@ -147,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                              fullgraph=True, dynamic=False,
                              options={"cpp.enable_loop_tail_vec": tail})
         rows.append({"case": name, "setting": f"enable_loop_tail_vec={tail}",
-                     "distinct": distinct(lambda i, grad=grad: grad(padded(P, 1e6 * (i % 2))),
+                     "distinct": distinct(lambda i, grad=grad: grad(padded(P, 1e6 * (i % 2))),  # type: ignore[misc]
                                           args.calls)})
 
     mppi_cfg = MPPIConfig(compile=True)
@@ -187,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
                            torch.full((B, 2), lim.motor_min + 0.02))
         for label, th in (("theta given", theta), ("theta=None", None),
                           ("theta at the range's edges", edge)):
-            passes = []
+            passes: list[bool] = []
 
             def solve(i: int, th: torch.Tensor | None = th,
                       passes: list[bool] = passes) -> torch.Tensor:

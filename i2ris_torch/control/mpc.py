@@ -136,24 +136,19 @@ def _exact_rows(keep: Tensor | None, per_row: Tensor) -> Tensor:
     return (~keep).view(per_row.shape)
 
 
-def _increments(P: Tensor, dim: int, by_roll: bool) -> Tensor:
-    """``V = diff(P)`` along ``dim`` with ``V_0 = P_0`` (the inverse of ``cumsum``).
+def _increments(P: Tensor, dim: int) -> Tensor:
+    """``V = diff(P)`` along ``dim`` with ``V_0 = P_0`` (the inverse of ``cumsum``), written
+    as ``P - where(k > 0, roll(P, 1), 0)``: the same values and gradients as ``diff(P,
+    prepend=0)``, bit for bit, without its index-conditional load.
 
-    ``by_roll`` writes it as ``P - where(k > 0, roll(P, 1), 0)``, the same values bit for
-    bit. The usual ``diff(P, prepend=0)`` gave compiled gradients that changed by an ulp
-    from call to call on the increment-only map (``theta=None``): inductor loads the
-    backward's ``k >= 1 ? .. : 0`` in a masked tail loop with all 16 lanes, and the lanes
-    past the data pass through the vector ``cos`` (``docs/method.md`` §11, trap 15). The
-    rolled form has no index-conditional load. With ``theta`` (the experiments' case) the
-    iteration blocks, on the relaxation and the exact map alike (module docstring), and the
-    exact map's start keep ``diff``, which measured bit-reproducible there; the rolled form
-    took 1.11x the time per iteration of ``paper.yaml``'s solves on the relaxation (B = 1,
-    H = 20, compiled: 0.126 vs 0.114 ms). The relaxation's start is the start without
-    ``theta`` (rolled): a start on the relaxation with ``diff`` was not reproducible.
+    Compiled on CPU, the backward of ``diff(P, prepend=0)`` (``k >= 1 ? .. : 0``) becomes a
+    masked load in a tail loop over the ``D`` DoFs that reads a whole vector, past the end
+    of its buffer (``docs/method.md`` §11, trap 15). The lanes past the data are never
+    stored, but they pass through the vector ``cos`` and can move the valid lanes by an ulp,
+    so a solve depended on the bytes next to its buffers: in ``realistic.yaml``'s first MPC
+    step the last episode of the batch of 85 got 5 distinct ``u`` in 5 fresh processes with
+    ``diff``, and one ``u`` in 11 with this form. Every graph of the solver uses it.
     """
-    if not by_roll:
-        first = P[(slice(None),) * dim + (slice(0, 1),)]  # P[:, :1] or P[:, :, :1]
-        return torch.diff(P, dim=dim, prepend=torch.zeros_like(first))
     H = P.shape[dim]
     later = (torch.arange(H, device=P.device) > 0).view(H, *([1] * (P.ndim - dim - 1)))
     return P - torch.where(later, torch.roll(P, 1, dims=dim), torch.zeros((), dtype=P.dtype,
@@ -267,7 +262,7 @@ class GradientMPC(ControllerBase):
         """``U (B, H, D)`` from the optimiser's variable ``P = cumsum(V)`` (module docstring):
         the exact motor-range map at ``theta``, or the relaxation (``exact`` False or no
         ``theta``)."""
-        return reparametrize_controls(_increments(P, 1, theta is None), self.limits,
+        return reparametrize_controls(_increments(P, 1), self.limits,
                                       theta if exact else None)
 
     def _solve(
@@ -467,7 +462,7 @@ class GradientMPC(ControllerBase):
         """Increments ``U (B, T, H, D)`` of ``T`` trial points ``P (B, T, H, D)`` (the map as
         in :meth:`_controls`)."""
         B, T, H, D = P.shape
-        V = _increments(P, 2, theta is None)
+        V = _increments(P, 2)
         if theta is None or not exact:
             return reparametrize_controls(V, self.limits, None)
         # The motor-range map runs along H per sequence: fold the trials into the batch.
@@ -559,9 +554,8 @@ class GradientMPC(ControllerBase):
         each row keeps the one :meth:`_choice` picks.
         """
         Xt = self._start_points(U0, theta, per_dof, exact, relaxed, keep)
-        # The relaxation's start is evaluated as without theta, with the rolled increments
-        # (the same values): a start graph on the relaxation with diff changed tuned.yaml's
-        # MPC rows between runs (docs/method.md §11, trap 15); its blocks keep diff.
+        # The relaxation's start is evaluated as without theta (the same values), so that it
+        # is one compiled graph with the start of a solve without the motor angle.
         f, g = self._trial_value_and_grad(Xt, x, targets, theta if exact else None, per_dof)
         if Xt.shape[1] == 1:
             return Xt[:, 0], f[:, 0], g[:, 0]

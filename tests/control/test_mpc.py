@@ -573,17 +573,18 @@ def _without_guard_filter(call: dict) -> dict | None:
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
 @pytest.mark.parametrize("shape,dim", [((3, 10, 2), 1), ((3, 4, 20, 2), 2), ((2, 1, 1, 2), 2)])
 def test_rolled_increments_equal_diff_bit_for_bit(shape, dim, dtype):
-    """The rolled form of ``V = diff(P, prepend=0)`` (``control/mpc.py``, used without
-    ``theta``; docs/method.md §11 trap 15) gives the same values and gradients, bit for bit."""
+    """The MPC's increments ``P - where(k > 0, roll(P, 1), 0)`` (``control/mpc.py``; written
+    so to avoid a compiled over-read, docs/method.md §11 trap 15) are ``diff(P, prepend=0)``:
+    the same values and gradients, bit for bit, and ``cumsum`` gives ``P`` back."""
     from i2ris_torch.control.mpc import _increments
 
     g = torch.Generator().manual_seed(1)
     P = torch.randn(*shape, generator=g, dtype=F64).to(dtype).requires_grad_(True)
     W = torch.randn(*shape, generator=g, dtype=F64).to(dtype)
-    rolled, plain = _increments(P, dim, True), _increments(P, dim, False)
+    rolled = _increments(P, dim)
+    plain = torch.diff(P, dim=dim, prepend=torch.zeros_like(P.narrow(dim, 0, 1)))
     assert torch.equal(rolled, plain)
-    assert torch.equal(plain, torch.diff(P, dim=dim,
-                                         prepend=torch.zeros_like(P.narrow(dim, 0, 1))))
+    torch.testing.assert_close(rolled.cumsum(dim), P, rtol=0, atol=1e-5 if dtype != F64 else 1e-12)
     (g_rolled,) = torch.autograd.grad((torch.sin(rolled) * W).sum(), P)
     (g_plain,) = torch.autograd.grad((torch.sin(plain) * W).sum(), P)
     assert torch.equal(g_rolled, g_plain)
