@@ -36,13 +36,17 @@ process an over-read of a stack buffer can meet the same bytes at every call, so
 1 over calls does not rule out results that change from process to process (seen with
 ``--batch 1 --trial-gradients accepted``, docs/method.md §11, trap 15).
 
-``--experiment K`` (with ``--config``) runs none of the cases above. It runs the experiment's
-own batched closed loop instead, each controller of the config for its first
+``--experiment K`` (``K >= 2``, with ``--config``) runs none of the cases above, and the flags
+other than ``--config``, ``--experiment-steps`` and ``--out`` do not apply to it. It runs the
+experiment's own batched closed loop instead, each controller of the config for its first
 ``--experiment-steps`` steps on the config's first seed (the inputs, batch size and graphs of
-``eval/run.py``), once in each of ``K`` fresh processes, and counts the distinct controls per
-controller and the episodes whose controls differed. Synthetic inputs can miss an over-read
-that the experiment meets: ``realistic.yaml``'s batch of 85 once gave its last episode a
-different first MPC control in nearly every process while the cases above gave 1.
+``eval/run.py`` with one torch thread), once in each of ``K`` fresh processes, and counts the
+distinct controls per controller and the episodes whose controls differed (default output
+``eval/results/determinism_experiment.json``). Synthetic inputs can miss an over-read that
+the experiment meets: ``realistic.yaml``'s batch of 85 once gave its last episode a different
+first MPC control in every process while the cases below gave 1.
+
+For the cases:
 
 Every input lies in a buffer followed by zeros at even calls and by 1e6 at odd ones (what
 an over-read of the input meets). Over-reads of inductor's own buffers meet whatever lies
@@ -70,6 +74,10 @@ if TYPE_CHECKING:
     from i2ris_torch.config import RunConfig
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "determinism.json"
+#: ``--out`` of ``--experiment`` runs (not the synthetic cases' file).
+DEFAULT_EXPERIMENT_OUT = DEFAULT_OUT.with_name("determinism_experiment.json")
+#: Seconds a child run of ``--experiment`` may take (an empty compile cache included).
+CHILD_TIMEOUT_S = 3600
 
 
 def padded(t: torch.Tensor, fill: float) -> torch.Tensor:
@@ -124,7 +132,7 @@ def experiment_hashes(cfg: RunConfig, index: int, steps: int) -> dict[str, str]:
         raise RuntimeError(f"--experiment: the loop ended after {len(controls)} of {steps} "
                            "steps")
     U = torch.stack(controls[:steps], 1)  # (B, steps, D)
-    return {f"{ref}/{rep}": hashlib.sha1(U[b].numpy().tobytes()).hexdigest()[:16]
+    return {f"{ref}/{rep}": hashlib.sha1(U[b].cpu().numpy().tobytes()).hexdigest()[:16]
             for b, (ref, rep) in enumerate(runner.layout)}
 
 
@@ -136,13 +144,22 @@ def write_experiment(cfg: RunConfig, args: argparse.Namespace, path: Path) -> in
         child = [sys.executable, str(Path(__file__).resolve()), "--config", args.config,
                  "--experiment-steps", str(args.experiment_steps),
                  "--child-experiment", str(index)]
-        runs = []
+        runs, error = [], None
         for _ in range(args.experiment):
-            done = subprocess.run(child, capture_output=True, text=True, check=False)
+            try:
+                done = subprocess.run(child, capture_output=True, text=True, check=False,
+                                      timeout=CHILD_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                error = f"a child run took more than {CHILD_TIMEOUT_S} s"
+                break
             if done.returncode != 0:
-                last = (done.stderr.strip().splitlines() or ["no output"])[-1]
-                raise RuntimeError(f"--experiment: a child run of {spec.name} failed: {last}")
+                error = (done.stderr.strip().splitlines() or ["no output"])[-1]
+                break
             runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        if error is not None:  # the other controllers' rows are still measured and written
+            rows.append({"controller": spec.name, "type": spec.type, "error": error,
+                         "of": f"{len(runs)} of {args.experiment} processes finished"})
+            continue
         episodes = list(runs[0])
         differ = [e for e in episodes if len({r[e] for r in runs}) > 1]
         whole = {hashlib.sha1(json.dumps(r, sort_keys=True).encode()).hexdigest() for r in runs}
@@ -154,9 +171,13 @@ def write_experiment(cfg: RunConfig, args: argparse.Namespace, path: Path) -> in
     lines = ["| controller | episodes | distinct results | episodes that differ |",
              "|---|---|---|---|"]
     for r in rows:
-        named = ", ".join(r["episodes_that_differ"][:5])
+        if "error" in r:
+            lines.append(f"| {r['controller']} | | failed ({r['of']}): {r['error']} | |")
+            continue
+        differ = r["episodes_that_differ"]
+        named = ", ".join(differ[:5]) + (", ..." if len(differ) > 5 else "")
         lines.append(f"| {r['controller']} | {r['episodes']} | {r['distinct']} of {r['of']} | "
-                     f"{len(r['episodes_that_differ'])}{': ' + named if named else ''} |")
+                     f"{len(differ)}{': ' + named if named else ''} |")
     table = "\n".join(lines)
     print(f"{cfg.name}: the first {args.experiment_steps} closed-loop step(s) of every "
           f"controller, seed {cfg.experiment.seeds[0]}, one fresh process per run, "
@@ -172,6 +193,11 @@ def write_experiment(cfg: RunConfig, args: argparse.Namespace, path: Path) -> in
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")
     print(f"\nwrote {path}", file=sys.stderr)
+    failed = [r["controller"] for r in rows if "error" in r]
+    if failed:
+        print(f"error: --experiment: the child runs of {', '.join(failed)} failed (the "
+              "table says why)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -185,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
                         default="auto", help="the MPC's trial_gradients")
     parser.add_argument("--processes", type=int, default=0,
                         help="fresh processes for the first solve with theta (0: off)")
-    parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output path")
+    parser.add_argument("--out", default=None,
+                        help=f"JSON output path (default {DEFAULT_OUT.name}, with --experiment "
+                             f"{DEFAULT_EXPERIMENT_OUT.name}, both in eval/results)")
     parser.add_argument("--experiment", type=int, default=0,
                         help="fresh processes for the experiment's first steps (needs --config)")
     parser.add_argument("--experiment-steps", type=int, default=1,
@@ -199,14 +227,21 @@ def main(argv: list[str] | None = None) -> int:
             flag = name.replace("_", "-")
             print(f"error: --{flag} {getattr(args, name)}: must be >= 1", file=sys.stderr)
             return 2
-    for name in ("processes", "experiment"):
-        if getattr(args, name) < 0:
-            print(f"error: --{name} {getattr(args, name)}: must be >= 0 (0: off)",
-                  file=sys.stderr)
-            return 2
-    if (args.experiment or args.child_experiment is not None) and args.config is None:
+    if args.processes < 0:
+        print(f"error: --processes {args.processes}: must be >= 0 (0: off)", file=sys.stderr)
+        return 2
+    if args.experiment < 0 or args.experiment == 1:  # one process cannot differ from itself
+        print(f"error: --experiment {args.experiment}: must be 0 (off) or >= 2",
+              file=sys.stderr)
+        return 2
+    if args.child_experiment is not None and args.config is None:
+        print("error: --child-experiment needs --config", file=sys.stderr)
+        return 2
+    if args.experiment and args.config is None:
         print("error: --experiment needs --config (the experiment to run)", file=sys.stderr)
         return 2
+    if args.out is None:
+        args.out = str(DEFAULT_EXPERIMENT_OUT if args.experiment else DEFAULT_OUT)
 
     from i2ris_torch.config import HORIZON_LIMIT, ConfigError, MPCConfig, MPPIConfig, load_config
 
@@ -222,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # Before any compilation, so that a long run never ends in a failed write; a child
         # solve prints its hash and writes nothing.
-        path = None if args.child_solve else check_output_file(args.out)
+        children = args.child_solve or args.child_experiment is not None
+        path = None if children else check_output_file(args.out)
         # Loaded here, not after the pattern cases, so that a bad config fails before them.
         cfg = None if args.config is None else load_config(args.config)
     except ConfigError as err:
@@ -231,6 +267,18 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+
+    if cfg is not None and (args.experiment or args.child_experiment is not None):
+        steps = cfg.experiment.num_points - 1  # control steps of one episode
+        if args.experiment_steps > steps:
+            print(f"error: --experiment-steps {args.experiment_steps}: {args.config} has "
+                  f"{steps} control steps per episode", file=sys.stderr)
+            return 2
+        count = len(cfg.experiment.controllers)
+        if args.child_experiment is not None and not 0 <= args.child_experiment < count:
+            print(f"error: --child-experiment {args.child_experiment}: must be 0 .. "
+                  f"{count - 1}", file=sys.stderr)
+            return 2
 
     torch.set_num_threads(1)
     if args.child_experiment is not None:

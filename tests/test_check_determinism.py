@@ -3,6 +3,7 @@ themselves are measured by running the script, docs/method.md §11 trap 15)."""
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import itertools
 import json
@@ -62,27 +63,60 @@ SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
 
 @pytest.mark.parametrize("argv,named", [
     (["--experiment", "-1"], "--experiment -1"),
+    (["--experiment", "1"], "--experiment 1"),
     (["--experiment-steps", "0"], "--experiment-steps 0"),
     (["--experiment", "2"], "--experiment needs --config"),
+    (["--child-experiment", "0"], "--child-experiment needs --config"),
+    (["--experiment", "2", "--config", str(SMOKE), "--experiment-steps", "30"],
+     "--experiment-steps 30"),  # smoke.yaml: 30 points, 29 control steps
+    (["--child-experiment", "2", "--config", str(SMOKE)], "--child-experiment 2"),
 ])
-def test_bad_experiment_arguments_name_the_argument(script, argv, named, capsys):
-    assert script.main(argv) == 2
+def test_bad_experiment_arguments_name_the_argument(script, argv, named, capsys, tmp_path):
+    assert script.main([*argv, "--out", str(tmp_path / "det.json")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and named in err
+    assert not (tmp_path / "det.json").exists()
 
 
-def test_experiment_hashes_cover_every_episode_and_the_steps_asked_for(script):
+def _hash(U: torch.Tensor) -> str:
+    return hashlib.sha1(U.cpu().numpy().tobytes()).hexdigest()[:16]
+
+
+def test_experiment_hashes_are_those_of_the_experiments_own_controls(script):
     from i2ris_torch.config import load_config
     from i2ris_torch.experiment import BatchRunner
 
     cfg = load_config(SMOKE)
     index = [c.name for c in cfg.experiment.controllers].index("MPC")
-    one = script.experiment_hashes(cfg, index, 1)
-    layout = BatchRunner(cfg).layout
-    assert list(one) == [f"{ref}/{rep}" for ref, rep in layout]
-    assert one == script.experiment_hashes(cfg, index, 1)  # eager: the same bits again
     two = script.experiment_hashes(cfg, index, 2)
-    assert all(two[e] != one[e] for e in one)  # the second step's controls are hashed too
+    runner = BatchRunner(cfg)
+    control = runner.run(index, cfg.experiment.seeds[0]).control  # (B, S, D), the whole loop
+    assert list(two) == [f"{ref}/{rep}" for ref, rep in runner.layout]
+    assert two == {f"{ref}/{rep}": _hash(control[b, :2].contiguous())
+                   for b, (ref, rep) in enumerate(runner.layout)}
+    assert script.experiment_hashes(cfg, index, 1) == {
+        f"{ref}/{rep}": _hash(control[b, :1].contiguous())
+        for b, (ref, rep) in enumerate(runner.layout)}
+
+
+class _Done:
+    def __init__(self, returncode: int, stdout: str, stderr: str = "") -> None:
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+def _fake_children(script, monkeypatch, answer):
+    """``subprocess.run`` with ``answer(cmd)`` for the harness's child runs (other calls,
+    e.g. platform.processor()'s own, go to the real one); the child commands seen."""
+    real_run, seen = script.subprocess.run, []
+
+    def run(cmd, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        if "--child-experiment" in cmd:
+            seen.append(list(cmd))
+            return answer(cmd)
+        return real_run(cmd, *args, **kwargs)
+
+    monkeypatch.setattr(script.subprocess, "run", run)
+    return seen
 
 
 def test_experiment_counts_the_processes_and_names_the_episodes_that_differ(
@@ -92,24 +126,36 @@ def test_experiment_counts_the_processes_and_names_the_episodes_that_differ(
     cfg = load_config(SMOKE)
     runs = iter([{"a/0": "1", "b/0": "2"}, {"a/0": "1", "b/0": "3"}, {"a/0": "1", "b/0": "2"}]
                 * len(cfg.experiment.controllers))
-
-    class Done:
-        def __init__(self) -> None:
-            self.returncode, self.stdout, self.stderr = 0, json.dumps(next(runs)), ""
-
-    real_run = script.subprocess.run
-
-    def run(cmd, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
-        if "--child-experiment" in cmd:
-            return Done()
-        return real_run(cmd, *args, **kwargs)  # e.g. platform.processor()'s own call
-
-    monkeypatch.setattr(script.subprocess, "run", run)
-    args = script.argparse.Namespace(config=str(SMOKE), experiment=3, experiment_steps=1)
+    seen = _fake_children(script, monkeypatch, lambda cmd: _Done(0, json.dumps(next(runs))))
     out = tmp_path / "det.json"
-    assert script.write_experiment(cfg, args, out) == 0
+    assert script.main(["--config", str(SMOKE), "--experiment", "3", "--experiment-steps", "4",
+                        "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
+    assert [r["controller"] for r in rows] == [c.name for c in cfg.experiment.controllers]
     assert [r["distinct"] for r in rows] == [2] * len(rows)
     assert all(r["episodes_that_differ"] == ["b/0"] for r in rows)
     assert all(r["most_distinct_in_one_episode"] == 2 for r in rows)
     assert "b/0" in capsys.readouterr().out
+    # Three fresh processes per controller, each told its controller and the steps.
+    assert len(seen) == 3 * len(rows)
+    for i, cmd in enumerate(seen):
+        assert cmd[cmd.index("--child-experiment") + 1] == str(i // 3)
+        assert cmd[cmd.index("--experiment-steps") + 1] == "4"
+        assert cmd[cmd.index("--config") + 1] == str(SMOKE)
+
+
+def test_a_failed_child_is_one_line_and_keeps_the_other_controllers_rows(
+        script, monkeypatch, tmp_path, capsys):
+    def answer(cmd):  # noqa: ANN001, ANN202
+        if cmd[cmd.index("--child-experiment") + 1] == "0":
+            return _Done(1, "", "Traceback ...\nRuntimeError: boom")
+        return _Done(0, json.dumps({"a/0": "1"}))
+
+    _fake_children(script, monkeypatch, answer)
+    out = tmp_path / "det.json"
+    assert script.main(["--config", str(SMOKE), "--experiment", "2", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and "MPPI" in err
+    rows = json.loads(out.read_text())["rows"]
+    assert rows[0]["error"] == "RuntimeError: boom" and "0 of 2" in rows[0]["of"]
+    assert rows[1]["distinct"] == 1 and rows[1]["episodes_that_differ"] == []
