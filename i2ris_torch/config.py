@@ -565,8 +565,9 @@ class MPCConfig(_Validated):
     arithmetic, which bounds a batch (B = 25: 23 vs 41 ms per solve on tuned.yaml), ``all``
     one dependent pass fewer, which bounds B = 1 (14.3 vs 15.7-19.4 ms on paper.yaml);
     ``auto`` (default) is ``all`` for one episode and ``accepted`` for a batch
-    (docs/method.md §6). ``accepted`` for one episode with motor angles is not
-    bit-reproducible in compiled CPU code (docs/method.md §11, trap 15).
+    (docs/method.md §6): ``accepted`` took 1.04x ``all``'s time for one episode (and, before
+    every graph formed its increments without ``torch.diff``, was not bit-reproducible
+    there; docs/method.md §11, trap 15).
     """
 
     horizon: int = _num(20, ge=1, le=HORIZON_LIMIT)
