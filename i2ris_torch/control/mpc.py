@@ -554,8 +554,7 @@ class GradientMPC(ControllerBase):
         each row keeps the one :meth:`_choice` picks.
         """
         Xt = self._start_points(U0, theta, per_dof, exact, relaxed, keep)
-        # The relaxation's start is evaluated as without theta (the same values), so that it
-        # is one compiled graph with the start of a solve without the motor angle.
+        # The relaxation (exact False) does not use theta: its start is evaluated without it.
         f, g = self._trial_value_and_grad(Xt, x, targets, theta if exact else None, per_dof)
         if Xt.shape[1] == 1:
             return Xt[:, 0], f[:, 0], g[:, 0]
