@@ -44,7 +44,7 @@ experiment's own batched closed loop instead, each controller of the config for 
 distinct controls per controller and the episodes whose controls differed (default output
 ``eval/results/determinism_experiment.json``). Synthetic inputs can miss an over-read that
 the experiment meets: ``realistic.yaml``'s batch of 85 once gave its last episode a different
-first MPC control in every process while the cases below gave 1.
+first MPC control in every process while the cases above gave 1.
 
 For the cases:
 
