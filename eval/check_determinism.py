@@ -104,6 +104,21 @@ def distinct(fn: Callable[[int], torch.Tensor], calls: int) -> int:
     return len(seen)
 
 
+def machine_header(benchmark: str) -> dict[str, Any]:
+    """The first keys of a result file: what was measured, with which torch, Python and CPU."""
+    return {"benchmark": benchmark, "torch": torch.__version__,
+            "python": platform.python_version(),
+            "device_name": platform.processor() or platform.machine(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": 1}
+
+
+def write_result(path: Path, out: dict[str, Any]) -> None:
+    """Write ``out`` as JSON to ``path`` (its folder made) and say so on stderr."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {path}", file=sys.stderr)
+
+
 class _Stop(Exception):
     """Raised by the step callback to end the closed loop after the steps asked for."""
 
@@ -183,16 +198,11 @@ def write_experiment(cfg: RunConfig, args: argparse.Namespace, path: Path) -> in
           f"controller, seed {cfg.experiment.seeds[0]}, one fresh process per run, "
           f"torch.set_num_threads(1), torch {torch.__version__}\n")
     print(table)
-    out = {"benchmark": "determinism_experiment", "torch": torch.__version__,
-           "python": platform.python_version(),
-           "device_name": platform.processor() or platform.machine(),
-           "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": 1,
-           "settings": {"config": args.config, "processes": args.experiment,
-                        "steps": args.experiment_steps, "seed": cfg.experiment.seeds[0]},
-           "rows": rows, "table_markdown": table}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"\nwrote {path}", file=sys.stderr)
+    write_result(path, {**machine_header("determinism_experiment"),
+                        "settings": {"config": args.config, "processes": args.experiment,
+                                     "steps": args.experiment_steps,
+                                     "seed": cfg.experiment.seeds[0]},
+                        "rows": rows, "table_markdown": table})
     failed = [r["controller"] for r in rows if "error" in r]
     if failed:
         print(f"error: --experiment: the child runs of {', '.join(failed)} failed (the "
@@ -394,19 +404,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.trial_gradients}, float32, "
           f"torch.set_num_threads(1), torch {torch.__version__}\n")
     print(table)
-    out = {"benchmark": "determinism", "torch": torch.__version__,
-           "python": platform.python_version(),
-           "device_name": platform.processor() or platform.machine(),
-           "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": 1,
-           "settings": {"calls": args.calls, "B": B, "H": H, "config": args.config,
-                        "num_basis": ident.num_basis,
-                        "trial_gradients": args.trial_gradients,
-                        "processes": args.processes}, "rows": rows,
-           "table_markdown": table}
     assert path is not None  # the child solve returned above
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"\nwrote {path}", file=sys.stderr)
+    write_result(path, {**machine_header("determinism"),
+                        "settings": {"calls": args.calls, "B": B, "H": H, "config": args.config,
+                                     "num_basis": ident.num_basis,
+                                     "trial_gradients": args.trial_gradients,
+                                     "processes": args.processes},
+                        "rows": rows, "table_markdown": table})
     return 0
 
 
