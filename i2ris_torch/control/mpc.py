@@ -554,8 +554,7 @@ class GradientMPC(ControllerBase):
         each row keeps the one :meth:`_choice` picks.
         """
         Xt = self._start_points(U0, theta, per_dof, exact, relaxed, keep)
-        # The relaxation (exact False) does not use theta: its start is evaluated without it.
-        f, g = self._trial_value_and_grad(Xt, x, targets, theta if exact else None, per_dof)
+        f, g = self._trial_value_and_grad(Xt, x, targets, theta, per_dof, exact)
         if Xt.shape[1] == 1:
             return Xt[:, 0], f[:, 0], g[:, 0]
         best = self._choice(f)
