@@ -18,7 +18,8 @@ its own previous solution; the plant is driven by GradientMPC (L-BFGS, eager). S
 * GradientMPC L-BFGS with the parallel line search (the default, docs/method.md §6) and
   with the sequential backtracking search (``parallel_line_search=False``, unless
   ``--no-sequential``), each eager and compiled (unless ``--no-compile``); compiled, also
-  with the trials evaluated forward only (``trial_gradients="accepted"``, the batch default),
+  with the value and gradient at every trial (``trial_gradients="all"``; the default
+  evaluates the trials forward only),
   with one iteration per compiled call and without direct calls of its kept traces
   (``Precompiled.direct = False``, docs/method.md §5); and Adam (eager);
 * MPPI, paper preset (M = 20, lambda = 0.01, sigma = 0.005, random walk), eager and compiled;
@@ -252,11 +253,11 @@ def main(argv: list[str] | None = None) -> int:
     solvers: list[Any] = [TorchSolver("MPC L-BFGS (eager)", mpc(), dtype)]
     if not args.no_compile:
         solvers.append(TorchSolver("MPC L-BFGS (compiled)", mpc(compile=True), dtype))
-        # What the default is made of: at B = 1 the gradient at every trial in the same pass
-        # (trial_gradients auto), inductor's C++ wrapper (compile_mode auto) and iterations
-        # per compiled call.
-        solvers.append(TorchSolver("MPC L-BFGS (compiled, trials forward only)",
-                                   mpc(compile=True, trial_gradients="accepted"), dtype))
+        # What the default is made of: the trials forward only and the gradient at the
+        # accepted point (trial_gradients auto), inductor's C++ wrapper (compile_mode auto)
+        # and iterations per compiled call.
+        solvers.append(TorchSolver("MPC L-BFGS (compiled, gradient at every trial)",
+                                   mpc(compile=True, trial_gradients="all"), dtype))
         solvers.append(TorchSolver("MPC L-BFGS (compiled, 1 it/call)",
                                    mpc(compile=True, iterations_per_call=1), dtype))
         solvers.append(TorchSolver("MPC L-BFGS (compiled, no direct calls)",

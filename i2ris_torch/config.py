@@ -562,12 +562,11 @@ class MPCConfig(_Validated):
     ``trial_gradients`` (parallel line search): ``accepted`` evaluates the trial steps
     forward only and the gradient once, at the accepted point; ``all`` takes value and
     gradient at every trial in one pass. Same iterates up to rounding. ``accepted`` has less
-    arithmetic, which bounds a batch (B = 25: 23 vs 41 ms per solve on tuned.yaml), ``all``
-    one dependent pass fewer, which bounds B = 1 (14.3 vs 15.7-19.4 ms on paper.yaml);
-    ``auto`` (default) is ``all`` for one episode and ``accepted`` for a batch
-    (docs/method.md §6): ``accepted`` took 1.04x ``all``'s time for one episode (and, before
-    every graph formed its increments without ``torch.diff``, was not bit-reproducible
-    there; docs/method.md §11, trap 15).
+    arithmetic, which bounds a batch (B = 25: 23 vs 41 ms per solve on tuned.yaml), and at
+    B = 1 it took 0.69x the time of ``all`` (2.16 vs 3.11 ms, ``eval/bench_mpc.py``).
+    ``auto`` (default) is ``accepted`` at every batch size (docs/method.md §6); until every
+    graph formed its increments without ``torch.diff`` it was ``all`` for one episode, where
+    ``accepted`` was then not bit-reproducible (docs/method.md §11, trap 15).
     """
 
     horizon: int = _num(20, ge=1, le=HORIZON_LIMIT)

@@ -584,7 +584,7 @@ class GradientMPC(ControllerBase):
             trials, (X, f, g, S, Y, rho, h0, active, iters, evals, small), c.iterations_per_call,
             c.max_iterations, c.tolerance_grad, c.tolerance_change,
             c.max_step if c.max_step > 0 else None,
-            values=values if self._values_only(x.shape[0]) else None,
+            values=values if self._values_only() else None,
         )
         if theta is not None and not exact:
             inside = self._feasible(state[0], theta, per_dof)
@@ -592,12 +592,13 @@ class GradientMPC(ControllerBase):
             inside = torch.ones(X.shape[0], dtype=torch.bool, device=X.device)
         return (*state, inside)
 
-    def _values_only(self, batch: int) -> bool:
+    def _values_only(self) -> bool:
         """Whether the line search evaluates its trials forward only (``cfg.trial_gradients``;
-        ``auto``: for a batch, where arithmetic bounds the iteration, not for one episode,
-        where the second, dependent pass costs more than it saves)."""
-        mode = self.cfg.trial_gradients
-        return mode == "accepted" or (mode == "auto" and batch > 1)
+        ``auto`` is ``accepted`` at every batch size: less arithmetic bounds a batch, and for
+        one episode it took 0.69x the time of ``all`` once every graph formed its increments
+        by rolling, which also made it bit-reproducible there; docs/method.md §6, §11 trap 15).
+        """
+        return self.cfg.trial_gradients in ("auto", "accepted")
 
     def _parallel_finish(
         self, X: Tensor, grad: Tensor, iters: Tensor, evals: Tensor, x: Tensor, targets: Tensor,

@@ -236,8 +236,8 @@ def _episode(ident, b):
                                        "lbfgs_all_trial_gradients", "lbfgs_sequential", "adam"])
 def test_batched_equals_per_episode(identifier, optimizer):
     """Every episode of a batch is solved as if alone: same iterations and solution. Where the
-    gradient is taken at the accepted trial only (``accepted``; the default ``auto`` does so
-    for the batch but not for one episode), that evaluation has one trial point per row, and
+    gradient is taken at the accepted trial only (``accepted``, which the default ``auto``
+    takes at every batch size), that evaluation has one trial point per row, and
     ATen's reductions then accumulate in an order that depends on the batch size: float64
     rounding differences (measured up to 2e-11 in U, 2e-14 relative in the cost, identical
     iteration counts); every other variant is bit-for-bit to 1e-12."""
@@ -260,6 +260,34 @@ def test_batched_equals_per_episode(identifier, optimizer):
         torch.testing.assert_close(batched.U[b : b + 1], r.U, rtol=0.0, atol=u_tol)
         assert batched.iterations[b] == r.iterations[0]
         torch.testing.assert_close(batched.cost[b : b + 1], r.cost, rtol=1e-12, atol=0.0)
+
+
+@pytest.mark.parametrize("B", [1, 4])
+@pytest.mark.parametrize("mode, forward_only", [("auto", True), ("accepted", True),
+                                                ("all", False)])
+def test_trial_gradients_mode_reaches_the_line_search(identifier, monkeypatch, B, mode,
+                                                      forward_only):
+    """``auto`` evaluates the trials forward only at every batch size, one episode included
+    (docs/method.md §6); ``all`` takes the gradient at every trial. The modes give the same
+    solution up to rounding."""
+    import i2ris_torch.control.mpc as mpc_module
+
+    seen: list[bool] = []
+    real = mpc_module.parallel_lbfgs_iterations
+
+    def spy(*args, values=None, **kwargs):
+        seen.append(values is not None)
+        return real(*args, values=values, **kwargs)
+
+    monkeypatch.setattr(mpc_module, "parallel_lbfgs_iterations", spy)
+    ident, x, target = _rbf_problem(identifier, B=B, seed=4)
+    cfg = eager_cfg(horizon=H, max_iterations=60, trial_gradients=mode)
+    res = GradientMPC(ident, cfg, paper_cost()).double()(x, target)
+    assert seen and all(v == forward_only for v in seen)
+    ref_cfg = eager_cfg(horizon=H, max_iterations=60, trial_gradients="all")
+    monkeypatch.setattr(mpc_module, "parallel_lbfgs_iterations", real)
+    ref = GradientMPC(ident, ref_cfg, paper_cost()).double()(x, target)
+    torch.testing.assert_close(res.cost, ref.cost, rtol=1e-9, atol=0.0)
 
 
 def test_hold_start_escapes_a_spurious_minimum_at_the_limit(identifier):
