@@ -13,7 +13,8 @@ A closed loop of ``--steps`` control steps (at most 199) tracks the start of the
 oval (200 points) on the simulated plant (``I2RISPlant.pretrained()``, seeded noise,
 measurement feedback, the paper's held target). Every solver solves the *same* problem at
 every step (same state, target, motor angle and identifier weights), each warm-started from
-its own previous solution; the plant is driven by GradientMPC (L-BFGS, eager). Solvers:
+its own previous solution, in an order that rotates from step to step; the plant is driven
+by GradientMPC (L-BFGS, eager). Solvers:
 
 * GradientMPC L-BFGS with the parallel line search (the default, docs/method.md §6) and
   with the sequential backtracking search (``parallel_line_search=False``, unless
@@ -344,15 +345,18 @@ def main(argv: list[str] | None = None) -> int:
         w = ident.weights[0].clone()
         ident64.weights = ident.weights.double().clone()
         u_drive = None
-        for s in solvers:
+        # The order rotates from step to step, so that no solver always runs right after
+        # the same one (after an eager solver's Python the CPU caches are cold).
+        shift = k % len(solvers)
+        for s in solvers[shift:] + solvers[:shift]:
             t0 = time.perf_counter()
             U, info = s.solve(z, target, theta, w)
             times[s.name].append(time.perf_counter() - t0)
             J = scorer.evaluate(z, U, scorer.expand_target(z, target))[0]
             costs[s.name].append(float(J[0]))
             infos[s.name].append(info)
-            if u_drive is None:
-                u_drive = U[:, 0]
+            if s is solvers[0]:
+                u_drive = U[:, 0]  # the plant is driven by the first solver (eager L-BFGS)
         if batched is not None:
             solve_batch(z, target, theta)
         z_next = plant.step(u_drive).measurement
