@@ -262,14 +262,14 @@ def test_batched_equals_per_episode(identifier, optimizer):
         torch.testing.assert_close(batched.cost[b : b + 1], r.cost, rtol=1e-12, atol=0.0)
 
 
-@pytest.mark.parametrize("B", [1, 4])
+@pytest.mark.parametrize("problem", ["rbf_B1", "rbf_B4", "motor_range_B1"])
 @pytest.mark.parametrize("mode, forward_only", [("auto", True), ("accepted", True),
                                                 ("all", False)])
-def test_trial_gradients_mode_reaches_the_line_search(identifier, monkeypatch, B, mode,
+def test_trial_gradients_mode_reaches_the_line_search(identifier, monkeypatch, problem, mode,
                                                       forward_only):
-    """``auto`` evaluates the trials forward only at every batch size, one episode included
-    (docs/method.md §6); ``all`` takes the gradient at every trial. The modes give the same
-    solution up to rounding."""
+    """``auto`` evaluates the trials forward only at every batch size, one episode included,
+    and in the exact motor-range pass as well (docs/method.md §6); ``all`` takes the
+    gradient at every trial. The modes give the same solution up to rounding."""
     import i2ris_torch.control.mpc as mpc_module
 
     seen: list[bool] = []
@@ -279,14 +279,30 @@ def test_trial_gradients_mode_reaches_the_line_search(identifier, monkeypatch, B
         seen.append(values is not None)
         return real(*args, values=values, **kwargs)
 
+    theta = None
+    if problem.startswith("rbf"):
+        model, x, target = _rbf_problem(identifier, B=int(problem[-1]), seed=4)
+    else:
+        # One row's target beyond motor_max: its relaxed solution leaves the range and it is
+        # solved again on the exact map (as in the test of that pass below).
+        model = LinearModel()
+        x = torch.tensor([[40.0, 0.0]], dtype=F64)
+        theta = torch.tensor([[3.3, -3.45]], dtype=F64)
+        target = torch.tensor([[50.0, 3.0]], dtype=F64)
+
+    def solve(trial_gradients: str):
+        cfg = eager_cfg(horizon=H, max_iterations=60, trial_gradients=trial_gradients)
+        return GradientMPC(model, cfg, paper_cost()).double()(x, target, theta=theta)
+
     monkeypatch.setattr(mpc_module, "parallel_lbfgs_iterations", spy)
-    ident, x, target = _rbf_problem(identifier, B=B, seed=4)
-    cfg = eager_cfg(horizon=H, max_iterations=60, trial_gradients=mode)
-    res = GradientMPC(ident, cfg, paper_cost()).double()(x, target)
+    res = solve(mode)
     assert seen and all(v == forward_only for v in seen)
-    ref_cfg = eager_cfg(horizon=H, max_iterations=60, trial_gradients="all")
+    if theta is not None:
+        # The exact pass ran: the row at the range ends on motor_max.
+        angle = theta.unsqueeze(1) + res.U.cumsum(1)
+        assert angle[0, :, 0].max() == pytest.approx(ControlLimits().motor_max, abs=1e-6)
     monkeypatch.setattr(mpc_module, "parallel_lbfgs_iterations", real)
-    ref = GradientMPC(ident, ref_cfg, paper_cost()).double()(x, target)
+    ref = solve("all")
     torch.testing.assert_close(res.cost, ref.cost, rtol=1e-9, atol=0.0)
 
 
