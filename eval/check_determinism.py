@@ -80,6 +80,23 @@ DEFAULT_EXPERIMENT_OUT = DEFAULT_OUT.with_name("determinism_experiment.json")
 CHILD_TIMEOUT_S = 3600
 
 
+def identifier(cfg: Any, batch: int) -> Any:
+    """The cases' identifier: ``cfg``'s (its ``rbf`` section) or the shipped one, reset for
+    ``batch`` episodes from a fixed seed. With ``rbf.init: random`` (paper.yaml's
+    w0 ~ N(0, I)) an unseeded reset drew other weights in every process, so ``--processes``
+    compared different problems (4 distinct results of 4 for paper.yaml, found 2026-12-24)."""
+    from i2ris_torch.models.rbf import RBFIdentifier
+
+    if cfg is None:
+        ident = RBFIdentifier.pretrained().float()
+    else:
+        from i2ris_torch.factory import build_model
+
+        ident = RBFIdentifier(build_model(cfg), cfg.kalman, cfg.rbf.init, cfg.noise).float()
+    ident.reset(batch, generator=torch.Generator().manual_seed(2))
+    return ident
+
+
 def padded(t: torch.Tensor, fill: float) -> torch.Tensor:
     """``t``'s values in a buffer followed by 64 elements of ``fill`` (what an over-read of
     ``t`` meets)."""
@@ -261,7 +278,6 @@ def main(argv: list[str] | None = None) -> int:
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC, _increments
     from i2ris_torch.control.mppi import MPPI
-    from i2ris_torch.models.rbf import RBFIdentifier
     from i2ris_torch.results import check_output_file
 
     try:
@@ -319,15 +335,9 @@ def main(argv: list[str] | None = None) -> int:
                      "distinct": distinct(lambda i, grad=grad: grad(padded(P, 1e6 * (i % 2))),  # type: ignore[misc]
                                           args.calls)})
 
-    mppi_cfg = MPPIConfig(compile=True)
-    if cfg is None:
-        ident = RBFIdentifier.pretrained().float()
-    else:
-        from i2ris_torch.factory import build_model
-
-        ident = RBFIdentifier(build_model(cfg), cfg.kalman, cfg.rbf.init, cfg.noise).float()
-        mppi_cfg = dataclasses.replace(cfg.mppi, compile=True)
-    ident.reset(B)
+    mppi_cfg = MPPIConfig(compile=True) if cfg is None else dataclasses.replace(cfg.mppi,
+                                                                                 compile=True)
+    ident = identifier(cfg, B)
     mpc = GradientMPC(ident, MPCConfig(horizon=H, compile=True,
                                        trial_gradients=args.trial_gradients),
                       QuadraticCost(0.2, 0.6, 17.0))

@@ -159,3 +159,17 @@ def test_a_failed_child_is_one_line_and_keeps_the_other_controllers_rows(
     rows = json.loads(out.read_text())["rows"]
     assert rows[0]["error"] == "RuntimeError: boom" and "0 of 2" in rows[0]["of"]
     assert rows[1]["distinct"] == 1 and rows[1]["episodes_that_differ"] == []
+
+
+@pytest.mark.parametrize("config", [None, "configs/tuned.yaml", "configs/paper.yaml"])
+def test_identifier_is_the_same_in_every_process(script, config):
+    """The cases' problem must not depend on the process: paper.yaml's ``rbf.init: random``
+    draws w0 ~ N(0, I), which an unseeded reset took from the global generator (two builds
+    in one process then differ as two processes did)."""
+    from i2ris_torch.config import load_config
+
+    cfg = None if config is None else load_config(Path(__file__).resolve().parents[1] / config)
+    torch.manual_seed(0)
+    first = script.identifier(cfg, 3).weights.clone()
+    torch.manual_seed(1)  # another global state, as in another process
+    assert torch.equal(script.identifier(cfg, 3).weights, first)
