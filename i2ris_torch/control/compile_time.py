@@ -1,9 +1,10 @@
-"""Two repairs of inductor's code generation time, applied only while a controller graph is
+"""Three repairs of inductor's code generation time, applied only while a controller graph is
 traced (``docs/method.md`` §5, code generation time).
 
 On an empty cache a first run is mostly inductor generating the C++ of the controllers'
-graphs, and two per-operation costs of torch 2.13's code generator stood out in its profile
-(cProfile of the gradient MPC's three graphs at B = 1, ``tuned.yaml``: 345 s in all):
+graphs, and three per-operation costs of torch 2.13's code generator stood out in its profiles
+(cProfile of the gradient MPC's three graphs at B = 1, ``tuned.yaml``: 345 s in all for the
+first two, found first):
 
 * ``DtypePropagationOpsHandler`` is a singleton, but Python runs ``__init__`` after every
   ``__new__``, so its meta-programming (a ``setattr`` per op rule, a ``dir()`` and a set
@@ -14,8 +15,18 @@ graphs, and two per-operation costs of torch 2.13's code generator stood out in 
 * ``ValueRanges.__and__`` (the bounds of a common subexpression met again) builds a sympy
   ``Max`` and ``Min`` even when both ranges are the same: 184,515 times, 43 s. The
   intersection of a range with an equal one is that range, so it is returned as is.
+* ``stride_at_vec_range`` (the stride of a load's or store's index along the vectorised
+  loop variable, asked while choosing a kernel's tiling and writing each load) runs
+  ``sympy.simplify`` twice per index, ~7 ms, behind a 128-entry cache that the C++ code
+  generator cycles through: 44,226 calls with 344 distinct arguments made 1,073 of those
+  computations for the MPC's three B = 1 graphs of ``tuned.yaml`` (23.6 s of 213 s under
+  cProfile; a later profile). An index that is a polynomial (no ``FloorDiv``,
+  ``ModularIndexing`` or other function of the loop variables, 319 of the 344) whose
+  difference between ``var + 1`` and ``var``, expanded, is a number has that number as its
+  stride, which is what the two simplifications return for it; any other index takes
+  torch's own function. Results are kept for the duration of the block.
 
-Both give the same objects as before, so the generated code and every cache key are
+All three give the same objects as before, so the generated code and every cache key are
 unchanged (``tests/test_compile_time.py`` compares the generated code with and without).
 ``I2RIS_TORCH_FAST_CODEGEN=0`` switches them off; with a torch whose internals differ they
 are skipped, and tracing runs as torch would run it.
@@ -24,6 +35,7 @@ are skipped, and tracing runs as torch would run it.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from collections.abc import Iterator
 from typing import Any
@@ -68,9 +80,28 @@ def _ranges_and(original: Any) -> Any:
     return intersect
 
 
+def _stride_at_vec_range(original: Any) -> Any:
+    """``stride_at_vec_range`` that answers a polynomial index with a constant stride without
+    ``sympy.simplify``, and keeps every result (module docstring)."""
+    import sympy
+    from torch._inductor.utils import sympy_subs
+
+    @functools.cache
+    def stride(index: Any, var: Any, vec_length: int | None = None) -> Any:
+        # is_polynomial() is False for FloorDiv, ModularIndexing and every other function of
+        # a free symbol: those keep torch's rewriting of the vectorised range.
+        if isinstance(index, sympy.Expr) and index.is_polynomial():
+            step = sympy.expand(sympy_subs(index, {var: var + 1}) - index)
+            if step.is_Number:
+                return step
+        return original(index, var, vec_length)
+
+    return stride
+
+
 @contextlib.contextmanager
 def faster_codegen() -> Iterator[None]:
-    """Apply the two repairs of the module docstring for the duration of the block (nothing
+    """Apply the three repairs of the module docstring for the duration of the block (nothing
     with ``I2RIS_TORCH_FAST_CODEGEN=0`` or where torch's internals are not the expected
     ones). Not thread-safe, like inductor's own compilation."""
     if os.environ.get(FAST_CODEGEN_ENV, "1") == "0":
@@ -89,6 +120,14 @@ def faster_codegen() -> Iterator[None]:
         ranges = value_ranges.ValueRanges
         if "__and__" in vars(ranges):
             patches.append((ranges, "__and__", _ranges_and(vars(ranges)["__and__"])))
+        from torch._inductor import sizevars
+        from torch._inductor.codegen import cpp
+
+        strides = vars(sizevars).get("stride_at_vec_range")
+        if callable(strides) and vars(cpp).get("stride_at_vec_range") is strides:
+            fast = _stride_at_vec_range(strides)
+            patches += [(sizevars, "stride_at_vec_range", fast),
+                        (cpp, "stride_at_vec_range", fast)]
     except Exception:  # noqa: BLE001 - another torch: trace as torch would
         patches = []
     saved = [(owner, name, vars(owner)[name]) for owner, name, _ in patches]

@@ -484,11 +484,13 @@ def test_running_sum_is_cumsum_bit_for_bit_eager_and_compiled(monkeypatch, dtype
     g = torch.Generator().manual_seed(0)
     cases = [((1, 20, 2), 1), ((3, 8, 20, 2), 2), ((7, 3), 0), ((2, 5, 1), 1), ((2, 65), 1)]
     for shape, dim in cases:
+        # One graph per shape and dim (built afresh: no cache), run on every scale: the
+        # values do not enter the graph, so rebuilding it per scale tested nothing more.
+        fn = CompiledFunction(_running_sum, "RunningSum", mode="auto")
         for scale in (1e-3, 1.0, 1e4):
             x = (scale * torch.randn(shape, generator=g, dtype=torch.float64)).to(dtype)
             want = torch.cumsum(x, dim)
             assert torch.equal(running_sum(x, dim), want)  # eager: cumsum itself
-            fn = CompiledFunction(_running_sum, "RunningSum", mode="auto")
             with inductor_config.patch(fx_graph_cache=False), \
                     functorch_config.patch(enable_autograd_cache=False):
                 got = fn(x, dim)

@@ -7,8 +7,10 @@ import warnings
 import sympy
 import torch
 from torch._inductor import config as inductor_config
-from torch._inductor import dtype_propagation, utils
+from torch._inductor import dtype_propagation, sizevars, utils
+from torch._inductor.codegen import cpp
 from torch._inductor.utils import run_and_get_code
+from torch.utils._sympy.functions import FloorDiv, ModularIndexing
 from torch.utils._sympy.value_ranges import ValueRangeError, ValueRanges
 
 from i2ris_torch.control.compile_time import FAST_CODEGEN_ENV, faster_codegen
@@ -51,11 +53,37 @@ def test_the_generated_code_is_the_same_with_the_repairs():
 def test_the_patched_methods_are_restored_and_active_only_inside():
     init = vars(dtype_propagation.DtypePropagationOpsHandler)["__init__"]
     inter = vars(ValueRanges)["__and__"]
+    stride = sizevars.stride_at_vec_range
     with faster_codegen():
         assert vars(dtype_propagation.DtypePropagationOpsHandler)["__init__"] is not init
         assert vars(ValueRanges)["__and__"] is not inter
+        assert sizevars.stride_at_vec_range is not stride
+        assert cpp.stride_at_vec_range is sizevars.stride_at_vec_range
     assert vars(dtype_propagation.DtypePropagationOpsHandler)["__init__"] is init
     assert vars(ValueRanges)["__and__"] is inter
+    assert sizevars.stride_at_vec_range is stride and cpp.stride_at_vec_range is stride
+
+
+def test_strides_are_unchanged():
+    """The stride repair answers polynomial indices itself and must give torch's own result,
+    of the same sympy type, for every kind of index the C++ code generator asks about."""
+    x0, x1, x2 = (sympy.Symbol(f"x{i}", integer=True, nonnegative=True) for i in range(3))
+    indices = [
+        x1, 15 * x0 + x1 + 3, 150 * x2 + 15 * x1 + x0, 2 * x1 - 7, sympy.Integer(4), x0 * x1,
+        x1 ** 2 + x0, FloorDiv(x1, 16), FloorDiv(x1, 3) + 2 * x0, ModularIndexing(x1, 1, 32),
+        ModularIndexing(x1, 1, 10) + 20 * x0, ModularIndexing(x1, 16, 4) + x0,
+        FloorDiv(15 * x1 + x0, 8), sympy.Max(x1, 3) + x0,
+    ]
+    original = sizevars.stride_at_vec_range
+    cases = [(index, var, vec) for index in indices for var in (x0, x1, x2)
+             for vec in (None, 8, 16)]
+    want = [original(*case) for case in cases]
+    with faster_codegen():
+        fast = sizevars.stride_at_vec_range
+        assert fast is not original
+        for case, expected in zip(cases, want, strict=True):
+            got = fast(*case)
+            assert got == expected and type(got) is type(expected), case
 
 
 def test_the_off_switch_leaves_torch_alone(monkeypatch):
