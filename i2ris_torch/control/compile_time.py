@@ -17,17 +17,18 @@ first two, found first):
   intersection of a range with an equal one is that range, so it is returned as is.
 * ``stride_at_vec_range`` (the stride of a load's or store's index along the vectorised
   loop variable, asked while choosing a kernel's tiling and writing each load) runs
-  ``sympy.simplify`` twice per index, ~7 ms, behind a 128-entry cache that the C++ code
-  generator cycles through: 44,226 calls with 344 distinct arguments made 1,073 of those
-  computations for the MPC's three B = 1 graphs of ``tuned.yaml`` (23.6 s of 213 s under
-  cProfile; a later profile). An index that is a polynomial (no ``FloorDiv``,
+  ``sympy.simplify`` twice per index, ~7 ms without the profiler, behind a 128-entry cache
+  that the C++ code generator cycles through: 44,226 calls with 344 distinct arguments made
+  1,073 of those computations for the MPC's three B = 1 graphs of ``tuned.yaml`` (23.6 s of
+  213 s under cProfile; a later profile). An index that is a polynomial (no ``FloorDiv``,
   ``ModularIndexing`` or other function of the loop variables, 319 of the 344) whose
   difference between ``var + 1`` and ``var``, expanded, is a number has that number as its
   stride, which is what the two simplifications return for it; any other index takes
   torch's own function. Results are kept for the duration of the block.
 
 All three give the same objects as before, so the generated code and every cache key are
-unchanged (``tests/test_compile_time.py`` compares the generated code with and without).
+unchanged (``tests/control/test_compile_time.py`` compares the generated code with and
+without).
 ``I2RIS_TORCH_FAST_CODEGEN=0`` switches them off; with a torch whose internals differ they
 are skipped, and tracing runs as torch would run it.
 """
@@ -88,7 +89,7 @@ def _stride_at_vec_range(original: Any) -> Any:
 
     @functools.cache
     def stride(index: Any, var: Any, vec_length: int | None = None) -> Any:
-        # is_polynomial() is False for FloorDiv, ModularIndexing and every other function of
+        # is_polynomial() is falsy for FloorDiv, ModularIndexing and every other function of
         # a free symbol: those keep torch's rewriting of the vectorised range.
         if isinstance(index, sympy.Expr) and index.is_polynomial():
             step = sympy.expand(sympy_subs(index, {var: var + 1}) - index)
@@ -120,6 +121,9 @@ def faster_codegen() -> Iterator[None]:
         ranges = value_ranges.ValueRanges
         if "__and__" in vars(ranges):
             patches.append((ranges, "__and__", _ranges_and(vars(ranges)["__and__"])))
+    except Exception:  # noqa: BLE001 - another torch: trace as torch would
+        patches = []
+    try:  # apart from the two above: a torch without one keeps the others
         from torch._inductor import sizevars
         from torch._inductor.codegen import cpp
 
@@ -129,7 +133,7 @@ def faster_codegen() -> Iterator[None]:
             patches += [(sizevars, "stride_at_vec_range", fast),
                         (cpp, "stride_at_vec_range", fast)]
     except Exception:  # noqa: BLE001 - another torch: trace as torch would
-        patches = []
+        pass
     saved = [(owner, name, vars(owner)[name]) for owner, name, _ in patches]
     for owner, name, new in patches:
         setattr(owner, name, new)

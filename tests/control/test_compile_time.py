@@ -75,8 +75,8 @@ def test_strides_are_unchanged():
         FloorDiv(15 * x1 + x0, 8), sympy.Max(x1, 3) + x0,
     ]
     original = sizevars.stride_at_vec_range
-    cases = [(index, var, vec) for index in indices for var in (x0, x1, x2)
-             for vec in (None, 8, 16)]
+    cases = [(index, var, *vec) for index in indices for var in (x0, x1, x2)
+             for vec in ((), (None,), (8,), (16,))]  # () as cpp.py's two-argument call
     want = [original(*case) for case in cases]
     with faster_codegen():
         fast = sizevars.stride_at_vec_range
@@ -84,6 +84,29 @@ def test_strides_are_unchanged():
         for case, expected in zip(cases, want, strict=True):
             got = fast(*case)
             assert got == expected and type(got) is type(expected), case
+
+
+def test_polynomial_strides_skip_simplify(monkeypatch):
+    """The repair's point: a polynomial index with a constant stride never reaches
+    ``sympy.simplify`` (torch's function runs it twice per index)."""
+    x0, x1 = (sympy.Symbol(f"x{i}", integer=True, nonnegative=True) for i in range(2))
+    cases = [(15 * x0 + x1 + 3, x1, 16), (15 * x0 + x1 + 3, x0, 16), (2 * x1 - 7, x1, None),
+             (x0, x1, 8)]
+    want = [sizevars.stride_at_vec_range(*case) for case in cases]
+    assert want == [1, 15, 2, 0]
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("sympy.simplify was called")
+
+    # torch's own results are cached: forget them, or its function would not simplify either.
+    for cached in (sizevars.stride_at_vec_range, sizevars.simplify_index_in_vec_range,
+                   sizevars.stride_at):
+        cached.cache_clear()
+    with faster_codegen():
+        monkeypatch.setattr(sympy, "simplify", refuse)
+        got = [sizevars.stride_at_vec_range(*case) for case in cases]
+        monkeypatch.undo()
+    assert got == want
 
 
 def test_the_off_switch_leaves_torch_alone(monkeypatch):
