@@ -104,6 +104,9 @@ def test_anything_but_a_kept_trace_is_not_called_directly():
     assert direct_call.direct_function(lambda x: x) is None  # no graph in its globals
 
 
+# The same controllers (and so the same graphs) as test_precompile.py's traced-ahead-of-time
+# test: one worker builds them once (``--dist loadgroup``, pyproject.toml).
+@pytest.mark.xdist_group("pretrained_controllers_h5")
 def test_mppi_and_mpc_steps_are_the_same_with_and_without_direct_calls(monkeypatch):
     """The controllers' graphs take the direct call (MPC: its start and iteration block; its
     finish returns views of its outputs, which AOTAutograd's wrapper rebuilds), with the
@@ -123,7 +126,8 @@ def test_mppi_and_mpc_steps_are_the_same_with_and_without_direct_calls(monkeypat
             ctrl = MPPI(ident, MPPIConfig(num_samples=8, horizon=5, sampling="gaussian"))
             fns = [ctrl._step]
         else:
-            ctrl = GradientMPC(ident, MPCConfig(horizon=5, compile=True))
+            ctrl = GradientMPC(ident, MPCConfig(horizon=5, iterations_per_call=1,
+                                                compile=True))
             fns = [ctrl._start_fn, ctrl._block_fn, ctrl._finish_fn]
         for fn in fns:
             fn._compiled_for("cpu").direct = direct

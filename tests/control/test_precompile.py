@@ -541,6 +541,8 @@ def test_0d_float64_buffers_are_traced_ahead_of_time_and_their_values_guarded(ca
     assert 1 <= _pre(fn).traced <= 2
 
 
+# The same controllers as test_direct_call.py's direct-call test: built once, on one worker.
+@pytest.mark.xdist_group("pretrained_controllers_h5")
 def test_the_controllers_graphs_are_traced_ahead_of_time(monkeypatch):
     """MPPI's step and the MPC's start, block and finish take the ahead-of-time path: a graph
     break introduced in their code would silently cost the trace cache (and ~40 µs a call)."""
@@ -555,7 +557,7 @@ def test_the_controllers_graphs_are_traced_ahead_of_time(monkeypatch):
     x, target = torch.zeros(1, 2), torch.full((1, 2), 0.1)
     mppi = MPPI(ident, MPPIConfig(num_samples=8, horizon=5, sampling="gaussian"))
     mppi(x, target, generator=torch.Generator().manual_seed(0))
-    mpc = GradientMPC(ident, MPCConfig(horizon=5, compile=True))
+    mpc = GradientMPC(ident, MPCConfig(horizon=5, iterations_per_call=1, compile=True))
     mpc(x, target)
     for fn in (mppi._step, mpc._start_fn, mpc._block_fn, mpc._finish_fn):
         # Kept on disk, nothing checked per call: their traces read no user state.
