@@ -66,7 +66,7 @@ def test_the_patched_methods_are_restored_and_active_only_inside():
 
 def test_strides_are_unchanged():
     """The stride repair answers polynomial indices itself and must give torch's own result,
-    of the same sympy type, for every kind of index the C++ code generator asks about."""
+    of the same sympy type, for the kinds of index the C++ code generator asks about."""
     x0, x1, x2 = (sympy.Symbol(f"x{i}", integer=True, nonnegative=True) for i in range(3))
     indices = [
         x1, 15 * x0 + x1 + 3, 150 * x2 + 15 * x1 + x0, 2 * x1 - 7, sympy.Integer(4), x0 * x1,
