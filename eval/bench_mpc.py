@@ -38,7 +38,9 @@ table and the MPC / MPPI time ratios, writes JSON.
 ``B`` episodes at once (every step's problem with ``B`` fixed target offsets of up to ±1°,
 each episode warm-started from its own solution) and reports it against the B = 1 time of
 the same solver at the same steps, beside the same batched solves without direct calls
-(the two alternate which goes first at every step).
+(the two alternate which goes first at every step), and a floor of that batched solve: its
+line search's trial values alone (one compiled graph, forward only) times the slowest row's
+mean iteration count.
 """
 
 from __future__ import annotations
@@ -60,6 +62,40 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_mpc.json"
 H, Q, R, QH = 20, 0.2, 0.6, 17.0
 REF_POINTS = 200  # points of the horizontal oval; step k targets point k + 1
 MAX_STEPS = REF_POINTS - 1
+
+
+def trial_values_us(ctrl: Any, x: torch.Tensor, targets: torch.Tensor,
+                    repeats: int = 400) -> float:
+    """Median µs of the line search's trial values alone at ``ctrl``'s batch.
+
+    Every iteration of the parallel L-BFGS evaluates ``len(PARALLEL_STEPS)`` trial points per
+    row, forward only (``trial_gradients: auto``), on the relaxation's map in every solve's
+    first run. Here they are one compiled graph of the controller's own ``_row_values`` with
+    its compile settings, on random points (the arithmetic does not depend on their values).
+    The mean iteration count of the slowest row times this is a floor of the batched solve:
+    no batch iteration does less (docs/benchmarks.md, MPC batching).
+
+    Args:
+        ctrl: a compiled ``GradientMPC``. x: ``(B, D)`` states. targets: ``(B, H, D)``.
+    """
+    from i2ris_torch.control.compiled import CompiledFunction
+    from i2ris_torch.control.optim import PARALLEL_STEPS
+
+    B, D = x.shape
+    H = ctrl.horizon
+    per_dof = bool(ctrl.cfg.per_dof)
+    rows, n = (B * D, H) if per_dof else (B, H * D)
+    fn = CompiledFunction(ctrl._row_values, "bench_mpc trial values",
+                          share_with=ctrl._block_fn)
+    Xt = 0.01 * torch.randn(rows, len(PARALLEL_STEPS), n,
+                            generator=torch.Generator().manual_seed(1), dtype=x.dtype)
+    times = []
+    with torch.no_grad():
+        for _ in range(repeats + 3):  # the first calls compile or load the graph
+            t0 = time.perf_counter()
+            fn(Xt, x, targets, None, per_dof, False)
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times[3:]) * 1e6)
 
 
 class TorchSolver:
@@ -421,6 +457,13 @@ def main(argv: list[str] | None = None) -> int:
                          "mean_iterations_max_over_episodes": float(np.mean(batch_iters)),
                          "ratio_to_B1_median": float(np.median(bt) / one),
                          "no_direct_calls_median_us": float(np.median(batch_times_nd) * 1e6)}
+        # The floor: the trial values alone, as many times as the slowest row iterates.
+        xb = z.expand(args.batch, -1).to(dtype).contiguous()
+        tb = batched.expand_target(xb, (ref[args.steps:args.steps + 1] + offsets).to(dtype))
+        trials = trial_values_us(batched, xb, tb.contiguous())
+        floor = trials * batch_summary["mean_iterations_max_over_episodes"]
+        batch_summary |= {"trial_values_us": trials, "floor_us": floor,
+                          "floor_to_B1_median": floor / one}
         if not args.no_casadi:  # the episode at offset 0 solves IPOPT's problem
             bgap = (np.array(batch_cost_gap) - ref_cost) / np.abs(ref_cost)
             batch_summary |= {"mean_rel_gap_vs_ipopt": float(bgap.mean()),
@@ -430,6 +473,9 @@ def main(argv: list[str] | None = None) -> int:
               f"its B = 1 median; mean iterations (max over episodes) "
               f"{batch_summary['mean_iterations_max_over_episodes']:.1f}; without direct "
               f"calls {batch_summary['no_direct_calls_median_us']:,.0f} µs")
+        print(f"  floor: its trial values alone {trials:,.1f} µs per iteration, x "
+              f"{batch_summary['mean_iterations_max_over_episodes']:.1f} iterations = "
+              f"{floor:,.0f} µs, {floor / one:.2f}x its B = 1 median")
     if casadi_err is not None:
         print(f"\nCasADi vs torch identifier: max |f_hat difference| = {casadi_err:.2e} deg/rad")
 

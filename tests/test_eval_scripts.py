@@ -140,6 +140,36 @@ def test_bench_mpc_batch_scored_against_ipopt_must_be_odd(monkeypatch, capsys, t
         module.main(["--batch", "4", "--no-casadi", "--out", out])
 
 
+def test_bench_mpc_floor_evaluates_the_line_search_trials():
+    """The floor times the controller's own trial values: every row, every trial step of the
+    parallel line search, on the relaxation's map, and the values are those of the solver."""
+    from i2ris_torch.config import ControlLimits, MPCConfig
+    from i2ris_torch.control.cost import QuadraticCost
+    from i2ris_torch.control.mpc import GradientMPC
+    from i2ris_torch.control.optim import PARALLEL_STEPS
+
+    module = _script("bench_mpc")
+    ident = RBFIdentifier.pretrained()
+    ident.reset(3)
+    ctrl = GradientMPC(ident, MPCConfig(horizon=4, compile=False), QuadraticCost(0.2, 0.6, 17.0),
+                       limits=ControlLimits())
+    x = torch.tensor([[1.0, -2.0], [0.5, 0.0], [3.0, 1.0]])
+    targets = ctrl.expand_target(x, torch.zeros(3, 2)).contiguous()
+    seen = []
+    own = ctrl._row_values
+
+    def record(Xt, *args):
+        out = own(Xt, *args)
+        seen.append((tuple(Xt.shape), args[2:], tuple(out.shape), bool(torch.isfinite(out).all())))
+        return out
+
+    ctrl._row_values = record
+    t = module.trial_values_us(ctrl, x, targets, repeats=2)
+    assert t > 0
+    T = len(PARALLEL_STEPS)
+    assert seen and all(s == ((6, T, 4), (None, True, False), (6, T), True) for s in seen), seen
+
+
 def test_bench_throughput_steps_limited_by_the_config(monkeypatch, capsys, tmp_path):
     main = _no_work("bench_throughput", monkeypatch).main
     out = str(tmp_path / "t.json")
