@@ -39,8 +39,8 @@ table and the MPC / MPPI time ratios, writes JSON.
 each episode warm-started from its own solution) and reports it against the B = 1 time of
 the same solver at the same steps, beside the same batched solves without direct calls
 (the two alternate which goes first at every step), and a floor of that batched solve: its
-line search's trial values alone (one compiled graph, forward only) times the slowest row's
-mean iteration count.
+line search's trial values alone (one compiled graph, forward only, less the fixed cost of a
+call) times the slowest row's mean iteration count.
 """
 
 from __future__ import annotations
@@ -64,38 +64,56 @@ REF_POINTS = 200  # points of the horizontal oval; step k targets point k + 1
 MAX_STEPS = REF_POINTS - 1
 
 
+def _one_op(x: torch.Tensor) -> torch.Tensor:
+    return x + 1.0
+
+
+def _median_call_us(fn: Callable[..., Any], *args: Any, repeats: int) -> float:
+    """Median µs of ``fn(*args)`` under ``no_grad``, after three calls that compile or load."""
+    times = []
+    with torch.no_grad():
+        for _ in range(max(repeats, 1) + 3):
+            t0 = time.perf_counter()
+            fn(*args)
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times[3:]) * 1e6)
+
+
 def trial_values_us(ctrl: Any, x: torch.Tensor, targets: torch.Tensor,
-                    repeats: int = 400) -> float:
-    """Median µs of the line search's trial values alone at ``ctrl``'s batch.
+                    repeats: int = 400) -> tuple[float, float]:
+    """Median µs of the line search's trial values alone at ``ctrl``'s batch, and of a call.
 
     Every iteration of the parallel L-BFGS evaluates ``len(PARALLEL_STEPS)`` trial points per
-    row, forward only (``trial_gradients: auto``), on the relaxation's map in every solve's
-    first run. Here they are one compiled graph of the controller's own ``_row_values`` with
-    its compile settings, on random points (the arithmetic does not depend on their values).
-    The mean iteration count of the slowest row times this is a floor of the batched solve:
-    no batch iteration does less (docs/benchmarks.md, MPC batching).
+    row, of every row, active or not, forward only (``trial_gradients: auto``), on the
+    relaxation's map in every solve's first run (which ignores ``theta``). Here they are one
+    compiled graph of the controller's own ``_row_values`` with its compile settings, on
+    random points (the arithmetic does not depend on their values). The second number is a
+    one-operation graph called the same way: the fixed cost of a call, which the solver's
+    block graph pays once per ``iterations_per_call`` iterations. (trial values − call) times
+    the slowest row's mean iteration count is a floor of the batched solve: no batch
+    iteration does less (docs/benchmarks.md, MPC batching).
 
     Args:
-        ctrl: a compiled ``GradientMPC``. x: ``(B, D)`` states. targets: ``(B, H, D)``.
+        ctrl: a compiled ``GradientMPC`` that has solved at this batch size.
+        x: ``(B, D)`` states. targets: ``(B, H, D)``.
     """
     from i2ris_torch.control.compiled import CompiledFunction
     from i2ris_torch.control.optim import PARALLEL_STEPS
 
     B, D = x.shape
     H = ctrl.horizon
-    per_dof = bool(ctrl.cfg.per_dof)
+    # The solver's own rule for rows per DoF (a joint cost optimises one row per episode).
+    per_dof = bool(ctrl.cfg.per_dof) and not ctrl._joint_cost(x, ctrl._nominal(x), targets)
     rows, n = (B * D, H) if per_dof else (B, H * D)
     fn = CompiledFunction(ctrl._row_values, "bench_mpc trial values",
                           share_with=ctrl._block_fn)
+    one = CompiledFunction(_one_op, "bench_mpc call", share_with=ctrl._block_fn)
     Xt = 0.01 * torch.randn(rows, len(PARALLEL_STEPS), n,
                             generator=torch.Generator().manual_seed(1), dtype=x.dtype)
-    times = []
-    with torch.no_grad():
-        for _ in range(repeats + 3):  # the first calls compile or load the graph
-            t0 = time.perf_counter()
-            fn(Xt, x, targets, None, per_dof, False)
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times[3:]) * 1e6)
+    Xt = Xt.to(x.device)
+    trials = _median_call_us(fn, Xt, x, targets, None, per_dof, False, repeats=repeats)
+    call = _median_call_us(one, x, repeats=repeats)
+    return trials, call
 
 
 class TorchSolver:
@@ -460,9 +478,9 @@ def main(argv: list[str] | None = None) -> int:
         # The floor: the trial values alone, as many times as the slowest row iterates.
         xb = z.expand(args.batch, -1).to(dtype).contiguous()
         tb = batched.expand_target(xb, (ref[args.steps:args.steps + 1] + offsets).to(dtype))
-        trials = trial_values_us(batched, xb, tb.contiguous())
-        floor = trials * batch_summary["mean_iterations_max_over_episodes"]
-        batch_summary |= {"trial_values_us": trials, "floor_us": floor,
+        trials, call = trial_values_us(batched, xb, tb.contiguous())
+        floor = (trials - call) * batch_summary["mean_iterations_max_over_episodes"]
+        batch_summary |= {"trial_values_us": trials, "call_us": call, "floor_us": floor,
                           "floor_to_B1_median": floor / one}
         if not args.no_casadi:  # the episode at offset 0 solves IPOPT's problem
             bgap = (np.array(batch_cost_gap) - ref_cost) / np.abs(ref_cost)
@@ -473,7 +491,8 @@ def main(argv: list[str] | None = None) -> int:
               f"its B = 1 median; mean iterations (max over episodes) "
               f"{batch_summary['mean_iterations_max_over_episodes']:.1f}; without direct "
               f"calls {batch_summary['no_direct_calls_median_us']:,.0f} µs")
-        print(f"  floor: its trial values alone {trials:,.1f} µs per iteration, x "
+        print(f"  floor: its trial values alone {trials:,.1f} µs per iteration (less "
+              f"{call:,.1f} µs for a call) x "
               f"{batch_summary['mean_iterations_max_over_episodes']:.1f} iterations = "
               f"{floor:,.0f} µs, {floor / one:.2f}x its B = 1 median")
     if casadi_err is not None:

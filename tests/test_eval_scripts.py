@@ -141,8 +141,9 @@ def test_bench_mpc_batch_scored_against_ipopt_must_be_odd(monkeypatch, capsys, t
 
 
 def test_bench_mpc_floor_evaluates_the_line_search_trials():
-    """The floor times the controller's own trial values: every row, every trial step of the
-    parallel line search, on the relaxation's map, and the values are those of the solver."""
+    """The floor times the values that the solver's own line search computes: the same rows
+    and trial steps (all of them, every iteration), and, on the relaxation's map, the same
+    values with ``theta=None`` as with the motor angles the solver passes."""
     from i2ris_torch.config import ControlLimits, MPCConfig
     from i2ris_torch.control.cost import QuadraticCost
     from i2ris_torch.control.mpc import GradientMPC
@@ -153,21 +154,32 @@ def test_bench_mpc_floor_evaluates_the_line_search_trials():
     ident.reset(3)
     ctrl = GradientMPC(ident, MPCConfig(horizon=4, compile=False), QuadraticCost(0.2, 0.6, 17.0),
                        limits=ControlLimits())
+    ctrl.reset(3)
     x = torch.tensor([[1.0, -2.0], [0.5, 0.0], [3.0, 1.0]])
-    targets = ctrl.expand_target(x, torch.zeros(3, 2)).contiguous()
-    seen = []
+    theta = torch.tensor([[0.1, -0.2], [0.0, 0.3], [-0.4, 0.2]])
+    targets = ctrl.expand_target(x, torch.full((3, 2), 2.0)).contiguous()
+    calls: list[tuple[Any, ...]] = []
     own = ctrl._row_values
 
     def record(Xt, *args):
         out = own(Xt, *args)
-        seen.append((tuple(Xt.shape), args[2:], tuple(out.shape), bool(torch.isfinite(out).all())))
+        calls.append((Xt.clone(), args, out))
         return out
 
     ctrl._row_values = record
-    t = module.trial_values_us(ctrl, x, targets, repeats=2)
-    assert t > 0
+    ctrl(x, torch.full((3, 2), 2.0), theta=theta)  # a solve: its line search's value calls
     T = len(PARALLEL_STEPS)
-    assert seen and all(s == ((6, T, 4), (None, True, False), (6, T), True) for s in seen), seen
+    solver = [c for c in calls if c[0].shape[1] == T and c[1][-1] is False]
+    assert solver, [tuple(c[0].shape) for c in calls]
+    Xt, args, out = solver[0]
+    assert tuple(Xt.shape) == (6, T, 4) and args[-2] is True  # every row, every trial step
+    assert torch.allclose(own(Xt, x, targets, None, True, False), out, rtol=1e-6, atol=0)
+
+    calls.clear()
+    trials, call = module.trial_values_us(ctrl, x, targets, repeats=2)
+    assert trials > 0 and call > 0
+    bench = [(tuple(c[0].shape), c[1][2:]) for c in calls]
+    assert bench and all(b == ((6, T, 4), (None, True, False)) for b in bench), bench
 
 
 def test_bench_throughput_steps_limited_by_the_config(monkeypatch, capsys, tmp_path):
